@@ -1,0 +1,63 @@
+"""Mesh geometry shared by the loader, the models and sampling: 1-ring graph and
+vertex normals. numpy on the loader side, torch on the model side."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+
+def one_ring_edges(faces: np.ndarray, num_vertices: int) -> np.ndarray:
+    """Undirected 1-ring graph of a triangle mesh as a directed edge list.
+
+    Returns (2, E) int64, both directions present, no self loops, no duplicates,
+    sorted by (source, target). Faces with -1 (padding) are ignored.
+    """
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    f = f[(f >= 0).all(axis=1)]
+    if f.size and f.max() >= num_vertices:
+        raise ValueError(f"face index {int(f.max())} out of range for {num_vertices} vertices")
+    src = np.concatenate([f[:, 0], f[:, 1], f[:, 2], f[:, 1], f[:, 2], f[:, 0]])
+    dst = np.concatenate([f[:, 1], f[:, 2], f[:, 0], f[:, 0], f[:, 1], f[:, 2]])
+    keep = src != dst
+    code = np.unique(src[keep] * num_vertices + dst[keep])  # sorted, unique
+    return np.stack([code // num_vertices, code % num_vertices]).astype(np.int64)
+
+
+def edges_to_csr(edges: np.ndarray, num_vertices: int) -> tuple[np.ndarray, np.ndarray]:
+    """(2, E) edge list sorted by source -> (indptr (N+1,), indices (E,))."""
+    counts = np.bincount(edges[0], minlength=num_vertices)
+    indptr = np.zeros(num_vertices + 1, dtype=np.int64)
+    np.cumsum(counts, out=indptr[1:])
+    return indptr, edges[1].astype(np.int64)
+
+
+def vertex_normals_np(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted vertex normals (paper Eq. v_norm): sum of face normals scaled by
+    face area, normalised. (N, 3) float32; vertices without faces get zeros."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    f = f[(f >= 0).all(axis=1)]
+    # cross product has norm 2*area and the face normal direction: area-weighted already
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    vn = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(vn, f[:, k], fn)
+    norm = np.linalg.norm(vn, axis=1, keepdims=True)
+    return np.where(norm > 1e-20, vn / np.maximum(norm, 1e-20), 0.0).astype(np.float32)
+
+
+def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """Batched torch version. vertices (B, N, 3), faces (B, M, 3) long with -1 padding.
+    Returns (B, N, 3); padded or isolated vertices get zeros (never NaN)."""
+    B, N, _ = vertices.shape
+    valid = (faces >= 0).all(dim=-1)  # (B, M)
+    f = faces.clamp(min=0)
+    gather = lambda k: torch.gather(vertices, 1, f[..., k:k + 1].expand(-1, -1, 3))  # noqa: E731
+    v0, v1, v2 = gather(0), gather(1), gather(2)  # (B, M, 3)
+    fn = torch.cross(v1 - v0, v2 - v0, dim=-1) * valid.unsqueeze(-1)
+    vn = torch.zeros_like(vertices)
+    for k in range(3):
+        vn.scatter_add_(1, f[..., k:k + 1].expand(-1, -1, 3), fn)
+    norm = vn.norm(dim=-1, keepdim=True)
+    return torch.where(norm > 1e-20, vn / norm.clamp(min=1e-20), torch.zeros_like(vn))
