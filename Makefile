@@ -1,0 +1,38 @@
+# Two commands do all the set-up on a fresh Linux machine:
+#   make demo   # venv + install + bundled data -> shards -> tiny CPU training -> export
+#   make test   # venv + install + the test suite
+PYTHON ?= python3
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+# CPU wheel here; on a GPU cluster use e.g. TORCH="torch==2.13.0 --index-url <cuda wheel index>"
+TORCH  ?= torch==2.13.0
+REAL_DATA ?= ../shared/data/real
+DEMO_DATA ?= data/demo
+DEMO_STEPS ?= 300
+
+.PHONY: venv test demo demo-data clean-demo
+
+$(BIN)/.installed: pyproject.toml constraints.txt
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q $(TORCH)
+	$(BIN)/python -m pip install -q -c constraints.txt -e '.[dev]'
+	touch $@
+
+venv: $(BIN)/.installed
+
+test: venv
+	$(BIN)/python -m pytest -q
+
+$(DEMO_DATA)/.done: | venv
+	$(BIN)/python -m data_prep.synthetic --out $(DEMO_DATA)/synthetic_raw --clips 120 --seed 0
+	$(BIN)/python -m data_prep $(wildcard $(REAL_DATA)) $(DEMO_DATA)/synthetic_raw --out $(DEMO_DATA) --subsets 4096 --windows 16 32 --val-fraction 0.15
+	touch $@
+
+demo-data: $(DEMO_DATA)/.done
+
+demo: venv demo-data
+	$(BIN)/python -m amm_lightning.train +experiment=vae_tiny paths.data_dir=$(DEMO_DATA) trainer.max_steps=$(DEMO_STEPS) export=true
+
+clean-demo:
+	rm -rf $(DEMO_DATA) runs/vae_tiny exports/vae_tiny

@@ -1,0 +1,165 @@
+"""Where shards come from: resolving shard specs to URL lists, splitting them over
+ranks and workers, and opening one URL (local, brace/glob, ``pipe:``, http, fsspec)."""
+
+from __future__ import annotations
+
+import glob
+import json
+import os
+from typing import Iterable, Sequence
+from urllib.parse import urlparse
+
+import braceexpand
+import webdataset as wds
+
+from data_prep import schema
+
+# schemes webdataset's gopen opens itself; anything else with "://" goes through fsspec
+_GOPEN_SCHEMES = {"pipe", "http", "https", "sftp", "ftps", "scp", "gs", "ais", "hf", "htgs"}
+
+
+def is_remote(url: str) -> bool:
+    if url.startswith("pipe:"):
+        return True
+    scheme = urlparse(url).scheme
+    return len(scheme) > 1 and scheme != "file"  # len > 1: "C:" is a drive, not a scheme
+
+
+def _is_subset_name(spec: str) -> bool:
+    try:
+        schema.parse_subset_name(spec)
+        return True
+    except ValueError:
+        return False
+
+
+def _join(root: str, *parts: str) -> str:
+    return "/".join([root.rstrip("/"), *parts]) if is_remote(root) else os.path.join(root, *parts)
+
+
+def _read_manifest(folder: str) -> dict | None:
+    path = _join(folder, schema.MANIFEST_NAME)
+    if is_remote(folder):
+        import fsspec
+
+        try:
+            with fsspec.open(path, "rb") as f:
+                return json.loads(f.read().decode("utf-8"))
+        except FileNotFoundError:
+            return None
+    if not os.path.isfile(path):
+        return None
+    with open(path, encoding="utf-8") as f:
+        return json.load(f)
+
+
+def _resolve_subset(name: str, data_dir: str | None) -> list[str]:
+    if data_dir is None:
+        raise FileNotFoundError(f"shard spec {name!r} is a subset name but data_dir is not set")
+    folder = _join(data_dir, name)
+    manifest = _read_manifest(folder)
+    if manifest is not None:
+        shards = [_join(folder, s) for s in manifest.get("shards", [])]
+        if not shards:
+            raise FileNotFoundError(f"subset {name!r}: {folder}/{schema.MANIFEST_NAME} lists no shards")
+        if not is_remote(folder):
+            missing = [s for s in shards if not os.path.isfile(s)]
+            if missing:
+                raise FileNotFoundError(f"subset {name!r}: manifest lists shards that do not "
+                                        f"exist, e.g. {missing[0]} ({len(missing)} missing)")
+        return shards
+    if is_remote(folder):
+        raise FileNotFoundError(f"subset {name!r}: no {schema.MANIFEST_NAME} under {folder}")
+    shards = sorted(glob.glob(os.path.join(glob.escape(folder), "*.tar")))
+    if not shards:
+        raise FileNotFoundError(f"subset {name!r}: no manifest and no *.tar under {folder}")
+    return shards
+
+
+def _expand_pattern(spec: str, data_dir: str | None) -> list[str]:
+    if is_remote(spec):
+        return list(braceexpand.braceexpand(spec))
+    if spec.startswith("file://"):
+        spec = urlparse(spec).path
+    if data_dir is not None and not os.path.isabs(spec) and not is_remote(data_dir):
+        candidate = os.path.join(data_dir, spec)
+        if glob.glob(candidate) or any(glob.glob(p) for p in braceexpand.braceexpand(candidate)):
+            spec = candidate
+    urls: list[str] = []
+    for pattern in braceexpand.braceexpand(spec):
+        if glob.has_magic(pattern):
+            urls.extend(sorted(glob.glob(pattern)))
+        elif os.path.isfile(pattern):
+            urls.append(pattern)
+        else:
+            raise FileNotFoundError(f"shard {pattern!r} (from spec {spec!r}) does not exist")
+    return urls
+
+
+def resolve_shards(spec: str | Sequence[str], data_dir: str | None = None) -> list[str]:
+    """Shard spec -> list of URLs. A spec is a subset name (``DM_4096v_16f_train``, read
+    from ``data_dir/<name>/manifest.json`` or its ``*.tar``), a path, glob or brace
+    pattern (relative ones are tried under ``data_dir``), a remote URL (``s3://``,
+    ``https://``, ``pipe:...``; braces expanded, not checked), a ``::``-joined string of
+    those, or a list of any of these. Local specs that match nothing raise
+    FileNotFoundError naming the spec, so a typo fails at setup instead of hanging."""
+    specs = [spec] if isinstance(spec, str) else list(spec)
+    urls: list[str] = []
+    for item in specs:
+        for part in str(item).split("::"):
+            part = part.strip()
+            if not part:
+                continue
+            found = (_resolve_subset(part, data_dir) if _is_subset_name(part)
+                     else _expand_pattern(part, data_dir))
+            if not found:
+                raise FileNotFoundError(f"no shards match {part!r}"
+                                        + (f" (data_dir={data_dir})" if data_dir else ""))
+            urls.extend(found)
+    if not urls:
+        raise FileNotFoundError(f"shard spec {spec!r} is empty")
+    return urls
+
+
+def open_url(url: str):
+    """Binary read stream for one shard URL."""
+    if is_remote(url) and urlparse(url).scheme not in _GOPEN_SCHEMES and not url.startswith("pipe:"):
+        import fsspec  # s3://, gcs://, az://, ... (needs the matching fsspec backend installed)
+
+        return fsspec.open(url, "rb").open()
+    return wds.gopen(url, "rb")
+
+
+def split_part(urls: list[str], part: int, nparts: int) -> tuple[list[str], tuple[int, int] | None]:
+    """Give part ``part`` of ``nparts`` its share of shards. With at least ``nparts``
+    shards, shards are dealt round-robin and no sample filter is needed. With fewer, every
+    part reads all shards and keeps the samples whose index modulo ``nparts`` is its own:
+    returns (urls, (part, nparts)) in that case, so every sample is read by exactly one part."""
+    if nparts <= 1:
+        return urls, None
+    if len(urls) >= nparts:
+        return urls[part::nparts], None
+    return urls, (part, nparts)
+
+
+def plan_split(urls: list[str], rank: int, world_size: int, worker: int, num_workers: int
+               ) -> tuple[list[str], tuple[int, int] | None]:
+    """Split first over ranks, then over the rank's workers. Returns this (rank, worker)'s
+    shard list and an optional sample filter (keep sample i if i % n == k)."""
+    mine, rank_filter = split_part(urls, rank, world_size)
+    if rank_filter is None:
+        return split_part(mine, worker, num_workers)
+    # every rank reads every shard: split samples over all (rank, worker) slots at once
+    if num_workers <= 1:
+        return mine, rank_filter
+    return mine, (rank * num_workers + worker, world_size * num_workers)
+
+
+def select_every(samples: Iterable, sample_filter: tuple[int, int] | None):
+    if sample_filter is None:
+        yield from samples
+        return
+    k, n = sample_filter
+    for i, s in enumerate(samples):
+        if i % n == k:
+            yield s

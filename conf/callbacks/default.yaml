@@ -1,0 +1,6 @@
+defaults:
+  - model_checkpoint
+  - lr_monitor
+  - model_summary
+  - progress_bar
+  - _self_

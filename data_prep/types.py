@@ -1,0 +1,46 @@
+"""The one in-memory type every reader returns and the processing stage consumes."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+class ReadError(ValueError):
+    """A file that cannot be turned into animated meshes; the message says why."""
+
+
+@dataclass
+class AnimatedMesh:
+    """One animation clip of one source file, in the source's own coordinates.
+
+    vertices: (T, N, 3) float32, one position per vertex per frame (T == 1 for a
+    static mesh). faces: (M, 3) integer triangle indices into the N vertices.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    fps: float
+    clip: str = ""  # clip name; "" when the file has a single unnamed clip
+    source: str = ""  # path of the file it came from
+    licence: str = ""  # licence / attribution text when the file carries it
+    caption: str = ""  # caption stored in the file itself (DyMesh .bin, npz), if any
+    synthetic: bool = False
+    extra: dict = field(default_factory=dict)  # reader-specific facts (e.g. raw vertex count)
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.vertices.shape[0])
+
+    @property
+    def num_vertices(self) -> int:
+        return int(self.vertices.shape[1])
+
+    @property
+    def num_faces(self) -> int:
+        return int(self.faces.shape[0])
+
+    def __repr__(self) -> str:  # arrays are too long for the default repr
+        return (f"AnimatedMesh(clip={self.clip!r}, source={self.source!r}, T={self.num_frames}, "
+                f"N={self.num_vertices}, M={self.num_faces}, fps={self.fps})")
