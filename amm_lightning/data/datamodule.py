@@ -1,0 +1,230 @@
+"""LightningDataModule streaming WebDataset mesh shards with bucketing and a curriculum.
+
+Trainer settings it relies on (conf/trainer/default.yaml has them):
+
+- ``reload_dataloaders_every_n_epochs=1``: ``train_dataloader`` is rebuilt each epoch and
+  picks the curriculum stage from ``trainer.global_step``; an "epoch" is
+  ``min(epoch_steps, steps left in the stage)`` optimizer steps, so it never crosses a
+  stage boundary, and a resumed run lands in the stage its global step belongs to.
+- ``use_distributed_sampler=False``: the streams split shards over ranks themselves.
+- ``max_epochs=-1`` with ``max_steps`` = the curriculum's total steps (sum of ``steps``).
+- validation metrics logged with ``on_epoch=True`` (ranks may get different numbers of
+  validation batches: each sample is read exactly once, and shards differ in size).
+
+Add ``amm_lightning.data.curriculum.CurriculumCallback`` to log ``curriculum/stage`` and
+to warn about settings that would stop the stages from switching. Each batch carries
+``batch["skipped"]``: bad samples/shards the producing worker skipped since its previous
+batch; sum it into a metric.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any, Sequence
+
+import lightning.pytorch as pl
+from torch.utils.data import DataLoader
+
+from amm_lightning.data.curriculum import Stage, StagePosition, parse_stages, stage_at, total_steps
+from amm_lightning.data.pipeline import MeshStream, StreamSpec
+from amm_lightning.data.sources import resolve_shards
+
+DEFAULT_VERTEX_BUCKETS = (512, 1024, 2048, 4096, 8192)
+
+
+def _plain(x: Any) -> Any:
+    try:
+        from omegaconf import OmegaConf
+    except ImportError:  # pragma: no cover
+        return x
+    return OmegaConf.to_container(x, resolve=True) if OmegaConf.is_config(x) else x
+
+
+class MeshDataModule(pl.LightningDataModule):
+    """Args:
+        data_dir: root of the subset folders; subset names in shard specs resolve under it
+            (``DM_4096v_16f_train`` -> ``{data_dir}/DM_4096v_16f_train/manifest.json``).
+        stages: list of {name, train, frames, steps, val, test, batch_size, max_tokens};
+            ``train``/``val``/``test`` are shard specs: subset names, paths, globs, brace
+            patterns, ``pipe:`` commands, http(s) or fsspec URLs (s3://...), or lists.
+        vertex_buckets: vertex-count bucket edges; a batch never mixes buckets.
+        batch_size / max_tokens: defaults for stages that set neither. ``max_tokens``
+            bounds padded vertex slots x chunks x batch size; with both, both apply.
+        epoch_steps: optimizer steps per training epoch (loader rebuild interval).
+        shuffle_buffer: decoded samples held per worker for shuffling.
+        val / test: shard specs used for every stage (else each stage's own; test falls
+            back to the last stage's).
+        val_batch_size / val_max_tokens: evaluation batching (default: the stage's).
+        max_vertices: drop larger meshes (silently; they are not errors).
+        min_frames: drop shorter sequences. Sequences longer than the stage's ``frames``
+            are cropped at a random start (evaluation: start 0); shorter ones keep their
+            length, get ceil(T/16) chunks and a frame_mask over the padded tail.
+        compute_normals: put frame-0 vertex normals in the batch (else no "normals" key).
+        seed: base seed; streams are seeded by (seed, stage, epoch, rank, worker).
+        rank / world_size: override the trainer's (tests, tools).
+    """
+
+    def __init__(
+        self,
+        stages: Sequence[dict],
+        data_dir: str | None = None,
+        vertex_buckets: Sequence[int] = DEFAULT_VERTEX_BUCKETS,
+        batch_size: int | None = None,
+        max_tokens: int | None = None,
+        epoch_steps: int = 1000,
+        num_workers: int = 2,
+        val_num_workers: int | None = None,
+        shuffle_buffer: int = 64,
+        val: Any = None,
+        test: Any = None,
+        val_batch_size: int | None = None,
+        val_max_tokens: int | None = None,
+        max_vertices: int | None = None,
+        min_frames: int = 2,
+        compute_normals: bool = True,
+        pin_memory: bool = False,
+        prefetch_factor: int | None = 2,
+        seed: int = 0,
+        rank: int | None = None,
+        world_size: int | None = None,
+    ):
+        super().__init__()
+        self.data_dir = None if data_dir is None else str(data_dir)
+        self.stages: list[Stage] = parse_stages(_plain(stages), batch_size, max_tokens)
+        self.vertex_buckets = sorted(int(e) for e in _plain(vertex_buckets))
+        if epoch_steps < 1:
+            raise ValueError(f"epoch_steps must be >= 1, got {epoch_steps}")
+        self.epoch_steps = int(epoch_steps)
+        self.num_workers = int(num_workers)
+        self.val_num_workers = self.num_workers if val_num_workers is None else int(val_num_workers)
+        self.shuffle_buffer = int(shuffle_buffer)
+        self.val_spec = _plain(val)
+        self.test_spec = _plain(test)
+        self.val_batch_size = val_batch_size
+        self.val_max_tokens = val_max_tokens
+        self.max_vertices = max_vertices
+        self.min_frames = int(min_frames)
+        self.compute_normals = bool(compute_normals)
+        self.pin_memory = bool(pin_memory)
+        self.prefetch_factor = prefetch_factor
+        self.seed = int(seed)
+        self._rank = rank
+        self._world_size = world_size
+        self._urls: dict[str, list[str]] = {}
+        self.train_stage_index: int | None = None  # stage of the stream last built
+
+    # ---- resolution ---------------------------------------------------------------
+    def _resolve(self, spec: Any) -> list[str]:
+        key = repr(spec)
+        if key not in self._urls:
+            self._urls[key] = resolve_shards(spec, self.data_dir)
+        return self._urls[key]
+
+    def _eval_spec(self, split: str, stage: Stage) -> Any:
+        if split == "val":
+            return self.val_spec if self.val_spec is not None else stage.val
+        if self.test_spec is not None:
+            return self.test_spec
+        return stage.test if stage.test is not None else self.stages[-1].test
+
+    def setup(self, stage: str | None = None) -> None:
+        # resolve every spec the run will need now, so a missing pattern fails at setup
+        for st in self.stages:
+            if stage in (None, "fit"):
+                self._resolve(st.train)
+            if stage in (None, "fit", "validate") and self._eval_spec("val", st) is not None:
+                self._resolve(self._eval_spec("val", st))
+            if stage in (None, "test") and self._eval_spec("test", st) is not None:
+                self._resolve(self._eval_spec("test", st))
+
+    # ---- ranks and steps ----------------------------------------------------------
+    def _rank_world(self) -> tuple[int, int]:
+        if self._rank is not None:
+            return int(self._rank), int(self._world_size or 1)
+        trainer = self._trainer_or_none()
+        if trainer is not None:
+            return int(trainer.global_rank), int(trainer.world_size)
+        if "RANK" in os.environ and "WORLD_SIZE" in os.environ:
+            return int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
+        return 0, 1
+
+    def _trainer_or_none(self):
+        try:
+            return self.trainer
+        except RuntimeError:
+            return None
+
+    def _progress(self) -> tuple[int, int, int]:
+        """(global_step, epoch, accumulate_grad_batches) of the attached trainer."""
+        trainer = self._trainer_or_none()
+        if trainer is None:
+            return 0, 0, 1
+        return int(trainer.global_step), int(trainer.current_epoch), int(trainer.accumulate_grad_batches)
+
+    def stage_position(self, global_step: int | None = None) -> StagePosition:
+        return stage_at(self.stages, self._progress()[0] if global_step is None else global_step)
+
+    @property
+    def total_steps(self) -> int | None:
+        return total_steps(self.stages)
+
+    # ---- streams ------------------------------------------------------------------
+    def train_stream(self, global_step: int, epoch: int = 0, accumulate: int = 1,
+                     rank: int | None = None, world_size: int | None = None) -> MeshStream:
+        pos = stage_at(self.stages, global_step)
+        left = pos.steps_left(global_step)
+        steps = self.epoch_steps if not left else min(self.epoch_steps, left)
+        r, w = self._rank_world() if rank is None else (rank, world_size or 1)
+        st = pos.stage
+        return MeshStream(StreamSpec(
+            urls=self._resolve(st.train), frames=st.frames, vertex_buckets=self.vertex_buckets,
+            batch_size=st.batch_size, max_tokens=st.max_tokens, train=True,
+            num_batches=steps * accumulate, shuffle_buffer=self.shuffle_buffer, seed=self.seed,
+            stage_index=pos.index, epoch=epoch, rank=r, world_size=w,
+            min_frames=self.min_frames, max_vertices=self.max_vertices,
+            compute_normals=self.compute_normals,
+        ))
+
+    def eval_stream(self, split: str, stage_index: int | None = None, rank: int | None = None,
+                    world_size: int | None = None) -> MeshStream | None:
+        if split not in ("val", "test"):
+            raise ValueError(f"split must be val or test, got {split!r}")
+        if stage_index is None:
+            stage_index = self.stage_position().index if split == "val" else len(self.stages) - 1
+        st = self.stages[stage_index]
+        spec = self._eval_spec(split, st)
+        if spec is None:
+            return None
+        r, w = self._rank_world() if rank is None else (rank, world_size or 1)
+        return MeshStream(StreamSpec(
+            urls=self._resolve(spec), frames=st.frames, vertex_buckets=self.vertex_buckets,
+            batch_size=self.val_batch_size if self.val_batch_size is not None else st.batch_size,
+            max_tokens=self.val_max_tokens if self.val_max_tokens is not None else st.max_tokens,
+            train=False, seed=self.seed, stage_index=stage_index, rank=r, world_size=w,
+            min_frames=self.min_frames, max_vertices=self.max_vertices,
+            compute_normals=self.compute_normals,
+        ))
+
+    def loader(self, stream: MeshStream, num_workers: int) -> DataLoader:
+        # batching happens inside the stream (bucketing), hence batch_size=None. A plain
+        # DataLoader (not wds.WebLoader, which wraps one in a pipeline) keeps len() and
+        # Lightning's DataLoader handling intact.
+        return DataLoader(
+            stream, batch_size=None, num_workers=num_workers, pin_memory=self.pin_memory,
+            persistent_workers=False,
+            prefetch_factor=self.prefetch_factor if num_workers > 0 else None,
+        )
+
+    def train_dataloader(self) -> DataLoader:
+        step, epoch, accumulate = self._progress()
+        stream = self.train_stream(step, epoch, accumulate)
+        self.train_stage_index = stream.spec.stage_index
+        return self.loader(stream, self.num_workers)
+
+    def val_dataloader(self):
+        stream = self.eval_stream("val")
+        return [] if stream is None else self.loader(stream, self.val_num_workers)
+
+    def test_dataloader(self):
+        stream = self.eval_stream("test")
+        return [] if stream is None else self.loader(stream, self.val_num_workers)

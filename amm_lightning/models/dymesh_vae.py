@@ -1,0 +1,287 @@
+"""DyMeshVAE-Flex (paper Sec. "DyMeshVAE-Flex"), plain nn.Module.
+
+    vertices (B, T, N, 3) -> V0 = vertices[:, 0], relative trajectory V_T = vertices - V0
+    V_T -> overlapping 24-frame chunks (B, K, 24, N, 3)            [chunking.py]
+    V0 (+ normals) -> Fourier PE -> linear -> 2 x PLTA block -> V0bar (B, N, C)   [embedding, plta]
+    FPS on V0bar -> n tokens                                        [fps.py]
+    Sync cross-attention (map from V0bar, applied to V0bar and every chunk's PE(V_T))
+    -> v0_latent (B, n, 32) deterministic, mu / logvar (B, K, n, 32)
+    decode: 8 Sync self-attention blocks -> cross-attention with all N vertex features
+    as queries -> linear head 24 x 3 per chunk -> TDGW blend -> (B, T, N, 3)
+
+Ablation switches (paper Tab. ablation_hybrid / plta / chunk / normal_pe):
+    chunking="chunk" | "holistic" (+ holistic_frames, width) ........ (a) Flex
+    neighbourhood="plta" | "one_ring" (conference 1-ring mask) | "none"  (b) PLTA
+    l_hop=0..5, gamma=0.3/0.5/0.7/1.0, gamma_learnable=True ........ Tab. plta
+    normal_mode="enc2" | "enc1" | "enc3" | "none" ................... (c) V_nor
+    tdgw=True | False ............................................. (d) TDGW
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import torch
+import torch.nn as nn
+from torch.utils.checkpoint import checkpoint
+
+from ..geometry import vertex_normals
+from .attention import MLP
+from .chunking import blend_holistic, num_chunks_for, split_chunks, split_holistic, tdgw_blend
+from .embedding import PointEmbed, VertexEmbed
+from .fps import farthest_point_sampling
+from .hop_bands import HopBands, hop_bands
+from .plta import PLTABlock, build_plan
+from .sync_attention import SyncCrossAttention, SyncDecodeCross, SyncSelfBlock
+
+PRESETS: dict[str, dict] = {
+    "tiny": dict(width=32, num_heads=2, plta_heads=1, dec_blocks=2, mlp_ratio=2.0),
+    "small": dict(width=128, num_heads=4, plta_heads=1, dec_blocks=4, mlp_ratio=4.0),
+    "paper": dict(width=256, num_heads=8, plta_heads=1, dec_blocks=8, mlp_ratio=4.0),
+}
+
+
+@dataclass
+class ShapeEncoding:
+    """Everything the decoder needs from the rest pose (SGTT calls ``encode_shape``)."""
+
+    v0_feat: torch.Tensor  # (B, N, C) PLTA output features (decoder queries)
+    vertex_mask: torch.Tensor  # (B, N) bool
+    token_idx: torch.Tensor  # (B, n) long, FPS picks (always valid vertices)
+    token_mask: torch.Tensor  # (B, n) bool
+    v0_latent: torch.Tensor | None = None  # (B, n, latent) deterministic shape latent
+
+
+@dataclass
+class EncoderOutput:
+    shape: ShapeEncoding
+    mu: torch.Tensor  # (B, K, n, latent)
+    logvar: torch.Tensor  # (B, K, n, latent)
+    chunk_mask: torch.Tensor  # (B, K) bool, chunks holding at least one valid frame
+    num_frames: int
+
+
+@dataclass
+class VAEOutput:
+    traj_rec: torch.Tensor  # (B, T, N, 3)
+    vertices_rec: torch.Tensor  # (B, T, N, 3)
+    mu: torch.Tensor  # (B, K, n, 32)
+    logvar: torch.Tensor  # (B, K, n, 32)
+    z: torch.Tensor  # (B, K, n, 32)
+    v0_latent: torch.Tensor  # (B, n, 32)
+    token_mask: torch.Tensor  # (B, n)
+    token_idx: torch.Tensor | None = None  # (B, n)
+    chunk_mask: torch.Tensor | None = None  # (B, K)
+
+
+class DyMeshVAEFlex(nn.Module):
+    def __init__(
+        self,
+        preset: str = "paper",
+        width: int | None = None,
+        num_heads: int | None = None,
+        plta_heads: int | None = None,
+        dec_blocks: int | None = None,
+        mlp_ratio: float | None = None,
+        latent_dim: int = 32,
+        v0_bands: int = 8,
+        traj_bands: int = 10,
+        chunking: str = "chunk",
+        chunk_size: int = 24,
+        chunk_stride: int = 16,
+        holistic_frames: int = 64,
+        tdgw: bool = True,
+        normal_mode: str = "enc2",
+        neighbourhood: str = "plta",
+        plta_layers: int = 2,
+        l_hop: int = 4,
+        gamma: float = 0.5,
+        gamma_learnable: bool = False,
+        plta_impl: str = "auto",
+        plta_block: int = 256,
+        plta_skip_far: bool = True,
+        plta_dense_max_elems: int = 1 << 25,
+        fps_ratio: float = 0.125,
+        fps_count: int | None = None,
+        grad_checkpoint: bool = False,
+        attn_max_elems: int = 1 << 26,
+        eps: float = 1e-9,
+    ):
+        super().__init__()
+        if preset not in PRESETS:
+            raise ValueError(f"preset must be one of {list(PRESETS)}, got {preset!r}")
+        size = dict(PRESETS[preset])
+        for k, v in dict(width=width, num_heads=num_heads, plta_heads=plta_heads,
+                         dec_blocks=dec_blocks, mlp_ratio=mlp_ratio).items():
+            if v is not None:
+                size[k] = v
+        if chunking not in ("chunk", "holistic"):
+            raise ValueError(f"chunking must be 'chunk' or 'holistic', got {chunking!r}")
+        if neighbourhood not in ("plta", "one_ring", "none"):
+            raise ValueError(f"neighbourhood must be 'plta', 'one_ring' or 'none', got {neighbourhood!r}")
+        C = self.width = size["width"]
+        self.latent_dim, self.chunking, self.tdgw = latent_dim, chunking, tdgw
+        self.L_S, self.L_C = (chunk_stride, chunk_size) if chunking == "chunk" else (holistic_frames, holistic_frames)
+        self.holistic_frames = holistic_frames
+        self.neighbourhood, self.l_hop = neighbourhood, (0 if neighbourhood == "one_ring" else l_hop)
+        self.plta_impl, self.plta_block, self.plta_skip_far = plta_impl, plta_block, plta_skip_far
+        self.plta_dense_max_elems = plta_dense_max_elems
+        self.fps_ratio, self.fps_count = fps_ratio, fps_count
+        self.grad_checkpoint = grad_checkpoint
+
+        # ---- encoder ----
+        self.vertex_embed = VertexEmbed(C, v0_bands, normal_mode)  # (B, N, 3) -> (B, N, C)
+        self.traj_embed = PointEmbed(self.L_C * 3, traj_bands, C)  # (B, K, N, L_C*3) -> (B, K, N, C)
+        n_plta = plta_layers if neighbourhood != "none" else 0
+        self.plta = nn.ModuleList([
+            PLTABlock(C, size["mlp_ratio"], num_heads=size["plta_heads"], l_hop=self.l_hop, gamma=gamma,
+                      gamma_learnable=gamma_learnable, neighbourhood=neighbourhood, eps=eps)
+            for _ in range(n_plta)])
+        self.sync_enc = SyncCrossAttention(C, size["num_heads"], size["mlp_ratio"], attn_max_elems)
+        self.v0_norm, self.traj_norm = nn.LayerNorm(C), nn.LayerNorm(C)
+        self.to_v0_latent = nn.Linear(C, latent_dim)
+        self.to_moments = nn.Linear(C, 2 * latent_dim)
+        # ---- decoder ----
+        self.from_v0_latent, self.from_z = nn.Linear(latent_dim, C), nn.Linear(latent_dim, C)
+        self.dec = nn.ModuleList([SyncSelfBlock(C, size["num_heads"], size["mlp_ratio"], attn_max_elems)
+                                  for _ in range(size["dec_blocks"])])
+        self.dec_cross = SyncDecodeCross(C, size["num_heads"], attn_max_elems)
+        self.head_norm = nn.LayerNorm(C)
+        self.head = nn.Linear(C, self.L_C * 3)  # 24 x 3 offsets per chunk and vertex
+        self.config = dict(preset=preset, **size, latent_dim=latent_dim, chunking=chunking, tdgw=tdgw,
+                           normal_mode=normal_mode, neighbourhood=neighbourhood, l_hop=l_hop, gamma=gamma,
+                           gamma_learnable=gamma_learnable)
+        self._init_weights()
+
+    # all initialisation in one place
+    def _init_weights(self):
+        for m in self.modules():
+            if isinstance(m, nn.Linear):
+                nn.init.xavier_uniform_(m.weight)
+                nn.init.zeros_(m.bias)
+            elif isinstance(m, nn.LayerNorm):
+                nn.init.ones_(m.weight)
+                nn.init.zeros_(m.bias)
+        nn.init.zeros_(self.to_moments.bias)
+
+    def _ckpt(self, fn, *args):
+        if self.grad_checkpoint and self.training and torch.is_grad_enabled():
+            return checkpoint(fn, *args, use_reentrant=False)
+        return fn(*args)
+
+    # ---------------------------------------------------------------- encoder
+    def compute_hop_bands(self, edge_index: torch.Tensor, num_slots: int) -> HopBands:
+        """Bands on the flattened batch graph; a data loader may precompute this and pass
+        it as ``hop=`` (it only depends on the mesh and the padded layout)."""
+        return hop_bands(edge_index, num_slots, self.l_hop)
+
+    def _shape_features(self, v0, vertex_mask, edge_index, normals, faces, hop):
+        B, N, _ = v0.shape
+        if self.vertex_embed.needs_normals and normals is None:
+            if faces is None:
+                raise ValueError("normal injection needs normals= or faces=")
+            normals = vertex_normals(v0.float(), faces).to(v0.dtype)
+        feat = self.vertex_embed(v0, normals)  # (B, N, C)
+        if len(self.plta):
+            if hop is None:
+                hop = self.compute_hop_bands(edge_index, B * N)
+            plan = build_plan(hop, vertex_mask, self.plta_impl, self.plta_block, self.plta_skip_far,
+                              self.plta_dense_max_elems)
+            for blk in self.plta:
+                feat = self._ckpt(blk, feat, plan)
+        feat = self.vertex_embed.fuse_after(feat, normals)
+        feat = feat.masked_fill(~vertex_mask[..., None], 0.0)  # (B, N, C)
+        idx, tmask = farthest_point_sampling(feat, vertex_mask, self.fps_ratio, self.fps_count)
+        return ShapeEncoding(feat, vertex_mask, idx, tmask)
+
+    def _chunk(self, traj: torch.Tensor) -> torch.Tensor:
+        # (B, T, N, 3) -> (B, K, L_C, N, 3)
+        if self.chunking == "holistic":
+            return split_holistic(traj, self.holistic_frames)
+        return split_chunks(traj, self.L_S, self.L_C)
+
+    def _sync(self, shape: ShapeEncoding, traj_feat: torch.Tensor):
+        B = shape.v0_feat.shape[0]
+        ar = torch.arange(B, device=shape.v0_feat.device)[:, None]
+        tok = shape.v0_feat[ar, shape.token_idx]  # (B, n, C)
+        tok_traj = traj_feat[ar[:, :, None], torch.arange(traj_feat.shape[1], device=tok.device)[None, :, None],
+                             shape.token_idx[:, None, :]]  # (B, K, n, C)
+        return self._ckpt(self.sync_enc, tok, shape.v0_feat, tok_traj, traj_feat, shape.vertex_mask)
+
+    def encode_shape(self, v0, vertex_mask, edge_index, normals=None, faces=None, hop=None) -> ShapeEncoding:
+        """Rest pose only (B, N, 3) -> ShapeEncoding with v0_latent (for SGTT)."""
+        shape = self._shape_features(v0, vertex_mask, edge_index, normals, faces, hop)
+        B, N, C = shape.v0_feat.shape
+        tok, _ = self._sync(shape, shape.v0_feat.new_zeros(B, 0, N, C))
+        return replace(shape, v0_latent=self.to_v0_latent(self.v0_norm(tok)))
+
+    def encode(self, vertices, vertex_mask, edge_index, normals=None, frame_mask=None, faces=None,
+               hop=None) -> EncoderOutput:
+        B, T, N, _ = vertices.shape
+        v0 = vertices[:, 0]  # (B, N, 3)
+        traj = vertices - vertices[:, :1]  # (B, T, N, 3), frame 0 == 0
+        if frame_mask is not None:
+            traj = traj * frame_mask[:, :, None, None].to(traj.dtype)
+        traj = traj * vertex_mask[:, None, :, None].to(traj.dtype)
+        chunks = self._chunk(traj)  # (B, K, L_C, N, 3)
+        K = chunks.shape[1]
+        traj_feat = self.traj_embed(chunks.permute(0, 1, 3, 2, 4).reshape(B, K, N, self.L_C * 3))  # (B, K, N, C)
+        shape = self._shape_features(v0, vertex_mask, edge_index, normals, faces, hop)
+        tok, tok_traj = self._sync(shape, traj_feat)  # (B, n, C), (B, K, n, C)
+        shape.v0_latent = self.to_v0_latent(self.v0_norm(tok))  # (B, n, latent)
+        mu, logvar = self.to_moments(self.traj_norm(tok_traj)).chunk(2, dim=-1)  # (B, K, n, latent)
+        logvar = logvar.clamp(-30.0, 20.0)
+        if frame_mask is None:
+            chunk_mask = torch.ones(B, K, dtype=torch.bool, device=vertices.device)
+        else:
+            fm = torch.nn.functional.pad(frame_mask, (0, K * self.L_S - T)) if K * self.L_S > T else frame_mask
+            chunk_mask = fm[:, :K * self.L_S].reshape(B, K, self.L_S).any(-1)
+        return EncoderOutput(shape, mu, logvar, chunk_mask, T)
+
+    # ---------------------------------------------------------------- decoder
+    def num_chunks(self, num_frames: int) -> int:
+        return 1 if self.chunking == "holistic" else num_chunks_for(num_frames, self.L_S)
+
+    def decode(self, enc: ShapeEncoding | EncoderOutput, z: torch.Tensor, num_frames: int | None = None) -> torch.Tensor:
+        """z (B, K, n, latent) -> relative trajectory (B, T, N, 3); T defaults to K * 16."""
+        shape = enc.shape if isinstance(enc, EncoderOutput) else enc
+        B, K = z.shape[:2]
+        N = shape.v0_feat.shape[1]
+        if num_frames is None:
+            num_frames = self.holistic_frames if self.chunking == "holistic" else K * self.L_S
+        x = self.from_v0_latent(shape.v0_latent)  # (B, n, C)
+        t = self.from_z(z)  # (B, K, n, C)
+        for blk in self.dec:
+            x, t = self._ckpt(blk, x, t, shape.token_mask)
+        o = self._ckpt(self.dec_cross, shape.v0_feat, x, t, shape.token_mask)  # (B, K, N, C)
+        out = self.head(self.head_norm(o)).view(B, K, N, self.L_C, 3).permute(0, 1, 3, 2, 4)  # (B, K, L_C, N, 3)
+        if self.chunking == "holistic":
+            traj = blend_holistic(out, num_frames)
+        else:
+            traj = tdgw_blend(out, num_frames, tdgw=self.tdgw, L_S=self.L_S)
+        return traj * shape.vertex_mask[:, None, :, None].to(traj.dtype)  # (B, T, N, 3)
+
+    # ---------------------------------------------------------------- full pass
+    def forward(self, vertices, vertex_mask, edge_index, normals=None, frame_mask=None,
+                sample_posterior: bool = True, faces=None, hop=None) -> VAEOutput:
+        T = vertices.shape[1]
+        enc = self.encode(vertices, vertex_mask, edge_index, normals, frame_mask, faces, hop)
+        z = enc.mu
+        if sample_posterior:
+            z = enc.mu + torch.exp(0.5 * enc.logvar) * torch.randn_like(enc.mu)
+        traj = self.decode(enc, z, T)
+        return VAEOutput(traj_rec=traj, vertices_rec=vertices[:, :1] + traj, mu=enc.mu, logvar=enc.logvar, z=z,
+                         v0_latent=enc.shape.v0_latent, token_mask=enc.shape.token_mask,
+                         token_idx=enc.shape.token_idx, chunk_mask=enc.chunk_mask)
+
+    @staticmethod
+    def kl_loss(out: VAEOutput) -> torch.Tensor:
+        """Per-sample KL(q || N(0, I)) (B,): summed over latent channels, averaged over the
+        valid (chunk, token) positions."""
+        mu, lv = out.mu.float(), out.logvar.float()
+        kl = 0.5 * (mu.square() + lv.exp() - 1.0 - lv).sum(-1)  # (B, K, n)
+        m = out.token_mask[:, None, :]
+        if out.chunk_mask is not None:
+            m = m & out.chunk_mask[:, :, None]
+        m = m.to(kl.dtype)
+        return (kl * m).sum((1, 2)) / m.sum((1, 2)).clamp(min=1.0)

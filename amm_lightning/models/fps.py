@@ -1,0 +1,45 @@
+"""Batched farthest point sampling on features with a validity mask.
+
+Deterministic start: the valid vertex with the largest feature norm (first such index
+on ties), so a sample alone and inside a padded batch picks the same points. Padding is
+never selected: its distance is -inf, and a sample that runs out of requested tokens
+(fewer valid vertices than the batch's n) repeats its first pick with token_mask False.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def num_tokens(num_valid: torch.Tensor, ratio: float = 0.125, count: int | None = None) -> torch.Tensor:
+    """Tokens per sample: round(ratio * N_valid) (>= 1), or min(count, N_valid)."""
+    if count is not None:
+        return num_valid.clamp(max=int(count)).clamp(min=1)
+    return torch.round(num_valid.double() * ratio).long().clamp(min=1).minimum(num_valid.clamp(min=1))
+
+
+@torch.no_grad()
+def farthest_point_sampling(feat: torch.Tensor, mask: torch.Tensor, ratio: float = 0.125,
+                            count: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """feat (B, N, C), mask (B, N) bool -> idx (B, n) long, token_mask (B, n) bool."""
+    B, N, C = feat.shape
+    x = feat.detach().float()
+    k_b = num_tokens(mask.sum(1), ratio, count)  # (B,)
+    n = int(k_b.max())
+    neg = torch.tensor(-float("inf"), device=x.device)
+    norms = torch.where(mask, x.square().sum(-1), neg)
+    cur = norms.argmax(dim=1)  # (B,) start
+    idx = torch.empty(B, n, dtype=torch.long, device=x.device)
+    dist = torch.where(mask, torch.full_like(norms, float("inf")), neg)  # (B, N)
+    ar = torch.arange(B, device=x.device)
+    sq = x.square().sum(-1)  # (B, N)
+    for s in range(n):
+        idx[:, s] = cur
+        c = x[ar, cur]  # (B, C)
+        # |x - c|^2 = |x|^2 + |c|^2 - 2 x.c  (a batched mat-vec, no (B, N, C) temporary)
+        d = torch.baddbmm((sq + sq[ar, cur, None]).unsqueeze(-1), x, c.unsqueeze(-1), alpha=-2.0).squeeze(-1)
+        dist = torch.minimum(dist, d)  # padding stays -inf
+        cur = dist.argmax(dim=1)
+    token_mask = torch.arange(n, device=x.device)[None, :] < k_b[:, None]
+    idx = torch.where(token_mask, idx, idx[:, :1])  # filler -> first pick (a valid vertex)
+    return idx, token_mask

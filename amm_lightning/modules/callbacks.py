@@ -1,0 +1,74 @@
+"""Lightning callbacks of the modules package.
+
+LatentStatsCallback: the latent statistics pass at the end of fit, written next to the
+checkpoints for SGTT (see latent_stats.py for the maths).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import lightning.pytorch as pl
+from lightning.pytorch.utilities import rank_zero_info
+
+from amm_lightning.modules.latent_stats import write_latent_stats
+
+
+class LatentStatsCallback(pl.Callback):
+    """At the end of fit, runs the module's ``compute_latent_stats`` over a data stream
+    (every rank its own part, merged with ``all_gather_merge``) and writes
+    ``latent_stats.json`` + ``latent_stats.safetensors`` on rank 0.
+
+    Args:
+        dirpath: output folder; None = the ModelCheckpoint folder (next to the
+            checkpoints), else the trainer's default_root_dir.
+        max_batches: batches per rank (None = the whole stream; the stream must end).
+        stream: "val" (the datamodule's val_dataloader) or "train".
+        use_ema: use the EMA weights (what export ships, so what SGTT will encode with).
+    """
+
+    def __init__(self, dirpath: str | None = None, max_batches: int | None = 64, stream: str = "val",
+                 use_ema: bool = True, filename: str = "latent_stats"):
+        if stream not in ("val", "train"):
+            raise ValueError(f"stream must be 'val' or 'train', got {stream!r}")
+        self.dirpath = dirpath
+        self.max_batches = max_batches
+        self.stream = stream
+        self.use_ema = use_ema
+        self.filename = filename
+        self.last_written: tuple[Path, Path] | None = None
+
+    def _dataloader(self, trainer: pl.Trainer):
+        dm = trainer.datamodule
+        if dm is not None and hasattr(dm, f"{self.stream}_dataloader"):
+            return getattr(dm, f"{self.stream}_dataloader")()
+        loaders = trainer.val_dataloaders if self.stream == "val" else trainer.train_dataloader
+        if isinstance(loaders, (list, tuple)):
+            loaders = loaders[0] if loaders else None
+        return loaders
+
+    def _out_dir(self, trainer: pl.Trainer) -> Path:
+        if self.dirpath:
+            return Path(self.dirpath)
+        ckpt = trainer.checkpoint_callback
+        if ckpt is not None and getattr(ckpt, "dirpath", None):
+            return Path(ckpt.dirpath)
+        return Path(trainer.default_root_dir)
+
+    def on_train_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        if trainer.sanity_checking or getattr(trainer, "fast_dev_run", False):
+            return
+        loader = self._dataloader(trainer)
+        if loader is None:
+            rank_zero_info("[latent_stats] no dataloader for the statistics pass; skipped")
+            return
+        stats = pl_module.compute_latent_stats(loader, self.max_batches, use_ema=self.use_ema)
+        if trainer.is_global_zero:
+            meta = {"global_step": int(trainer.global_step), "stream": self.stream,
+                    "max_batches_per_rank": self.max_batches, "world_size": int(trainer.world_size),
+                    "ema": bool(self.use_ema and getattr(pl_module, "ema", None) is not None),
+                    "traj": "posterior samples z = mu + sigma * eps (what SGTT models)",
+                    "std": "population (ddof = 0)"}
+            self.last_written = write_latent_stats(stats, self._out_dir(trainer), meta, self.filename)
+            rank_zero_info(f"[latent_stats] wrote {self.last_written[0]}")
+        trainer.strategy.barrier("latent_stats")

@@ -1,0 +1,120 @@
+"""`python -m data_prep <inputs...> --out DIR` (console script `amm-prep`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from data_prep.process import PrepConfig
+
+
+def _ints(text: str) -> tuple[int, ...]:
+    return tuple(int(x) for x in text.replace(",", " ").split())
+
+
+def _strides(text: str) -> dict[int, int]:
+    """'16:8,32:16' -> {16: 8, 32: 16}; a single number applies to every window."""
+    if ":" not in text:
+        return {w: int(text) for w in (16, 32, 64, 128, 256)}
+    return {int(a): int(b) for a, b in (p.split(":") for p in text.split(","))}
+
+
+def _names(text: str) -> tuple[str, ...]:
+    return tuple(x for x in text.split(",") if x)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    d = PrepConfig()
+    p = argparse.ArgumentParser(
+        prog="amm-prep",
+        description="Convert animated meshes (glTF/GLB, DeformingThings4D .anime, OBJ/PLY frame "
+                    "folders, .npz, DyMesh .bin) into WebDataset shards DM_<maxv>v_<T>f_<split>.")
+    p.add_argument("inputs", nargs="*", help="files, folders or globs")
+    p.add_argument("--out", required=True, help="output folder (shards, manifests, cache)")
+    p.add_argument("-j", "--jobs", type=int, default=1, help="worker processes")
+    p.add_argument("--captions", action="append", default=[],
+                   help="captions.jsonl sidecar (repeatable; captions.jsonl inside input "
+                        "folders is picked up automatically)")
+    p.add_argument("--fps", type=float, default=d.fps, help="glTF sampling rate")
+    p.add_argument("--min-frames", type=int, default=d.min_frames)
+    p.add_argument("--max-frames", type=int, default=d.max_frames, help="cap on clip length")
+    p.add_argument("--windows", type=_ints, default=d.windows, help="window sizes, e.g. 16,32,64")
+    p.add_argument("--stride", type=_strides, default=None,
+                   help="window stride: N for all, or 16:8,32:16,64:32 (default: half a window)")
+    p.add_argument("--no-tail-window", dest="tail_window", action="store_false",
+                   help="do not add the window that ends on the last frame")
+    p.add_argument("--reverse", action="store_true", help="add reverse-order copies (train only)")
+    p.add_argument("--min-displacement", type=float, default=d.min_displacement)
+    p.add_argument("--max-displacement", type=float, default=d.max_displacement)
+    p.add_argument("--max-face-vertex-ratio", type=float, default=d.max_face_vertex_ratio)
+    p.add_argument("--subsets", type=_ints, default=d.subset_max_vertices,
+                   help="max-vertex subsets, e.g. 4096,8192,50000")
+    p.add_argument("--exclusive-subsets", dest="cumulative_subsets", action="store_false",
+                   help="each mesh only in the smallest subset it fits (default: cumulative)")
+    p.add_argument("--float16", action="store_true", help="store vertices as float16")
+    p.add_argument("--val-fraction", type=float, default=d.val_fraction)
+    p.add_argument("--test-fraction", type=float, default=d.test_fraction)
+    p.add_argument("--min-val-sources", type=int, default=d.min_val_sources,
+                   help="move train identities into val until it has this many")
+    p.add_argument("--min-test-sources", type=int, default=d.min_test_sources)
+    p.add_argument("--val-sources", type=_names, default=(), help="comma list of identities")
+    p.add_argument("--test-sources", type=_names, default=(), help="comma list of identities")
+    p.add_argument("--identity-regex", default="",
+                   help="regex (one group) extracting the split identity from a source id")
+    p.add_argument("--shard-max-samples", type=int, default=d.shard_max_samples)
+    p.add_argument("--shard-max-mb", type=float, default=d.shard_max_bytes / 2**20)
+    p.add_argument("--task-index", type=int, default=None,
+                   help="array job: stage only sources i, i+K, ... (no shards written)")
+    p.add_argument("--num-tasks", type=int, default=None)
+    p.add_argument("--force", action="store_true", help="re-stage finished sources")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar / summary table")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from data_prep.pipeline import prepare
+
+    if args.task_index is not None and not args.num_tasks:
+        print("--task-index needs --num-tasks", file=sys.stderr)
+        return 2
+    summary = prepare(
+        args.inputs, args.out, jobs=args.jobs, captions=args.captions,
+        progress=not args.quiet and sys.stderr.isatty(), task_index=args.task_index,
+        num_tasks=args.num_tasks, force=args.force,
+        fps=args.fps, min_frames=args.min_frames, max_frames=args.max_frames,
+        windows=tuple(args.windows), strides=args.stride, tail_window=args.tail_window,
+        reverse=args.reverse, min_displacement=args.min_displacement,
+        max_displacement=args.max_displacement,
+        max_face_vertex_ratio=args.max_face_vertex_ratio,
+        subset_max_vertices=tuple(args.subsets), cumulative_subsets=args.cumulative_subsets,
+        vertex_dtype="float16" if args.float16 else "float32",
+        val_fraction=args.val_fraction, test_fraction=args.test_fraction,
+        min_val_sources=args.min_val_sources, min_test_sources=args.min_test_sources,
+        val_sources=args.val_sources, test_sources=args.test_sources,
+        identity_regex=args.identity_regex, shard_max_samples=args.shard_max_samples,
+        shard_max_bytes=int(args.shard_max_mb * 2**20))
+    if args.json:
+        print(json.dumps(summary, indent=1))
+    elif not args.quiet:
+        print_summary(summary)
+    return 0
+
+
+def print_summary(summary: dict) -> None:
+    out = sys.stdout
+    print(f"sources {summary['sources']} (skipped as finished: {summary['skipped_finished']}), "
+          f"accepted {summary['accepted_sources']}, rejected {summary['rejected_sources']}, "
+          f"windows {summary['windows']}", file=out)
+    for name, n in summary.get("subsets", {}).items():
+        if n:
+            print(f"  {name}: {n} samples", file=out)
+    if summary.get("rejected"):
+        print(f"rejected ({len(summary['rejected'])}):", file=out)
+        for e in summary["rejected"]:
+            clip = f" [{e['clip']}]" if e.get("clip") else ""
+            print(f"  {e['source']}{clip}: {e['reason']}", file=out)
+    if "seconds" in summary:
+        print(f"done in {summary['seconds']:.1f} s -> {summary['out_dir']}", file=out)

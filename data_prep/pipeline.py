@@ -1,0 +1,499 @@
+"""The preparation run: collect sources, stage each one (read + process, cached per
+source so a re-run skips finished sources), then assemble the shards of every subset
+in sorted source order (so the output does not depend on -j or on resuming).
+
+Split rule: a source identity goes to test when sha1(identity) maps below
+test_fraction, to val below test_fraction + val_fraction, else train. Identities
+named in val_sources / test_sources are forced there. If a split then has fewer
+than min_val_sources / min_test_sources identities, the train identities with the
+smallest hash are moved into it, as long as train keeps at least one; this keeps
+a tiny corpus (a demo) from ending up without a validation set. The result depends
+only on the set of identities in the run.
+"""
+
+from __future__ import annotations
+
+import glob
+import hashlib
+import io
+import json
+import os
+import re
+import time
+from dataclasses import dataclass, field, fields
+from pathlib import Path, PurePosixPath
+from typing import Callable, Iterable
+
+import numpy as np
+
+from data_prep import schema
+from data_prep.captions import CAPTIONS_FILE, CaptionIndex
+from data_prep.process import PrepConfig, Rejected, clean_clip, iter_windows, subsets_for
+from data_prep.readers import INPUT_SUFFIXES, ReadError, is_frame_folder, read_any
+from data_prep.types import AnimatedMesh
+from data_prep.writer import SubsetWriter, write_json_atomic
+
+CACHE_DIR = "_work"
+SUMMARY_NAME = "prep_summary.json"
+SPLITS_NAME = "splits.json"
+# bump when the staging code changes what a source turns into (invalidates caches)
+STAGE_VERSION = 1
+MAX_KEY_BASE = 80
+
+
+@dataclass(frozen=True)
+class SourceSpec:
+    """One input: a file or frame folder (path) or a synthetic clip (synthetic)."""
+
+    source: str  # unique name, relative to the input root where possible
+    path: str | None = None
+    synthetic: tuple | None = None  # (seed, index) for data_prep.synthetic
+
+    @property
+    def stem(self) -> str:
+        p = PurePosixPath(self.source)
+        return str(p.with_suffix("")) if p.suffix.lower() in INPUT_SUFFIXES else str(p)
+
+    @property
+    def key_base(self) -> str:
+        base = re.sub(r"[^A-Za-z0-9_\-]+", "-", self.stem).strip("-") or "source"
+        if len(base) > MAX_KEY_BASE:  # keep tar member names short and still unique
+            digest = hashlib.sha1(self.source.encode()).hexdigest()[:8]
+            base = f"{base[:MAX_KEY_BASE - 9]}-{digest}"
+        return base
+
+    @property
+    def cache_name(self) -> str:
+        return hashlib.sha1(self.source.encode("utf-8")).hexdigest()[:24]
+
+
+# --------------------------------------------------------------------------- sources
+
+def _is_gltf_buffer(path: Path) -> bool:
+    return path.suffix.lower() == ".bin" and any(
+        path.with_suffix(s).exists() for s in (".gltf", ".GLTF"))
+
+
+def collect_sources(inputs: Iterable[str | Path]) -> tuple[list[SourceSpec], list[dict], list[Path]]:
+    """Expand files, folders and globs into sources (sorted by name).
+    Returns (sources, rejected inputs, caption sidecars found next to the inputs)."""
+    found: dict[str, SourceSpec] = {}
+    rejected: list[dict] = []
+    sidecars: list[Path] = []
+
+    def add(path: Path, name: str) -> None:
+        name = name.replace(os.sep, "/")
+        if name in found and found[name].path != str(path.resolve()):
+            name = str(path.resolve()).replace(os.sep, "/")
+        found[name] = SourceSpec(name, str(path.resolve()))
+
+    for item in inputs:
+        item = str(item)
+        paths = sorted(glob.glob(item, recursive=True)) if glob.has_magic(item) else [item]
+        if not paths:
+            rejected.append({"source": item, "clip": "", "reason": "no file matches"})
+        for p in map(Path, paths):
+            if p.is_dir():
+                if (p / CAPTIONS_FILE).is_file():
+                    sidecars.append(p / CAPTIONS_FILE)
+                if is_frame_folder(p):
+                    add(p, p.name)
+                    continue
+                for root, dirs, files in os.walk(p):
+                    dirs.sort()
+                    root_p = Path(root)
+                    if root_p != p and is_frame_folder(root_p):
+                        add(root_p, str(root_p.relative_to(p)))
+                        dirs[:] = []
+                        continue
+                    for f in sorted(files):
+                        fp = root_p / f
+                        if fp.suffix.lower() in INPUT_SUFFIXES and not _is_gltf_buffer(fp):
+                            add(fp, str(fp.relative_to(p)))
+            elif p.is_file():
+                if (p.parent / CAPTIONS_FILE).is_file():
+                    sidecars.append(p.parent / CAPTIONS_FILE)
+                add(p, p.name)
+            else:
+                rejected.append({"source": str(p), "clip": "", "reason": "no such file or folder"})
+    sidecars = sorted(set(sidecars))
+    return [found[k] for k in sorted(found)], rejected, sidecars
+
+
+# --------------------------------------------------------------------------- staging
+
+def _npy_bytes(a: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.lib.format.write_array(buf, np.ascontiguousarray(a), allow_pickle=False)
+    return buf.getvalue()
+
+
+def _npy_from(blob: bytes, span: list[int]) -> np.ndarray:
+    return np.lib.format.read_array(io.BytesIO(blob[span[0]:span[0] + span[1]]), allow_pickle=False)
+
+
+def processing_hash(cfg: PrepConfig) -> str:
+    text = json.dumps({"stage_version": STAGE_VERSION, **cfg.processing_json()}, sort_keys=True)
+    return hashlib.sha1(text.encode()).hexdigest()[:16]
+
+
+def _stat(spec: SourceSpec) -> list[int]:
+    if spec.path is None:
+        return [0, 0]
+    p = Path(spec.path)
+    if p.is_dir():
+        files = [f for f in p.iterdir() if f.is_file()]
+        return [sum(f.stat().st_size for f in files), max((f.stat().st_mtime_ns for f in files), default=0)]
+    st = p.stat()
+    return [st.st_size, st.st_mtime_ns]
+
+
+def load_source(spec: SourceSpec, cfg: PrepConfig) -> list[AnimatedMesh]:
+    if spec.synthetic is not None:
+        from data_prep.synthetic import make_clip  # local: avoids an import cycle
+
+        return [make_clip(*spec.synthetic, fps=cfg.fps)]
+    return read_any(spec.path, fps=cfg.fps, max_frames=cfg.max_frames)
+
+
+def cached_record(spec: SourceSpec, cache_dir: Path, phash: str) -> dict | None:
+    """The finished record of a source, or None when it must be (re)staged."""
+    rec_path = cache_dir / f"{spec.cache_name}.json"
+    if not rec_path.is_file():
+        return None
+    try:
+        rec = json.loads(rec_path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError):
+        return None
+    try:
+        stat = _stat(spec)
+    except OSError:
+        return None
+    if rec.get("processing_hash") != phash or rec.get("stat") != stat or rec.get("source") != spec.source:
+        return None
+    if rec["samples"] and not (cache_dir / f"{spec.cache_name}.blob").is_file():
+        return None
+    return rec
+
+
+def stage_source(spec: SourceSpec, cfg: PrepConfig, cache_dir: Path) -> dict:
+    """Read and process one source into cache_dir/<name>.blob + .json (the .json,
+    written last, marks the source finished). Never raises for bad input."""
+    t_start = time.perf_counter()
+    phash = processing_hash(cfg)
+    rec: dict = {"source": spec.source, "path": spec.path, "processing_hash": phash,
+                 "synthetic": spec.synthetic is not None, "clips": [], "samples": [],
+                 "rejected": [], "filtered": {}, "frames_read": 0, "bytes_in": 0}
+    try:
+        rec["stat"] = _stat(spec)
+        rec["bytes_in"] = rec["stat"][0]
+    except OSError as e:
+        rec["stat"] = [0, 0]
+        rec["rejected"].append({"source": spec.source, "clip": "", "reason": f"cannot stat: {e}"})
+    blob = bytearray()
+
+    def put(data: bytes) -> list[int]:
+        span = [len(blob), len(data)]
+        blob.extend(data)
+        return span
+
+    meshes: list[AnimatedMesh] = []
+    if not rec["rejected"]:
+        try:
+            meshes = load_source(spec, cfg)
+        except ReadError as e:
+            rec["rejected"].append({"source": spec.source, "clip": "", "reason": str(e)})
+        except Exception as e:  # never let one file stop the run
+            rec["rejected"].append({"source": spec.source, "clip": "",
+                                    "reason": f"{type(e).__name__}: {e}"})
+    for ci, mesh in enumerate(meshes):
+        rec["frames_read"] += mesh.num_frames
+        try:
+            clip = clean_clip(mesh, cfg)
+            n_before = len(rec["samples"])
+            for w in iter_windows(clip, cfg):
+                rec["samples"].append({
+                    "key": schema.sample_key(spec.key_base, mesh.clip, w.start, w.frames, w.reversed),
+                    "clip": ci, "start": w.start, "T": w.frames, "reversed": w.reversed,
+                    "center": [float(c) for c in w.center], "scale": float(w.scale),
+                    "max_step": round(w.max_step, 6),
+                    "vertices": put(_npy_bytes(w.vertices)),
+                })
+            for reason, count in clip.filtered.items():
+                rec["filtered"][reason] = rec["filtered"].get(reason, 0) + count
+            if len(rec["samples"]) == n_before:
+                detail = ", ".join(f"{c} x {r}" for r, c in sorted(clip.filtered.items()))
+                raise Rejected(f"no window passed the filters ({detail or 'no window fits'})")
+        except Rejected as e:
+            rec["rejected"].append({"source": spec.source, "clip": mesh.clip, "reason": str(e)})
+            continue
+        except Exception as e:
+            rec["rejected"].append({"source": spec.source, "clip": mesh.clip,
+                                    "reason": f"processing failed: {type(e).__name__}: {e}"})
+            continue
+        while len(rec["clips"]) < ci:
+            rec["clips"].append(None)  # keep clip indices aligned with the file's clips
+        rec["clips"].append({
+            "clip": mesh.clip, "fps": mesh.fps, "frames": int(clip.vertices.shape[0]),
+            "frames_in": clip.frames_in, "N": int(clip.vertices.shape[1]),
+            "M": int(len(clip.faces)), "N_in": clip.vertices_in, "M_in": clip.faces_in,
+            "licence": mesh.licence, "caption": mesh.caption, "synthetic": mesh.synthetic,
+            "faces": put(_npy_bytes(clip.faces.astype(np.int32))),
+        })
+    rec["seconds"] = round(time.perf_counter() - t_start, 4)
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    blob_path = cache_dir / f"{spec.cache_name}.blob"
+    if blob:
+        tmp = blob_path.with_name(blob_path.name + ".tmp")
+        tmp.write_bytes(bytes(blob))
+        os.replace(tmp, blob_path)
+    write_json_atomic(cache_dir / f"{spec.cache_name}.json", rec)
+    return rec
+
+
+def _stage_task(args) -> dict:
+    spec, cfg, cache_dir = args
+    try:
+        return stage_source(spec, cfg, Path(cache_dir))
+    except Exception as e:  # a failure of the cache write itself
+        return {"source": spec.source, "clips": [], "samples": [], "filtered": {},
+                "frames_read": 0, "bytes_in": 0, "seconds": 0.0, "unsaved": True,
+                "rejected": [{"source": spec.source, "clip": "",
+                              "reason": f"staging failed: {type(e).__name__}: {e}"}]}
+
+
+# --------------------------------------------------------------------------- splits
+
+def identity_of(spec_stem: str, cfg: PrepConfig) -> str:
+    if cfg.identity_regex:
+        m = re.search(cfg.identity_regex, spec_stem)
+        if m:
+            return m.group(1) if m.groups() else m.group(0)
+    return spec_stem
+
+
+def _unit_hash(identity: str) -> float:
+    return int(hashlib.sha1(identity.encode("utf-8")).hexdigest()[:12], 16) / 16 ** 12
+
+
+def assign_splits(identities: Iterable[str], cfg: PrepConfig) -> dict[str, str]:
+    ids = sorted(set(identities))
+    forced_val, forced_test = set(cfg.val_sources), set(cfg.test_sources)
+    split: dict[str, str] = {}
+    for ident in ids:
+        h = _unit_hash(ident)
+        if ident in forced_test:
+            split[ident] = "test"
+        elif ident in forced_val:
+            split[ident] = "val"
+        elif h < cfg.test_fraction:
+            split[ident] = "test"
+        elif h < cfg.test_fraction + cfg.val_fraction:
+            split[ident] = "val"
+        else:
+            split[ident] = "train"
+    for name, minimum in (("val", cfg.min_val_sources), ("test", cfg.min_test_sources)):
+        have = sum(1 for s in split.values() if s == name)
+        train = sorted((i for i, s in split.items() if s == "train"), key=_unit_hash)
+        while have < minimum and len(train) > 1:
+            split[train.pop(0)] = name
+            have += 1
+    return split
+
+
+# --------------------------------------------------------------------------- assembly
+
+def assemble(out_dir: Path, records: list[dict], cfg: PrepConfig, captions: CaptionIndex,
+             rejected_inputs: list[dict]) -> dict:
+    cache_dir = out_dir / CACHE_DIR
+    records = sorted(records, key=lambda r: r["source"])
+    stems = {r["source"]: SourceSpec(r["source"]).stem for r in records}
+    identities = {r["source"]: identity_of(stems[r["source"]], cfg) for r in records}
+    split_of = assign_splits((identities[r["source"]] for r in records if r["samples"]), cfg)
+
+    rejected = list(rejected_inputs)
+    for r in records:
+        rejected.extend(r["rejected"])
+    rejected.sort(key=lambda e: (e["source"], e.get("clip", ""), e["reason"]))
+    prep_config = cfg.to_json()
+    subsets = [schema.subset_name(m, t, s) for m in sorted(cfg.subset_max_vertices)
+               for t in sorted(cfg.windows) for s in schema.SPLITS]
+    writers = {name: SubsetWriter(out_dir, name, cfg.shard_max_samples, cfg.shard_max_bytes)
+               for name in subsets}
+    keys_seen: dict[str, set] = {name: set() for name in subsets}
+    duplicate_keys = 0
+
+    for r in records:
+        if not r["samples"]:
+            continue
+        split = split_of[identities[r["source"]]]
+        blob = (cache_dir / f"{SourceSpec(r['source']).cache_name}.blob").read_bytes()
+        faces_of: dict[int, np.ndarray] = {}
+        for s in r["samples"]:
+            if s["reversed"] and split != "train":
+                continue  # reverse-order copies are augmentation: train only
+            clip = r["clips"][s["clip"]]
+            targets = [schema.subset_name(m, s["T"], split) for m in subsets_for(clip["N"], cfg)]
+            targets = [t for t in targets if t in writers]
+            if not targets:
+                continue
+            if s["clip"] not in faces_of:
+                faces_of[s["clip"]] = _npy_from(blob, clip["faces"])
+            vertices = _npy_from(blob, s["vertices"])
+            meta = {
+                "source": r["source"], "source_id": identities[r["source"]],
+                "clip": clip["clip"], "start": s["start"], "reversed": s["reversed"],
+                "fps": clip["fps"], "T": s["T"], "N": clip["N"], "M": clip["M"],
+                "num_chunks": schema.num_chunks(s["T"]),
+                "caption": captions.lookup(r["source"], identities[r["source"]], clip["clip"],
+                                           clip["caption"]),
+                "center": s["center"], "scale": s["scale"], "licence": clip["licence"],
+                "synthetic": bool(clip["synthetic"]), "split": split,
+                "max_step": s["max_step"], "clip_frames": clip["frames"],
+            }
+            for t in targets:
+                if s["key"] in keys_seen[t]:
+                    duplicate_keys += 1
+                    continue
+                keys_seen[t].add(s["key"])
+                sample = schema.encode_sample(s["key"], vertices, faces_of[s["clip"]],
+                                              {**meta, "subset": t}, cfg.vertex_dtype)
+                writers[t].write(sample, meta)
+
+    manifests = {name: w.close(prep_config, rejected, {"captions": captions.to_json()})
+                 for name, w in writers.items()}
+    split_table = {i: split_of[i] for i in sorted(split_of)}
+    write_json_atomic(out_dir / SPLITS_NAME, split_table)
+    filtered: dict[str, int] = {}
+    for r in records:
+        for k, v in r["filtered"].items():
+            filtered[k] = filtered.get(k, 0) + v
+    return {
+        "subsets": {n: m["num_samples"] for n, m in manifests.items()},
+        "rejected": rejected,
+        "windows_filtered": dict(sorted(filtered.items())),
+        "duplicate_keys": duplicate_keys,
+        "splits": {s: sum(1 for v in split_table.values() if v == s) for s in schema.SPLITS},
+    }
+
+
+# --------------------------------------------------------------------------- entry point
+
+def prepare(inputs: Iterable[str | Path] = (), out_dir: str | Path = "data/shards", *,
+            jobs: int = 1, captions: Iterable[str | Path] = (), progress: bool = False,
+            task_index: int | None = None, num_tasks: int | None = None,
+            sources: list[SourceSpec] | None = None, force: bool = False,
+            on_record: Callable[[dict], None] | None = None, **options) -> dict:
+    """Prepare shards from raw inputs (files, folders, globs) into out_dir.
+
+    Options are PrepConfig fields. With task_index/num_tasks only that slice of the
+    sources is staged and no shards are written (for array jobs; a final run
+    without them assembles). `sources` adds pre-built SourceSpecs (synthetic clips).
+    Returns the summary dict (also written to out_dir/prep_summary.json).
+    """
+    t_start = time.perf_counter()
+    known = {f.name for f in fields(PrepConfig)}
+    unknown = sorted(set(options) - known)
+    if unknown:
+        raise TypeError(f"unknown prep options: {unknown}")
+    cfg = PrepConfig(**options)
+    out_dir = Path(out_dir)
+    cache_dir = out_dir / CACHE_DIR
+    cache_dir.mkdir(parents=True, exist_ok=True)
+
+    specs, rejected_inputs, sidecars = collect_sources(inputs)
+    specs = sorted(specs + list(sources or []), key=lambda s: s.source)
+    caption_index = CaptionIndex()
+    for c in list(sidecars) + [Path(c) for c in captions]:
+        caption_index.load(c)
+
+    mine = specs if task_index is None else specs[int(task_index)::int(num_tasks or 1)]
+    phash = processing_hash(cfg)
+    records: dict[str, dict] = {}
+    todo: list[SourceSpec] = []
+    for spec in mine:
+        rec = None if force else cached_record(spec, cache_dir, phash)
+        if rec is None:
+            todo.append(spec)
+        else:
+            records[spec.source] = rec
+    skipped = len(records)
+    counts = {"accepted": 0, "rejected": 0, "windows": 0}
+
+    def note(rec: dict) -> None:
+        records[rec["source"]] = rec
+        if rec["samples"]:
+            counts["accepted"] += 1
+        else:
+            counts["rejected"] += 1
+        counts["windows"] += len(rec["samples"])
+        if on_record:
+            on_record(rec)
+
+    for rec in list(records.values()):
+        counts["accepted" if rec["samples"] else "rejected"] += 1
+        counts["windows"] += len(rec["samples"])
+    tasks = [(spec, cfg, str(cache_dir)) for spec in todo]
+    _run_stage(tasks, jobs, progress, note, counts, skipped)
+
+    stage_seconds = time.perf_counter() - t_start
+    summary: dict = {
+        "out_dir": str(out_dir), "sources": len(mine), "skipped_finished": skipped,
+        "accepted_sources": sum(1 for r in records.values() if r["samples"]),
+        "rejected_sources": sum(1 for r in records.values() if not r["samples"]) + len(rejected_inputs),
+        "windows": sum(len(r["samples"]) for r in records.values()),
+        "frames_read": sum(r["frames_read"] for r in records.values() if r["source"] in {s.source for s in todo}),
+        "bytes_in": sum(r["bytes_in"] for r in records.values() if r["source"] in {s.source for s in todo}),
+        "stage_seconds": round(stage_seconds, 3),
+    }
+    if task_index is not None:
+        summary["task"] = [int(task_index), int(num_tasks or 1)]
+        summary["rejected"] = rejected_inputs + [e for r in records.values() for e in r["rejected"]]
+        return summary
+    summary.update(assemble(out_dir, list(records.values()), cfg, caption_index, rejected_inputs))
+    summary["seconds"] = round(time.perf_counter() - t_start, 3)
+    summary["samples_written"] = sum(summary["subsets"].values())
+    summary["bytes_out"] = sum(p.stat().st_size for p in out_dir.glob("DM_*/*.tar"))
+    write_json_atomic(out_dir / SUMMARY_NAME, summary)
+    return summary
+
+
+def _run_stage(tasks, jobs: int, progress: bool, note, counts: dict, skipped: int) -> None:
+    jobs = max(1, int(jobs))
+    pool = None
+    if jobs > 1 and len(tasks) > 1:
+        import multiprocessing as mp
+
+        # the pool is forked before any progress-bar thread exists
+        method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+        pool = mp.get_context(method).Pool(min(jobs, len(tasks)))
+        results = pool.imap_unordered(_stage_task, tasks, chunksize=1)
+    else:
+        results = map(_stage_task, tasks)
+    bar = None
+    try:
+        if progress:
+            from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
+                                       TimeElapsedColumn, TimeRemainingColumn)
+
+            bar = Progress(TextColumn("[bold]prep"), BarColumn(), MofNCompleteColumn(),
+                           TextColumn("{task.fields[stats]}"), TimeElapsedColumn(),
+                           TimeRemainingColumn(), transient=False)
+            bar.start()
+            task = bar.add_task("prep", total=len(tasks) + skipped, completed=skipped,
+                                stats=_stats_text(counts))
+        for rec in results:
+            note(rec)
+            if bar is not None:
+                bar.update(task, advance=1, stats=_stats_text(counts))
+    finally:
+        if bar is not None:
+            bar.stop()
+        if pool is not None:
+            pool.close()
+            pool.join()
+
+
+def _stats_text(counts: dict) -> str:
+    return (f"accepted {counts['accepted']}  rejected {counts['rejected']}  "
+            f"windows {counts['windows']}")

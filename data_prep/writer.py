@@ -1,0 +1,108 @@
+"""WebDataset shard writing per subset, and the subset manifest.
+
+Tars are written with a fixed mtime, user and mode so the same input gives
+byte-identical shards.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import webdataset as wds
+
+from data_prep import schema
+
+VERTEX_HISTOGRAM_EDGES = (0, 256, 512, 1024, 2048, 4096, 8192, 16384, 32768, 50000)
+
+
+class SubsetWriter:
+    """Writes one subset folder: rotating shards of at most max_samples samples or
+    max_bytes bytes, then manifest.json. Stale shards of the subset are removed first."""
+
+    def __init__(self, out_dir: str | Path, subset: str, max_samples: int = 1000,
+                 max_bytes: int = 1 << 30):
+        schema.parse_subset_name(subset)
+        self.subset = subset
+        self.dir = Path(out_dir) / subset
+        self.dir.mkdir(parents=True, exist_ok=True)
+        for old in self.dir.glob(f"{subset}-*.tar"):
+            old.unlink()
+        self.max_samples, self.max_bytes = int(max_samples), int(max_bytes)
+        self.shards: list[str] = []
+        self.shard_samples: list[int] = []
+        self.shard_bytes: list[int] = []
+        self.vertex_counts: list[int] = []
+        self.chunk_counts: Counter = Counter()
+        self.total_bytes = 0
+        self._tar: wds.TarWriter | None = None
+        self._size = 0
+
+    def _next_shard(self) -> None:
+        self._close_shard()
+        name = schema.shard_pattern(self.subset) % len(self.shards)
+        # PAX allows member names over 100 characters; integer mtime keeps it byte-stable
+        self._tar = wds.TarWriter(str(self.dir / name), mtime=0, user="amm", group="amm",
+                                  mode=0o444, format="PAX_FORMAT")
+        self.shards.append(name)
+        self.shard_samples.append(0)
+        self.shard_bytes.append(0)
+        self._size = 0
+
+    def _close_shard(self) -> None:
+        if self._tar is not None:
+            self._tar.close()
+            self._tar = None
+
+    def write(self, sample: dict[str, Any], meta: dict[str, Any]) -> None:
+        """sample: an encode_sample() dict; meta: its metadata (for the statistics)."""
+        size = sum(len(v) for k, v in sample.items() if not k.startswith("__"))
+        if (self._tar is None or self.shard_samples[-1] >= self.max_samples
+                or (self.shard_samples[-1] and self._size + size > self.max_bytes)):
+            self._next_shard()
+        self._tar.write(sample)
+        self._size += size
+        self.total_bytes += size
+        self.shard_samples[-1] += 1
+        self.shard_bytes[-1] += size
+        self.vertex_counts.append(int(meta["N"]))
+        self.chunk_counts[int(meta["num_chunks"])] += 1
+
+    def close(self, prep_config: dict, rejected: list[dict], extra: dict | None = None) -> dict:
+        self._close_shard()
+        max_v, frames, split = schema.parse_subset_name(self.subset)
+        edges = [e for e in VERTEX_HISTOGRAM_EDGES if e < max_v] + [max_v]
+        counts, _ = np.histogram(np.asarray(self.vertex_counts, np.int64), bins=edges)
+        manifest = {
+            "schema_version": schema.SCHEMA_VERSION,
+            "subset": self.subset,
+            "max_vertices": max_v,
+            "frames": frames,
+            "split": split,
+            "num_samples": int(sum(self.shard_samples)),
+            "num_bytes": int(self.total_bytes),
+            "shards": self.shards,
+            "shard_samples": self.shard_samples,
+            "vertex_histogram": {"edges": edges, "counts": counts.astype(int).tolist()},
+            "chunk_histogram": {str(k): v for k, v in sorted(self.chunk_counts.items())},
+            "prep_config": prep_config,
+            "rejected": rejected,
+            **(extra or {}),
+        }
+        write_json_atomic(self.dir / schema.MANIFEST_NAME, manifest)
+        return manifest
+
+
+def write_json_atomic(path: str | Path, obj: Any) -> None:
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1, sort_keys=True) + "\n", encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def read_manifest(subset_dir: str | Path) -> dict:
+    return json.loads((Path(subset_dir) / schema.MANIFEST_NAME).read_text(encoding="utf-8"))
