@@ -32,7 +32,7 @@ $(DEMO_DATA)/.done: | venv
 demo-data: $(DEMO_DATA)/.done
 
 demo: venv demo-data
-	$(BIN)/python -m amm_lightning.train +experiment=vae_tiny paths.data_dir=$(DEMO_DATA) trainer.max_steps=$(DEMO_STEPS) export=true
+	$(BIN)/python -m amm_lightning.train +experiment=vae_tiny trainer.max_steps=$(DEMO_STEPS) export=true
 
 clean-demo:
 	rm -rf $(DEMO_DATA) runs/vae_tiny exports/vae_tiny

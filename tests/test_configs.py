@@ -31,9 +31,15 @@ def _compose(overrides: list[str]):
     return cfg
 
 
+def _resolve(cfg):
+    """Resolve every interpolation outside the (read-only) hydra node; returns a DictConfig."""
+    body = OmegaConf.masked_copy(cfg, [k for k in cfg if k != "hydra"])
+    return OmegaConf.create(OmegaConf.to_container(body, resolve=True))
+
+
 def test_experiment_not_in_defaults():
-    primary = OmegaConf.load(CONF / "train.yaml")
-    names = [next(iter(d)) if isinstance(d, dict) else d for d in primary.defaults]
+    defaults = OmegaConf.to_container(OmegaConf.load(CONF / "train.yaml").defaults)
+    names = [next(iter(d)) if isinstance(d, dict) else d for d in defaults]
     assert "experiment" not in names
     assert {"data", "model", "trainer", "logger", "callbacks", "paths", "hydra", "debug"} <= set(names)
 
@@ -42,7 +48,7 @@ def test_experiment_not_in_defaults():
                                           if g != "hydra"])
 def test_group_option_composes(group, option, tmp_path):
     cfg = _compose([f"{group}={option}", f"hydra.run.dir={tmp_path}"])
-    OmegaConf.resolve(cfg)  # every interpolation resolves
+    cfg = _resolve(cfg)  # every interpolation resolves
     assert cfg.trainer._target_ == "lightning.pytorch.Trainer"
 
 
@@ -57,7 +63,7 @@ def test_there_are_experiments():
 def test_experiment_composes_and_instantiates(name, tmp_path):
     cfg = _compose([f"+experiment={name}", "trainer=cpu", "debug=fast_dev_run",
                     f"hydra.run.dir={tmp_path}"])
-    OmegaConf.resolve(cfg)
+    _resolve(cfg)
     assert cfg.trainer.fast_dev_run is True
     model = hydra.utils.instantiate(cfg.model, _convert_="object")
     assert sum(p.numel() for p in model.parameters()) > 0

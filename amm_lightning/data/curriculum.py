@@ -29,7 +29,10 @@ _STAGE_KEYS = {"name", "train", "frames", "steps", "val", "test", "batch_size", 
 
 
 def parse_stages(stages: Sequence[Mapping[str, Any]], default_batch_size: int | None = None,
-                 default_max_tokens: int | None = None) -> list[Stage]:
+                 default_max_tokens: int | None = None,
+                 default_steps: int | None = None) -> list[Stage]:
+    """Stage dicts -> Stages. Keys a stage leaves out take the defaults (so one config
+    serves the VAE at 30k steps/batch 16 and SGTT at 50k/batch 8)."""
     if not stages:
         raise ValueError("data.stages is empty")
     out = []
@@ -37,7 +40,7 @@ def parse_stages(stages: Sequence[Mapping[str, Any]], default_batch_size: int | 
         raw = dict(raw)
         if "train" not in raw or "frames" not in raw:
             raise ValueError(f"stage {i} needs 'train' and 'frames', got keys {sorted(raw)}")
-        steps = raw.get("steps")
+        steps = raw["steps"] if "steps" in raw else default_steps
         steps = None if steps is None or int(steps) < 0 else int(steps)
         if steps is None and i != len(stages) - 1:
             raise ValueError(f"stage {i}: only the last stage may have open-ended steps")

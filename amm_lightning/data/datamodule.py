@@ -50,6 +50,8 @@ class MeshDataModule(pl.LightningDataModule):
         vertex_buckets: vertex-count bucket edges; a batch never mixes buckets.
         batch_size / max_tokens: defaults for stages that set neither. ``max_tokens``
             bounds padded vertex slots x chunks x batch size; with both, both apply.
+        steps_per_stage: default ``steps`` for stages without one (null: open-ended,
+            allowed for the last stage only).
         epoch_steps: optimizer steps per training epoch (loader rebuild interval).
         shuffle_buffer: decoded samples held per worker for shuffling.
         val / test: shard specs used for every stage (else each stage's own; test falls
@@ -60,6 +62,8 @@ class MeshDataModule(pl.LightningDataModule):
             are cropped at a random start (evaluation: start 0); shorter ones keep their
             length, get ceil(T/16) chunks and a frame_mask over the padded tail.
         compute_normals: put frame-0 vertex normals in the batch (else no "normals" key).
+        topology_cache: per-worker LRU size of per-mesh edge lists (windows of one clip
+            share faces); 0 disables.
         seed: base seed; streams are seeded by (seed, stage, epoch, rank, worker).
         rank / world_size: override the trainer's (tests, tools).
     """
@@ -71,6 +75,7 @@ class MeshDataModule(pl.LightningDataModule):
         vertex_buckets: Sequence[int] = DEFAULT_VERTEX_BUCKETS,
         batch_size: int | None = None,
         max_tokens: int | None = None,
+        steps_per_stage: int | None = None,
         epoch_steps: int = 1000,
         num_workers: int = 2,
         val_num_workers: int | None = None,
@@ -82,6 +87,7 @@ class MeshDataModule(pl.LightningDataModule):
         max_vertices: int | None = None,
         min_frames: int = 2,
         compute_normals: bool = True,
+        topology_cache: int = 64,
         pin_memory: bool = False,
         prefetch_factor: int | None = 2,
         seed: int = 0,
@@ -90,7 +96,8 @@ class MeshDataModule(pl.LightningDataModule):
     ):
         super().__init__()
         self.data_dir = None if data_dir is None else str(data_dir)
-        self.stages: list[Stage] = parse_stages(_plain(stages), batch_size, max_tokens)
+        self.stages: list[Stage] = parse_stages(_plain(stages), batch_size, max_tokens,
+                                                  steps_per_stage)
         self.vertex_buckets = sorted(int(e) for e in _plain(vertex_buckets))
         if epoch_steps < 1:
             raise ValueError(f"epoch_steps must be >= 1, got {epoch_steps}")
@@ -105,6 +112,7 @@ class MeshDataModule(pl.LightningDataModule):
         self.max_vertices = max_vertices
         self.min_frames = int(min_frames)
         self.compute_normals = bool(compute_normals)
+        self.topology_cache = int(topology_cache)
         self.pin_memory = bool(pin_memory)
         self.prefetch_factor = prefetch_factor
         self.seed = int(seed)
@@ -182,7 +190,7 @@ class MeshDataModule(pl.LightningDataModule):
             num_batches=steps * accumulate, shuffle_buffer=self.shuffle_buffer, seed=self.seed,
             stage_index=pos.index, epoch=epoch, rank=r, world_size=w,
             min_frames=self.min_frames, max_vertices=self.max_vertices,
-            compute_normals=self.compute_normals,
+            compute_normals=self.compute_normals, topology_cache=self.topology_cache,
         ))
 
     def eval_stream(self, split: str, stage_index: int | None = None, rank: int | None = None,
@@ -202,7 +210,7 @@ class MeshDataModule(pl.LightningDataModule):
             max_tokens=self.val_max_tokens if self.val_max_tokens is not None else st.max_tokens,
             train=False, seed=self.seed, stage_index=stage_index, rank=r, world_size=w,
             min_frames=self.min_frames, max_vertices=self.max_vertices,
-            compute_normals=self.compute_normals,
+            compute_normals=self.compute_normals, topology_cache=self.topology_cache,
         ))
 
     def loader(self, stream: MeshStream, num_workers: int) -> DataLoader:

@@ -8,18 +8,21 @@ each sample exactly once across all ranks and workers (see sources.plan_split)."
 
 from __future__ import annotations
 
+import hashlib
 import warnings
 from dataclasses import dataclass
 from typing import Iterable, Iterator, Sequence
 
 import numpy as np
 from torch.utils.data import IterableDataset, get_worker_info
-from webdataset.tariterators import group_by_keys, tar_file_expander
+import tarfile
+
+from webdataset.tariterators import group_by_keys
 
 from data_prep import schema
 from amm_lightning.data.bucketing import Bucketer, bucketed
 from amm_lightning.data.collate import LoaderSample, collate_samples
-from amm_lightning.data.mesh_features import one_ring_edges_fast, vertex_normals_fast
+from amm_lightning.data.mesh_features import TopologyCache
 from amm_lightning.data.sources import open_url, plan_split, select_every
 
 
@@ -75,11 +78,32 @@ def _opened(urls: Iterable[str], counter: SkipCounter) -> Iterator[dict]:
             stream.close()
 
 
+def _tar_members(sources: Iterable[dict], counter: SkipCounter) -> Iterator[dict]:
+    """{fname, data, __url__} per regular tar member, {} after each shard (the
+    group_by_keys end-of-shard marker). Seekable local files are read in random-access
+    mode: tarfile's stream mode copies every member through 10 KB chunks, which was a
+    third of the loader's time at 4096 vertices."""
+    for source in sources:
+        url, stream = source["url"], source["stream"]
+        try:
+            seekable = getattr(stream, "seekable", lambda: False)() and not url.startswith("pipe:")
+            with tarfile.open(fileobj=stream, mode="r:" if seekable else "r|*") as tar:
+                for info in tar:
+                    if not info.isreg() or info.name.startswith("__"):
+                        continue
+                    data = tar.extractfile(info).read()
+                    if not seekable:
+                        tar.members = []  # stream mode would otherwise keep every header
+                    yield {"fname": info.name, "data": data, "__url__": url}
+        except Exception as exn:  # truncated or corrupt tar: keep what was read, go on
+            counter.skip(f"shard {url}: {type(exn).__name__}: {exn}")
+        yield {}
+
+
 def raw_samples(urls: Iterable[str], counter: SkipCounter) -> Iterator[dict]:
     """Tar member groups {__key__, __url__, member: bytes}. No decoding here: webdataset's
     default decoders include pickle, and shards may come from anywhere."""
-    files = tar_file_expander(_opened(urls, counter), handler=counter.handler)
-    return group_by_keys(files, handler=counter.handler)
+    return group_by_keys(_tar_members(_opened(urls, counter), counter), handler=counter.handler)
 
 
 @dataclass
@@ -102,6 +126,7 @@ class StreamSpec:
     min_frames: int = 2
     max_vertices: int | None = None
     compute_normals: bool = True
+    topology_cache: int = 64  # meshes whose edges/incidence a worker keeps (0: off)
 
 
 class MeshStream(IterableDataset):
@@ -115,6 +140,7 @@ class MeshStream(IterableDataset):
             raise ValueError("a training stream needs num_batches (its epoch length)")
         self.spec = spec
         self.counter: SkipCounter | None = None
+        self.topologies: TopologyCache | None = None
 
     def __len__(self) -> int:
         if self.spec.num_batches is None:
@@ -153,27 +179,32 @@ class MeshStream(IterableDataset):
             except schema.SampleError as exn:
                 counter.skip(str(exn))
                 continue
+            faces_digest = hashlib.blake2b(raw[schema.FACES_KEY], digest_size=16).digest()
             counter.ok()
             T, N, _ = sample.vertices.shape
             if s.max_vertices is not None and N > s.max_vertices:
                 continue  # a filter, not an error: the subset may hold bigger meshes
             if T < s.min_frames:
                 continue
-            yield self._crop(sample, rng)
+            yield self._crop(sample, rng, (faces_digest, N))
 
-    def _crop(self, sample: schema.Sample, rng: np.random.Generator) -> LoaderSample:
+    def _crop(self, sample: schema.Sample, rng: np.random.Generator,
+              topology_key: tuple | None = None) -> LoaderSample:
         s = self.spec
         T = sample.vertices.shape[0]
         length = min(T, s.frames)
         start = int(rng.integers(T - length + 1)) if (s.train and T > length) else 0
         vertices = np.ascontiguousarray(sample.vertices[start:start + length])
         meta = sample.meta
+        if self.topologies is None:
+            self.topologies = TopologyCache(s.topology_cache)
+        topo = self.topologies.get(topology_key, sample.faces, vertices.shape[1])
         return LoaderSample(
             key=sample.key if start == 0 else f"{sample.key}@{start}",
             vertices=vertices,
-            faces=sample.faces,
-            edges=one_ring_edges_fast(sample.faces, vertices.shape[1]),
-            normals=vertex_normals_fast(vertices[0], sample.faces) if s.compute_normals else None,
+            faces=topo.faces,
+            edges=topo.edges,
+            normals=topo.normals(vertices[0]) if s.compute_normals else None,
             caption=str(meta.get("caption", "")),
             center=np.asarray(meta["center"], dtype=np.float32).reshape(3),
             scale=float(meta["scale"]),
@@ -202,6 +233,7 @@ class MeshStream(IterableDataset):
         worker, num_workers = self._worker()
         rng = self._rng(worker)
         counter = self.counter = SkipCounter()
+        self.topologies = TopologyCache(s.topology_cache)
         urls, sample_filter = self._shard_urls(worker, num_workers, rng)
         samples = select_every(raw_samples(urls, counter), sample_filter)
         decoded = self._decoded(samples, rng, counter)

@@ -42,9 +42,30 @@ class PLTAPlan:
     B: int
     N: int
     l_hop: int
-    dense_codes: torch.Tensor | None = None  # (B, N, N) uint8
+    dense_valid: torch.Tensor | None = None  # (B, N, N) bool, both ends real (or diagonal)
+    dense_flat: torch.Tensor | None = None  # (P,) flat index b*N*N + i*N + j of every band pair
+    dense_band: torch.Tensor | None = None  # (P,) long band of every pair
     blocks: list = field(default_factory=list)  # [(r0, r1, keys (U,), codes (r1-r0, U) uint8)]
     _cache: dict = field(default_factory=dict)  # bias tensors for constant tables
+
+    def dense_bias(self, table: torch.Tensor) -> torch.Tensor:
+        """(B, N, N) float bias: log(eps) far, -inf for padding pairs, table[band] on pairs."""
+        cacheable = not table.requires_grad
+        ck = ("dense", table.dtype, tuple(table.tolist())) if cacheable else None
+        if cacheable and ck in self._cache:
+            return self._cache[ck]
+        B, N = self.B, self.N
+        far = torch.full((B, N, N), float(table[self.far_code].detach()), dtype=table.dtype, device=table.device)
+        far.masked_fill_(~self.dense_valid, float("-inf"))
+        vals = table[self.dense_band]
+        if cacheable:
+            far.view(-1)[self.dense_flat] = vals
+            out = far
+        else:
+            out = far.view(-1).index_put((self.dense_flat,), vals).view(B, N, N)
+        if cacheable:
+            self._cache[ck] = out
+        return out
 
     def bias_from_codes(self, table: torch.Tensor, codes: torch.Tensor, key) -> torch.Tensor:
         """table[codes] without an int64 copy of ``codes``; cached when ``table`` is constant."""
@@ -84,12 +105,10 @@ def build_plan(hop: HopBands, vertex_mask: torch.Tensor, mode: str = "auto", blo
     vm = vertex_mask.reshape(-1)
     if mode == "dense":
         valid = vertex_mask[:, :, None] & vertex_mask[:, None, :]  # (B, N, N)
-        codes = torch.full((B, N, N), FAR, dtype=torch.uint8, device=device)
-        codes.masked_fill_(~valid, NEG)
         rows = hop.rows().to(device)
-        b, i = rows // N, rows % N
-        codes[b, i, indices - b * N] = band
-        return PLTAPlan("dense", B, N, L, dense_codes=codes)
+        b = rows // N
+        flat = rows * N + (indices - b * N)  # == b*N*N + i*N + j
+        return PLTAPlan("dense", B, N, L, dense_valid=valid, dense_flat=flat, dense_band=band.long())
     if mode != "sparse":
         raise ValueError(f"unknown PLTA mode {mode!r}")
     sid = torch.arange(B, device=device).repeat_interleave(N)  # sample of each slot
@@ -146,7 +165,7 @@ class PLTAAttention(nn.Module):
         """q, k, v (B, H, N, d) -> (B, H, N, d)."""
         table = self.bias_table().to(q.dtype)
         if plan.mode == "dense":
-            bias = plan.bias_from_codes(table, plan.dense_codes, "dense").unsqueeze(1)  # (B, 1, N, N)
+            bias = plan.dense_bias(table).unsqueeze(1)  # (B, 1, N, N)
             return F.scaled_dot_product_attention(q, k, v, attn_mask=bias)
         B, H, N, d = q.shape
         qf = q.transpose(0, 1).reshape(H, B * N, d)  # (H, M, d) flattened slots

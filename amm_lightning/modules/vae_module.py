@@ -105,6 +105,8 @@ class VAELitModule(pl.LightningModule):
             kwargs["normals"] = batch["normals"]
         if "faces" in self._net_accepts:  # lets the net compute normals itself when absent
             kwargs["faces"] = batch["faces"]
+        if "hop" in batch and "hop" in self._net_accepts:  # hop bands precomputed by the loader
+            kwargs["hop"] = batch["hop"]
         return self.net(batch["vertices"], batch["vertex_mask"], batch["edge_index"], **kwargs)
 
     def losses(self, batch: dict, out) -> dict[str, torch.Tensor]:
@@ -243,10 +245,11 @@ class VAELitModule(pl.LightningModule):
                     the two nearly agree)."""
         out = self(batch, sample_posterior=True)
         tok = out.token_mask.bool()  # (B, n)
-        C = out.mu.shape[1]
-        fm = batch["frame_mask"].bool()
-        chunk_ok = torch.stack([fm[:, c * CHUNK_FRAMES:(c + 1) * CHUNK_FRAMES].any(dim=1) for c in range(C)], dim=1)
-        traj_mask = chunk_ok[:, :, None] & tok[:, None, :]  # (B, C, n)
+        chunk_ok = getattr(out, "chunk_mask", None)  # (B, K) chunks with a valid frame
+        if chunk_ok is None:
+            K, fm = out.mu.shape[1], batch["frame_mask"].bool()
+            chunk_ok = torch.stack([fm[:, k * CHUNK_FRAMES:(k + 1) * CHUNK_FRAMES].any(dim=1) for k in range(K)], 1)
+        traj_mask = chunk_ok.bool()[:, :, None] & tok[:, None, :]  # (B, K, n)
         return {
             "vertex": out.v0_latent[tok].float(),
             "traj": out.z[traj_mask].float(),

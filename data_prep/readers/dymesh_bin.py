@@ -25,6 +25,11 @@ ALLOWED_GLOBALS = frozenset({
     ("numpy._core.multiarray", "scalar"),
     ("numpy", "ndarray"),
     ("numpy", "dtype"),
+    # protocol-2 pickles rebuild an array's raw bytes as _codecs.encode(text, "latin1")
+    ("_codecs", "encode"),
+    # protocol-5 pickles rebuild arrays with numpy's _frombuffer(bytes, dtype, shape, order)
+    ("numpy.core.numeric", "_frombuffer"),
+    ("numpy._core.numeric", "_frombuffer"),
     ("builtins", "set"),
     ("builtins", "frozenset"),
     ("builtins", "complex"),

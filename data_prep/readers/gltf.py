@@ -553,7 +553,8 @@ def _clip_names(animations: list[dict]) -> list[str]:
 
 def clip_frame_times(t0: float, t1: float, fps: float, max_frames: int | None = None) -> np.ndarray:
     """t0, t0 + 1/fps, ... up to and including t1 (the last sample is clamped to t1)."""
-    n = int(math.ceil((t1 - t0) * fps - 1e-6)) + 1 if t1 > t0 else 1
+    # a thousandth of a frame of slack: float32 key times (1.8333334 s) must not add a frame
+    n = int(math.ceil((t1 - t0) * fps - 1e-3)) + 1 if t1 > t0 else 1
     if max_frames:
         n = min(n, int(max_frames))
     return np.minimum(t0 + np.arange(n) / fps, t1)

@@ -4,7 +4,8 @@ import torch
 
 from amm_lightning.data.bucketing import Bucketer, vertex_bucket
 from amm_lightning.data.collate import LoaderSample, collate_samples
-from amm_lightning.data.mesh_features import one_ring_edges_fast, vertex_normals_fast
+from amm_lightning.data.mesh_features import (MeshTopology, TopologyCache, one_ring_edges_fast,
+                                              vertex_normals_fast)
 from amm_lightning.geometry import one_ring_edges, vertex_normals_np
 from mesh_shards import animated_sample, grid_mesh
 
@@ -31,6 +32,21 @@ def test_fast_features_match_geometry(nx, ny):
     fp = np.concatenate([f, -np.ones((2, 3), np.int64)])
     np.testing.assert_array_equal(one_ring_edges_fast(fp, len(v) + 1), one_ring_edges(fp, len(v) + 1))
     np.testing.assert_allclose(vertex_normals_fast(v, f), vertex_normals_np(v, f), atol=1e-6)
+    topo = MeshTopology(f, len(v))
+    np.testing.assert_array_equal(topo.edges, one_ring_edges(f, len(v)))
+    np.testing.assert_allclose(topo.normals(v), vertex_normals_np(v, f), atol=1e-5)
+
+
+def test_topology_cache_lru():
+    v, f = grid_mesh(4, 4)
+    cache = TopologyCache(size=2)
+    a = cache.get(("a", 16), f, 16)
+    assert cache.get(("a", 16), f, 16) is a
+    cache.get(("b", 16), f, 16)
+    cache.get(("c", 16), f, 16)  # evicts "a"
+    assert cache.get(("a", 16), f, 16) is not a
+    assert (cache.hits, cache.misses) == (1, 4)
+    assert TopologyCache(size=0).get(("a", 16), f, 16) is not TopologyCache(size=0).get(("a", 16), f, 16)
 
 
 def test_collate_padding_masks_and_edges():

@@ -85,6 +85,10 @@ def padded_batch(frames=(16, 11), num_chunks: int | None = None) -> dict:
     return collate(samples, num_chunks)
 
 
+def _identity(x):
+    return x
+
+
 class ListDataModule(pl.LightningDataModule):
     """Serves fixed lists of ready batches (batch_size=None: each item is a batch)."""
 
@@ -93,7 +97,7 @@ class ListDataModule(pl.LightningDataModule):
         self.train, self.val = train, val if val is not None else train
 
     def _loader(self, items):
-        return torch.utils.data.DataLoader(items, batch_size=None, shuffle=False, collate_fn=lambda x: x)
+        return torch.utils.data.DataLoader(items, batch_size=None, shuffle=False, collate_fn=_identity)
 
     def train_dataloader(self):
         return self._loader(self.train)
@@ -103,6 +107,20 @@ class ListDataModule(pl.LightningDataModule):
 
     def test_dataloader(self):
         return self._loader(self.val)
+
+
+class PerRankDataModule(ListDataModule):
+    """Rank r trains on train[r] and validates on val[r] (each a list of batches):
+    different ranks see different frame counts, meshes and, if wanted, a broken batch."""
+
+    def __init__(self, train: list[list[dict]], val: list[list[dict]]):
+        super().__init__(train, val)
+
+    def train_dataloader(self):
+        return self._loader(self.train[self.trainer.global_rank])
+
+    def val_dataloader(self):
+        return self._loader(self.val[self.trainer.global_rank])
 
 
 @dataclass

@@ -1,0 +1,17 @@
+# Laptop demo: one open-ended 16-frame stage on the shards `make demo` builds under
+# ${paths.data_dir}/demo (procedural clips + the real glTF samples).
+defaults:
+  - dymesh_xl
+  - _self_
+data_dir: ${paths.data_dir}/demo
+steps_per_stage: null
+batch_size: 4
+stages:
+  - {name: 16f, frames: 16, train: DM_4096v_16f_train, val: DM_4096v_16f_val, test: DM_4096v_16f_test}
+vertex_buckets: [256, 512, 1024, 2048, 4096]
+max_vertices: 4096
+epoch_steps: 50
+num_workers: 0
+val_num_workers: 0
+shuffle_buffer: 16
+pin_memory: false

@@ -1,0 +1,30 @@
+# Cluster default: the paper's DyMesh-XL curriculum, 16 -> 32 -> 64 frames on the
+# DM_8192v subsets (VAE: 30,000 steps per subset, batch 16). SGTT reuses it with
+# data.steps_per_stage=50000 data.batch_size=8.
+# Trainer: max_steps = 3 x steps_per_stage, reload_dataloaders_every_n_epochs=1,
+# use_distributed_sampler=false (see amm_lightning/data/datamodule.py).
+_target_: amm_lightning.data.datamodule.MeshDataModule
+data_dir: ${paths.data_dir}
+steps_per_stage: 30000
+batch_size: 16
+max_tokens: null        # e.g. 131072 (vertex slots x chunks) for a constant-memory batch
+stages:
+  - {name: 16f, frames: 16, train: DM_8192v_16f_train, val: DM_8192v_16f_val, test: DM_8192v_16f_test}
+  - {name: 32f, frames: 32, train: DM_8192v_32f_train, val: DM_8192v_32f_val, test: DM_8192v_32f_test}
+  - {name: 64f, frames: 64, train: DM_8192v_64f_train, val: DM_8192v_64f_val, test: DM_8192v_64f_test}
+vertex_buckets: [512, 1024, 2048, 4096, 8192]
+max_vertices: 8192
+epoch_steps: 1000       # loader rebuild interval; also cut at stage boundaries
+num_workers: 8
+val_num_workers: 4
+shuffle_buffer: 128
+val: null               # null: each stage validates on its own subset
+test: null
+val_batch_size: null    # null: the stage's batching
+val_max_tokens: null
+min_frames: 2
+compute_normals: true
+topology_cache: 64      # per-worker LRU of per-mesh edge lists (windows of a clip share faces)
+pin_memory: true
+prefetch_factor: 2
+seed: ${seed}

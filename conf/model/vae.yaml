@@ -1,0 +1,45 @@
+# DyMeshVAE-Flex at paper size (Sec. "Implementation Details"): width 256, latent 32,
+# 2 PLTA layers (L_hop 4, gamma 0.5), FPS 1/8, 8 Sync Attention decoder blocks, TDGW,
+# normals "Enc2"; L = L_rec + 1e-6 * L_kl; AdamW lr 2e-4, linear warmup + cosine.
+# Gradient clipping: trainer.gradient_clip_val (conf/trainer/default.yaml, 1.0).
+_target_: amm_lightning.modules.vae_module.VAELitModule
+
+net:
+  _target_: amm_lightning.models.dymesh_vae.DyMeshVAEFlex
+  preset: paper            # width 256, 8 heads, 8 decoder blocks, mlp ratio 4
+  latent_dim: 32
+  v0_bands: 8
+  traj_bands: 10
+  chunking: chunk          # (a) Flex: 24-frame chunks, stride 16
+  tdgw: true               # (d)
+  normal_mode: enc2        # (c)
+  neighbourhood: plta      # (b)
+  plta_layers: 2
+  l_hop: 4
+  gamma: 0.5
+  gamma_learnable: false
+  fps_ratio: 0.125
+  grad_checkpoint: false
+
+optimizer:
+  _target_: torch.optim.AdamW
+  _partial_: true
+  lr: 2.0e-4
+  betas: [0.9, 0.999]
+  weight_decay: 0.01
+
+scheduler:
+  _target_: amm_lightning.modules.optim.warmup_cosine
+  _partial_: true
+  warmup_steps: 1000
+  total_steps: null        # null: the trainer's step budget (trainer.max_steps)
+  min_lr_ratio: 0.1
+
+kl_weight: 1.0e-6
+ema_decay: 0.999           # null or 0 turns EMA off
+ema_start_step: 1000       # the EMA follows the weights until the warmup is over
+ema_eval: true             # validate/test (and the latent statistics pass) with EMA weights
+no_decay_1d: true          # no weight decay on norm gains, biases and hop gammas
+compile: false
+rho_taus: [2, 5, 10]
+val_frame_counts: [16, 32, 48, 64]

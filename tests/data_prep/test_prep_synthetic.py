@@ -1,0 +1,35 @@
+import numpy as np
+
+from data_prep.process import PrepConfig, clean_clip, iter_windows
+from data_prep.synthetic import MOTIONS, SHAPES, animate, make_clip, make_shape
+
+
+def test_reproducible_and_varied():
+    a, b = make_clip(7, 3), make_clip(7, 3)
+    np.testing.assert_array_equal(a.vertices, b.vertices)
+    assert a.caption == b.caption and a.synthetic
+    clips = [make_clip(0, i) for i in range(60)]
+    sizes = [c.num_vertices for c in clips]
+    assert min(sizes) < 100 and max(sizes) > 1000
+    assert len({c.caption for c in clips}) > 40
+    assert len({c.clip for c in clips}) > 25
+
+
+def test_every_shape_and_motion_gives_windows():
+    t = np.arange(40) / 30.0
+    for shape in SHAPES:
+        v, f, labels = make_shape(shape, 6)
+        assert f.min() >= 0 and f.max() < len(v)
+        for motion in MOTIONS:
+            frames = animate(motion, v, labels, t, 0.8, 1.0, shape)
+            assert frames.shape == (40, len(v), 3) and np.isfinite(frames).all()
+            from data_prep.types import AnimatedMesh
+            clip = clean_clip(AnimatedMesh(frames.astype(np.float32), f, 30.0, "", "x"),
+                              PrepConfig(max_face_vertex_ratio=3.0))
+            assert np.abs(clip.vertices - clip.vertices[:1]).max() > 0, (shape, motion)
+
+
+def test_most_clips_pass_the_filters():
+    cfg = PrepConfig()
+    ok = sum(bool(list(iter_windows(clean_clip(make_clip(1, i), cfg), cfg))) for i in range(40))
+    assert ok >= 34

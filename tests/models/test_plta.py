@@ -1,0 +1,130 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from amm_lightning.models.embedding import VertexEmbed
+from amm_lightning.models.hop_bands import hop_bands
+from amm_lightning.models.plta import PLTAAttention, PLTABlock, build_plan
+
+from model_helpers import make_batch
+
+
+def paper_formula(x, layer, edges_flat, N, vmask, l_hop, gamma, eps=1e-9):
+    """Literal dense formula of the paper per sample: softmax(QK^T/sqrt(d) + log(Adj + eps)) V,
+    Adj from brute-force BFS distances (scipy), padding excluded."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import shortest_path
+
+    B = x.shape[0]
+    M = B * N
+    A = sp.csr_matrix((np.ones(edges_flat.shape[1]), (edges_flat[0], edges_flat[1])), shape=(M, M))
+    D = torch.from_numpy(shortest_path(A, unweighted=True, directed=False))
+    h = layer.norm(x)
+    q, k, v = layer.qkv(h).chunk(3, dim=-1)
+    outs = []
+    for b in range(B):
+        n = int(vmask[b].sum())
+        d = D[b * N:b * N + n, b * N:b * N + n]
+        adj = torch.zeros_like(d)
+        adj[d <= 1] = 1.0
+        for l in range(1, l_hop + 1):
+            adj[(d > 2 ** (l - 1)) & (d <= 2 ** l)] = gamma ** l
+        s = q[b, :n] @ k[b, :n].T / math.sqrt(q.shape[-1]) + torch.log(adj + eps).to(q.dtype)
+        o = x[b, :n] + layer.proj(torch.softmax(s, -1) @ v[b, :n])
+        outs.append(o)
+    return outs
+
+
+@pytest.fixture(scope="module")
+def cesium_setup(real_meshes):
+    torch.manual_seed(0)
+    m = real_meshes["CesiumMan"]
+    batch = make_batch([m])
+    emb = VertexEmbed(32, 8, "enc2")
+    with torch.no_grad():
+        x = emb(batch["vertices"][:, 0], batch["normals"])  # (1, N, 32)
+    N = x.shape[1]
+    hb = hop_bands(batch["edge_index"], N, 4)
+    return batch, x, hb
+
+
+def test_dense_matches_paper_formula(cesium_setup, real_meshes):
+    batch, x, hb = cesium_setup
+    torch.manual_seed(1)
+    layer = PLTAAttention(32, num_heads=1, l_hop=4, gamma=0.5).double()
+    x = x.double()
+    plan = build_plan(hb, batch["vertex_mask"], "dense")
+    with torch.no_grad():
+        out = layer(x, plan)
+        ref = paper_formula(x, layer, batch["edge_index"].numpy(), x.shape[1], batch["vertex_mask"], 4, 0.5)
+    assert torch.allclose(out[0], ref[0], atol=1e-10)
+
+
+@pytest.mark.parametrize("heads", [1, 4])
+def test_sparse_matches_dense_on_real_mesh(cesium_setup, heads):
+    batch, x, hb = cesium_setup
+    torch.manual_seed(2)
+    blk = PLTABlock(32, 2.0, num_heads=heads, l_hop=4, gamma=0.5)
+    with torch.no_grad():
+        dense = blk(x, build_plan(hb, batch["vertex_mask"], "dense"))
+        sparse = blk(x, build_plan(hb, batch["vertex_mask"], "sparse", block_size=128))
+        blocked = blk(x, build_plan(hb, batch["vertex_mask"], "sparse", block_size=300, skip_far=False))
+    # skipping the far field (weight eps) stays within 1e-4 of the dense formula
+    assert (sparse - dense).abs().max().item() <= 1e-4
+    assert (blocked - dense).abs().max().item() <= 1e-5
+
+
+def test_sparse_matches_dense_padded_batch(real_meshes):
+    torch.manual_seed(3)
+    batch = make_batch([real_meshes["RiggedFigure"], real_meshes["robot"], real_meshes["greenman"]])
+    B, _, N, _ = batch["vertices"].shape
+    x = torch.randn(B, N, 16)
+    hb = hop_bands(batch["edge_index"], B * N, 4)
+    layer = PLTAAttention(16, num_heads=2, l_hop=4, gamma=0.5)
+    with torch.no_grad():
+        d = layer(x, build_plan(hb, batch["vertex_mask"], "dense"))
+        s = layer(x, build_plan(hb, batch["vertex_mask"], "sparse", block_size=100))
+    m = batch["vertex_mask"]
+    assert torch.isfinite(d).all() and torch.isfinite(s).all()
+    assert (d[m] - s[m]).abs().max() <= 1e-4
+    # padding rows attend to themselves only -> identical in both paths
+    assert torch.allclose(d[~m], s[~m], atol=1e-5)
+    # padding never acts as a key: changing padded features leaves real rows unchanged
+    x2 = x.clone()
+    x2[~m] = 100.0
+    with torch.no_grad():
+        d2 = layer(x2, build_plan(hb, batch["vertex_mask"], "dense"))
+    assert torch.equal(d2[m], d[m])
+
+
+def test_one_ring_mode_is_hard_mask(real_meshes):
+    m = real_meshes["RiggedFigure"]
+    batch = make_batch([m])
+    N = len(m["v"])
+    hb = hop_bands(batch["edge_index"], N, 0)
+    layer = PLTAAttention(8, l_hop=0, neighbourhood="one_ring")
+    x = torch.randn(1, N, 8)
+    with torch.no_grad():
+        out = layer(x, build_plan(hb, batch["vertex_mask"], "dense"))
+        out_s = layer(x, build_plan(hb, batch["vertex_mask"], "sparse", block_size=64))
+    assert torch.allclose(out, out_s, atol=1e-6)
+    # vertex 0's output depends only on its 1-ring
+    nbr = set(m["edges"][1][m["edges"][0] == 0].tolist()) | {0}
+    far = [j for j in range(N) if j not in nbr][:10]
+    x2 = x.clone()
+    x2[0, far] += 5.0
+    with torch.no_grad():
+        out2 = layer(x2, build_plan(hb, batch["vertex_mask"], "dense"))
+    assert torch.allclose(out2[0, 0], out[0, 0], atol=1e-6)
+
+
+@pytest.mark.parametrize("mode", ["dense", "sparse"])
+def test_learnable_gamma_gets_gradient(cesium_setup, mode):
+    batch, x, hb = cesium_setup
+    layer = PLTAAttention(32, l_hop=4, gamma_learnable=True)
+    assert torch.equal(layer.band_weight.detach(), torch.ones(5))  # paper: initialised to ones
+    layer(x, build_plan(hb, batch["vertex_mask"], mode)).square().sum().backward()
+    g = layer.band_weight.grad
+    assert g is not None and torch.isfinite(g).all() and g.abs().sum() > 0

@@ -1,0 +1,147 @@
+import pytest
+import torch
+
+from amm_lightning.models.dymesh_vae import PRESETS, DyMeshVAEFlex, VAEOutput
+
+from model_helpers import make_batch
+
+
+def run(net, batch, **kw):
+    return net(batch["vertices"], batch["vertex_mask"], batch["edge_index"], normals=batch["normals"], **kw)
+
+
+def sub_batch(batch, b, n):
+    """Sample b alone, cropped to its n real vertices."""
+    N = batch["vertices"].shape[2]
+    e = batch["edge_index"]
+    sel = (e[0] >= b * N) & (e[0] < b * N + N)
+    return dict(vertices=batch["vertices"][b:b + 1, :, :n], vertex_mask=batch["vertex_mask"][b:b + 1, :n],
+                edge_index=e[:, sel] - b * N, normals=batch["normals"][b:b + 1, :n])
+
+
+@pytest.fixture(scope="module")
+def mixed_batch(real_meshes):
+    return make_batch([real_meshes["RiggedFigure"], real_meshes["greenman"]], T=32, seed=0)
+
+
+@pytest.mark.parametrize("impl", ["dense", "sparse"])
+def test_padded_batch_matches_single(mixed_batch, impl):
+    torch.manual_seed(0)
+    net = DyMeshVAEFlex("tiny", plta_impl=impl, plta_block=64).eval()
+    with torch.no_grad():
+        out = run(net, mixed_batch, sample_posterior=False)
+        assert torch.isfinite(out.traj_rec).all() and torch.isfinite(out.mu).all()
+        for b, n in enumerate(mixed_batch["vertex_mask"].sum(1).tolist()):
+            single = run(net, sub_batch(mixed_batch, b, n), sample_posterior=False)
+            k = int(single.token_mask.sum())
+            assert torch.equal(out.token_idx[b, :k], single.token_idx[0, :k])
+            assert int(out.token_mask[b].sum()) == k
+            assert (out.traj_rec[b, :, :n] - single.traj_rec[0]).abs().max() < 1e-5
+            assert (out.mu[b, :, :k] - single.mu[0, :, :k]).abs().max() < 1e-5
+            assert (out.traj_rec[b, :, n:] == 0).all()
+
+
+def test_contract_shapes_48_frames(real_meshes):
+    batch = make_batch([real_meshes["RiggedFigure"], real_meshes["greenman"]], T=48)
+    net = DyMeshVAEFlex("tiny")
+    out = run(net, batch)
+    B, T, N, _ = batch["vertices"].shape
+    assert isinstance(out, VAEOutput)
+    assert out.traj_rec.shape == (B, T, N, 3) and out.vertices_rec.shape == (B, T, N, 3)
+    n = out.token_mask.shape[1]
+    assert n == round(int(batch["vertex_mask"].sum(1).max()) / 8)
+    for t in (out.mu, out.logvar, out.z):
+        assert t.shape == (B, 3, n, 32)
+    assert out.v0_latent.shape == (B, n, 32) and out.token_mask.dtype == torch.bool
+    assert torch.allclose(out.vertices_rec, batch["vertices"][:, :1] + out.traj_rec)
+    kl = net.kl_loss(out)
+    assert kl.shape == (B,) and torch.isfinite(kl).all()
+    (out.traj_rec.square().mean() + kl.mean()).backward()
+    # encode / decode split (SGTT path): decode(encode_shape(V0), z) == forward's decode
+    net.eval()
+    with torch.no_grad():
+        o = run(net, batch, sample_posterior=False)
+        enc = net.encode(batch["vertices"], batch["vertex_mask"], batch["edge_index"], batch["normals"])
+        assert torch.allclose(net.decode(enc, enc.mu, 48), o.traj_rec, atol=1e-6)
+        shape = net.encode_shape(batch["vertices"][:, 0], batch["vertex_mask"], batch["edge_index"], batch["normals"])
+        assert torch.allclose(shape.v0_latent, o.v0_latent, atol=1e-5)
+        assert torch.allclose(net.decode(shape, o.mu), o.traj_rec, atol=1e-5)  # 3 chunks -> 48 frames
+
+
+def test_normals_from_faces_and_frame_mask(real_meshes):
+    batch = make_batch([real_meshes["greenman"]], T=32)
+    net = DyMeshVAEFlex("tiny").eval()
+    with torch.no_grad():
+        a = run(net, batch, sample_posterior=False)
+        b = net(batch["vertices"], batch["vertex_mask"], batch["edge_index"], faces=batch["faces"],
+                sample_posterior=False)
+        assert (a.traj_rec - b.traj_rec).abs().max() < 1e-4
+        fm = torch.ones(1, 32, dtype=torch.bool)
+        fm[:, 16:] = False
+        c = run(net, batch, frame_mask=fm, sample_posterior=False)
+        assert c.chunk_mask.tolist() == [[True, False]]
+        assert torch.isfinite(net.kl_loss(c)).all()
+
+
+def test_bf16_autocast(mixed_batch):
+    net = DyMeshVAEFlex("tiny")
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = run(net, mixed_batch)
+        loss = out.traj_rec.float().square().mean() + net.kl_loss(out).mean()
+    assert torch.isfinite(out.traj_rec).all() and torch.isfinite(loss)
+    loss.backward()
+    assert all(torch.isfinite(p.grad).all() for p in net.parameters() if p.grad is not None)
+
+
+def test_gradient_checkpointing_same_grads(mixed_batch):
+    torch.manual_seed(0)
+    net = DyMeshVAEFlex("tiny")
+    grads = []
+    for ckpt in (False, True):
+        net.grad_checkpoint = ckpt
+        net.zero_grad()
+        torch.manual_seed(1)
+        out = run(net, mixed_batch)
+        (out.traj_rec.square().mean() + net.kl_loss(out).mean()).backward()
+        grads.append([p.grad.clone() for p in net.parameters()])
+    for g0, g1 in zip(*grads):
+        assert torch.allclose(g0, g1, atol=1e-6, rtol=1e-5)
+
+
+ABLATIONS = {
+    # Tab. ablation_hybrid: (a) Flex, (b) PLTA, (c) V_nor, (d) TDGW
+    "baseline": dict(chunking="holistic", neighbourhood="one_ring", normal_mode="none", tdgw=False),
+    "flex_only": dict(chunking="chunk", neighbourhood="one_ring", normal_mode="none", tdgw=False),
+    "plta_only": dict(chunking="holistic", neighbourhood="plta", normal_mode="none"),
+    "vnor_only": dict(chunking="holistic", neighbourhood="one_ring", normal_mode="enc2"),
+    "flex_tdgw": dict(chunking="chunk", neighbourhood="one_ring", normal_mode="none", tdgw=True),
+    "M2": dict(neighbourhood="plta", normal_mode="none", tdgw=False),
+    "M3": dict(neighbourhood="plta", normal_mode="enc2", tdgw=False),
+    "full": dict(),
+    # Tab. chunk (holistic width), Tab. normal_pe
+    "no_chunk_512": dict(chunking="holistic", width=64),
+    "enc1": dict(normal_mode="enc1"), "enc3": dict(normal_mode="enc3"),
+    "no_neighbourhood": dict(neighbourhood="none"),
+    # Tab. plta
+    **{f"l_hop_{l}": dict(l_hop=l) for l in range(6)},
+    **{f"gamma_{g}": dict(gamma=g) for g in (0.3, 0.7, 1.0)},
+    "gamma_learn": dict(gamma_learnable=True),
+    "fps_count": dict(fps_count=16),
+}
+
+
+@pytest.mark.parametrize("name", list(ABLATIONS))
+def test_ablation_switch_runs(real_meshes, name):
+    batch = make_batch([real_meshes["greenman"]], T=32)
+    net = DyMeshVAEFlex("tiny", holistic_frames=64, **ABLATIONS[name])
+    out = run(net, batch)
+    assert out.traj_rec.shape == batch["vertices"].shape and torch.isfinite(out.traj_rec).all()
+    (out.traj_rec.square().mean() + net.kl_loss(out).mean()).backward()
+
+
+def test_presets_build():
+    for name, size in PRESETS.items():
+        net = DyMeshVAEFlex(name)
+        assert net.width == size["width"] and len(net.dec) == size["dec_blocks"]
+    paper = DyMeshVAEFlex("paper")
+    assert len(paper.plta) == 2 and paper.head.out_features == 72 and paper.latent_dim == 32
