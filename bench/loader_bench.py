@@ -120,9 +120,15 @@ def main() -> None:
     p.add_argument("--real", type=Path, default=REPO.parent / "shared" / "data" / "real")
     p.add_argument("--clips", type=int, default=120, help="synthetic clips in the demo data")
     p.add_argument("--no-demo", action="store_true")
+    p.add_argument("--buckets", type=int, nargs="+", default=None,
+                   help="vertex bucket edges (default 512 1024 2048 4096 8192)")
     p.add_argument("--no-padding", action="store_true", help="skip the padded-slot runs")
     p.add_argument("--max-tokens", type=int, default=65536, help="token budget for the padding run")
     args = p.parse_args()
+    global BUCKETS
+    if args.buckets:
+        BUCKETS = tuple(sorted(args.buckets))
+    print(f"vertex buckets: {BUCKETS}")
 
     tmp = Path(tempfile.mkdtemp(prefix="loader_bench_"))
     print(f"cpu cores: {os.cpu_count()}, scratch: {tmp}")

@@ -133,7 +133,23 @@ class VAELitModule(pl.LightningModule):
             self.log("train/rec", losses["rec"], batch_size=bs)
             self.log("train/kl", losses["kl"], batch_size=bs)
         self.log("train/nonfinite_steps", float(self.nonfinite_steps), reduce_fx="max")
+        if "skipped" in batch:  # samples the loader dropped as unreadable since the last batch
+            self.log("data/skipped", batch["skipped"].float(), reduce_fx="sum", on_step=False, on_epoch=True,
+                     batch_size=1)
         return loss
+
+    def on_before_optimizer_step(self, optimizer) -> None:
+        # A finite loss can still give non-finite gradients (overflow in backward). DDP has
+        # already averaged them, so every rank sees the same verdict; zeroing keeps NaN out of
+        # the weights (and the EMA). fp16 runs leave this to the GradScaler, which skips the step.
+        if str(self.trainer.precision).startswith("16"):
+            return
+        grads = [p.grad for p in self.net.parameters() if p.grad is not None]
+        if grads and not bool(torch.stack([torch.isfinite(g).all() for g in grads]).all()):
+            self.nonfinite_steps += 1
+            rank_zero_warn(f"non-finite gradients at step {self.global_step}; zeroed")
+            for g in grads:
+                g.zero_()
 
     def optimizer_step(self, *args, **kwargs):
         super().optimizer_step(*args, **kwargs)

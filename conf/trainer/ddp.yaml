@@ -11,5 +11,3 @@ strategy:
   find_unused_parameters: false
   gradient_as_bucket_view: true
   static_graph: false
-sync_batchnorm: false
-use_distributed_sampler: false  # webdataset splits by node itself

@@ -7,4 +7,3 @@ strategy:
   _target_: lightning.pytorch.strategies.DDPStrategy
   process_group_backend: gloo
   find_unused_parameters: false
-use_distributed_sampler: false

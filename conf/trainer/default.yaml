@@ -18,3 +18,12 @@ num_nodes: 1
 deterministic: false
 benchmark: false
 num_sanity_val_steps: 0
+# listed so that command-line overrides need no "+"
+limit_train_batches: null
+limit_val_batches: null
+limit_test_batches: null
+fast_dev_run: false
+overfit_batches: 0.0
+profiler: null
+detect_anomaly: false
+use_distributed_sampler: false  # webdataset splits shards by rank itself

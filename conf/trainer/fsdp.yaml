@@ -10,4 +10,3 @@ strategy:
   sharding_strategy: FULL_SHARD
   state_dict_type: full
   activation_checkpointing_policy: null
-use_distributed_sampler: false

@@ -66,6 +66,20 @@ def test_nonfinite_loss_is_zeroed_with_zero_grads():
         assert p.grad is not None and torch.count_nonzero(p.grad) == 0
 
 
+def test_nonfinite_gradients_are_zeroed_before_the_step():
+    m = make_module()
+    m.trainer = pl.Trainer(accelerator="cpu", logger=False, enable_progress_bar=False)
+    b = padded_batch()
+    m.losses(b, m(b))["loss"].backward()
+    next(m.net.parameters()).grad[0] = float("inf")
+    m.on_before_optimizer_step(None)
+    assert m.nonfinite_steps == 1
+    assert all(torch.count_nonzero(p.grad) == 0 for p in m.net.parameters() if p.grad is not None)
+    m.losses(b, m(b))["loss"].backward()  # finite gradients are left alone
+    m.on_before_optimizer_step(None)
+    assert m.nonfinite_steps == 1
+
+
 @pytest.mark.parametrize("precision", ["32-true", "bf16-mixed"])
 def test_fit_logs_metrics_per_frame_count_and_saves_ema(tmp_path, precision):
     one_chunk, two_chunks = padded_batch((16, 11)), padded_batch((32, 20))
