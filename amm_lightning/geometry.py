@@ -4,6 +4,7 @@ vertex normals. numpy on the loader side, torch on the model side."""
 from __future__ import annotations
 
 import numpy as np
+import scipy.sparse as sp
 import torch
 
 
@@ -15,13 +16,20 @@ def one_ring_edges(faces: np.ndarray, num_vertices: int) -> np.ndarray:
     """
     f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     f = f[(f >= 0).all(axis=1)]
-    if f.size and f.max() >= num_vertices:
+    if f.size == 0:
+        return np.zeros((2, 0), dtype=np.int64)
+    if f.max() >= num_vertices:
         raise ValueError(f"face index {int(f.max())} out of range for {num_vertices} vertices")
-    src = np.concatenate([f[:, 0], f[:, 1], f[:, 2], f[:, 1], f[:, 2], f[:, 0]])
-    dst = np.concatenate([f[:, 1], f[:, 2], f[:, 0], f[:, 0], f[:, 1], f[:, 2]])
-    keep = src != dst
-    code = np.unique(src[keep] * num_vertices + dst[keep])  # sorted, unique
-    return np.stack([code // num_vertices, code % num_vertices]).astype(np.int64)
+    src = f[:, [0, 1, 2, 1, 2, 0]].T.ravel()
+    dst = f[:, [1, 2, 0, 0, 1, 2]].T.ravel()
+    keep = src != dst  # degenerate faces
+    # CSR construction buckets by row in O(E); sum_duplicates sorts and merges within rows
+    # (about 3x faster than np.unique on the codes: the loader does this per sample)
+    adj = sp.csr_matrix((np.ones(int(keep.sum()), dtype=np.int32), (src[keep], dst[keep])),
+                        shape=(num_vertices, num_vertices))
+    adj.sum_duplicates()
+    rows = np.repeat(np.arange(num_vertices, dtype=np.int64), np.diff(adj.indptr))
+    return np.stack([rows, adj.indices.astype(np.int64)])
 
 
 def edges_to_csr(edges: np.ndarray, num_vertices: int) -> tuple[np.ndarray, np.ndarray]:
@@ -40,9 +48,10 @@ def vertex_normals_np(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     f = f[(f >= 0).all(axis=1)]
     # cross product has norm 2*area and the face normal direction: area-weighted already
     fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    vn = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(vn, f[:, k], fn)
+    corner = f.T.ravel()
+    weights = np.tile(fn, (3, 1))
+    vn = np.stack([np.bincount(corner, weights=weights[:, k], minlength=v.shape[0])
+                   for k in range(3)], axis=1)
     norm = np.linalg.norm(vn, axis=1, keepdims=True)
     return np.where(norm > 1e-20, vn / np.maximum(norm, 1e-20), 0.0).astype(np.float32)
 

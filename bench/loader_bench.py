@@ -30,7 +30,7 @@ from amm_lightning.data.datamodule import MeshDataModule  # noqa: E402
 from amm_lightning.data.sources import resolve_shards  # noqa: E402
 from data_prep import schema  # noqa: E402
 
-BUCKETS = (512, 1024, 2048, 4096, 8192)
+BUCKETS = (64, 128, 256, 512, 768, 1024, 1536, 2048, 3072, 4096, 6144, 8192)
 
 
 def write_grid_shards(root: Path, num_samples: int, side: int, frames: int, per_shard: int = 64) -> str:
@@ -121,7 +121,7 @@ def main() -> None:
     p.add_argument("--clips", type=int, default=120, help="synthetic clips in the demo data")
     p.add_argument("--no-demo", action="store_true")
     p.add_argument("--buckets", type=int, nargs="+", default=None,
-                   help="vertex bucket edges (default 512 1024 2048 4096 8192)")
+                   help="vertex bucket edges (default: sqrt(2) steps 64..8192)")
     p.add_argument("--no-padding", action="store_true", help="skip the padded-slot runs")
     p.add_argument("--max-tokens", type=int, default=65536, help="token budget for the padding run")
     args = p.parse_args()

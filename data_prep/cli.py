@@ -1,4 +1,8 @@
-"""`python -m data_prep <inputs...> --out DIR` (console script `amm-prep`)."""
+"""`python -m data_prep <inputs...> --out DIR` (console script `amm-prep`).
+
+Exit status: 0 when at least one sample was written (rejected inputs are listed, not
+fatal), 1 when nothing at all was accepted, 2 on usage errors. An array-job slice
+(--task-index) exits 0 whatever it staged: the assembling run decides."""
 
 from __future__ import annotations
 
@@ -6,11 +10,18 @@ import argparse
 import json
 import sys
 
-from data_prep.process import PrepConfig
+from data_prep.process import DISPLACEMENT_MODES, PrepConfig
 
 
 def _ints(text: str) -> tuple[int, ...]:
     return tuple(int(x) for x in text.replace(",", " ").split())
+
+
+def _flat(groups) -> tuple[int, ...]:
+    """nargs="+" of _ints: `--windows 16 32` and `--windows 16,32` give (16, 32)."""
+    if not groups or isinstance(groups[0], int):
+        return tuple(groups or ())
+    return tuple(x for g in groups for x in g)
 
 
 def _strides(text: str) -> dict[int, int]:
@@ -36,20 +47,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--captions", action="append", default=[],
                    help="captions.jsonl sidecar (repeatable; captions.jsonl inside input "
                         "folders is picked up automatically)")
+    p.add_argument("--synthetic", type=int, default=0, metavar="K",
+                   help="also add K procedural clips (data_prep.synthetic) to this run")
+    p.add_argument("--synthetic-seed", type=int, default=0, metavar="S",
+                   help="seed of the procedural clips (clip i of seed S is always the same)")
     p.add_argument("--fps", type=float, default=d.fps, help="glTF sampling rate")
     p.add_argument("--min-frames", type=int, default=d.min_frames)
     p.add_argument("--max-frames", type=int, default=d.max_frames, help="cap on clip length")
-    p.add_argument("--windows", type=_ints, default=d.windows, help="window sizes, e.g. 16,32,64")
+    p.add_argument("--windows", type=_ints, nargs="+", default=d.windows,
+                   help="window sizes, e.g. --windows 16 32 64 (or 16,32,64)")
     p.add_argument("--stride", type=_strides, default=None,
                    help="window stride: N for all, or 16:8,32:16,64:32 (default: half a window)")
     p.add_argument("--no-tail-window", dest="tail_window", action="store_false",
                    help="do not add the window that ends on the last frame")
     p.add_argument("--reverse", action="store_true", help="add reverse-order copies (train only)")
-    p.add_argument("--min-displacement", type=float, default=d.min_displacement)
-    p.add_argument("--max-displacement", type=float, default=d.max_displacement)
+    p.add_argument("--displacement-mode", choices=DISPLACEMENT_MODES, default=d.displacement_mode,
+                   help="what the displacement bounds measure: from_first = max vertex distance "
+                        "from the window's first frame (default), consecutive = max step "
+                        "between consecutive frames")
+    p.add_argument("--min-displacement", type=float, default=d.min_displacement,
+                   help="drop windows below this displacement (normalised units)")
+    p.add_argument("--max-displacement", type=float, default=d.max_displacement,
+                   help="drop windows above this displacement (normalised units)")
     p.add_argument("--max-face-vertex-ratio", type=float, default=d.max_face_vertex_ratio)
-    p.add_argument("--subsets", type=_ints, default=d.subset_max_vertices,
-                   help="max-vertex subsets, e.g. 4096,8192,50000")
+    p.add_argument("--subsets", type=_ints, nargs="+", default=d.subset_max_vertices,
+                   help="max-vertex subsets, e.g. --subsets 4096 8192 50000 (or 4096,8192)")
     p.add_argument("--exclusive-subsets", dest="cumulative_subsets", action="store_false",
                    help="each mesh only in the smallest subset it fits (default: cumulative)")
     p.add_argument("--float16", action="store_true", help="store vertices as float16")
@@ -74,32 +96,55 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    # intermixed: inputs may also come after options (`DIR --out O DIR2`)
+    args = parser.parse_intermixed_args(argv)
     from data_prep.pipeline import prepare
+    from data_prep.synthetic import synthetic_sources
 
     if args.task_index is not None and not args.num_tasks:
-        print("--task-index needs --num-tasks", file=sys.stderr)
+        print("amm-prep: error: --task-index needs --num-tasks", file=sys.stderr)
+        return 2
+    if args.synthetic < 0:
+        print("amm-prep: error: --synthetic must be >= 0", file=sys.stderr)
+        return 2
+    if not args.inputs and not args.synthetic:
+        print("amm-prep: error: no inputs (give files/folders/globs and/or --synthetic K)",
+              file=sys.stderr)
+        return 2
+    try:
+        options = dict(
+            fps=args.fps, min_frames=args.min_frames, max_frames=args.max_frames,
+            windows=_flat(args.windows), strides=args.stride, tail_window=args.tail_window,
+            reverse=args.reverse, displacement_mode=args.displacement_mode,
+            min_displacement=args.min_displacement, max_displacement=args.max_displacement,
+            max_face_vertex_ratio=args.max_face_vertex_ratio,
+            subset_max_vertices=_flat(args.subsets), cumulative_subsets=args.cumulative_subsets,
+            vertex_dtype="float16" if args.float16 else "float32",
+            val_fraction=args.val_fraction, test_fraction=args.test_fraction,
+            min_val_sources=args.min_val_sources, min_test_sources=args.min_test_sources,
+            val_sources=args.val_sources, test_sources=args.test_sources,
+            identity_regex=args.identity_regex, shard_max_samples=args.shard_max_samples,
+            shard_max_bytes=int(args.shard_max_mb * 2**20))
+        PrepConfig(**options)  # option errors are usage errors, before any work
+    except ValueError as e:
+        print(f"amm-prep: error: {e}", file=sys.stderr)
         return 2
     summary = prepare(
         args.inputs, args.out, jobs=args.jobs, captions=args.captions,
         progress=not args.quiet and sys.stderr.isatty(), task_index=args.task_index,
         num_tasks=args.num_tasks, force=args.force,
-        fps=args.fps, min_frames=args.min_frames, max_frames=args.max_frames,
-        windows=tuple(args.windows), strides=args.stride, tail_window=args.tail_window,
-        reverse=args.reverse, min_displacement=args.min_displacement,
-        max_displacement=args.max_displacement,
-        max_face_vertex_ratio=args.max_face_vertex_ratio,
-        subset_max_vertices=tuple(args.subsets), cumulative_subsets=args.cumulative_subsets,
-        vertex_dtype="float16" if args.float16 else "float32",
-        val_fraction=args.val_fraction, test_fraction=args.test_fraction,
-        min_val_sources=args.min_val_sources, min_test_sources=args.min_test_sources,
-        val_sources=args.val_sources, test_sources=args.test_sources,
-        identity_regex=args.identity_regex, shard_max_samples=args.shard_max_samples,
-        shard_max_bytes=int(args.shard_max_mb * 2**20))
+        sources=synthetic_sources(args.synthetic, args.synthetic_seed) if args.synthetic else None,
+        **options)
     if args.json:
         print(json.dumps(summary, indent=1))
     elif not args.quiet:
         print_summary(summary)
+    if args.task_index is None and not summary.get("samples_written"):
+        print(f"amm-prep: nothing accepted: no sample written to {args.out} "
+              f"({summary['rejected_sources']} inputs rejected; the reasons are in "
+              f"{args.out}/prep_summary.json)", file=sys.stderr)
+        return 1
     return 0
 
 

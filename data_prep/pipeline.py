@@ -37,7 +37,7 @@ CACHE_DIR = "_work"
 SUMMARY_NAME = "prep_summary.json"
 SPLITS_NAME = "splits.json"
 # bump when the staging code changes what a source turns into (invalidates caches)
-STAGE_VERSION = 1
+STAGE_VERSION = 2
 MAX_KEY_BASE = 80
 
 
@@ -217,6 +217,7 @@ def stage_source(spec: SourceSpec, cfg: PrepConfig, cache_dir: Path) -> dict:
                     "clip": ci, "start": w.start, "T": w.frames, "reversed": w.reversed,
                     "center": [float(c) for c in w.center], "scale": float(w.scale),
                     "max_step": round(w.max_step, 6),
+                    "max_from_first": round(w.max_from_first, 6),
                     "vertices": put(_npy_bytes(w.vertices)),
                 })
             for reason, count in clip.filtered.items():
@@ -349,7 +350,8 @@ def assemble(out_dir: Path, records: list[dict], cfg: PrepConfig, captions: Capt
                                            clip["caption"]),
                 "center": s["center"], "scale": s["scale"], "licence": clip["licence"],
                 "synthetic": bool(clip["synthetic"]), "split": split,
-                "max_step": s["max_step"], "clip_frames": clip["frames"],
+                "max_step": s["max_step"], "max_from_first": s["max_from_first"],
+                "clip_frames": clip["frames"],
             }
             for t in targets:
                 if s["key"] in keys_seen[t]:

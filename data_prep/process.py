@@ -17,6 +17,9 @@ from data_prep.schema import SUBSET_MAX_VERTICES, WINDOW_FRAMES
 from data_prep.types import AnimatedMesh
 
 
+DISPLACEMENT_MODES = ("from_first", "consecutive")
+
+
 class Rejected(ValueError):
     """A clip that yields no training data; str(e) is the reason."""
 
@@ -31,7 +34,13 @@ class PrepConfig:
     strides: dict[int, int] | None = None
     tail_window: bool = True  # also take the window that ends on the last frame
     reverse: bool = False  # add reverse-order copies (train split only)
-    min_displacement: float = 0.01  # max inter-frame vertex step, normalised units
+    # bounds on the window's displacement, normalised units; what is measured is set by
+    # displacement_mode: "from_first" = max_t,i |v_t,i - v_0,i| (frame-rate independent:
+    # < 0.01 is effectively static, > 1.0 = more than the unit cube, an exploding or
+    # teleporting sequence), "consecutive" = largest step between consecutive frames
+    # (depends on the frame rate; rejects slow real clips at 30 fps)
+    displacement_mode: str = "from_first"
+    min_displacement: float = 0.01
     max_displacement: float = 1.0
     static_eps: float = 1e-5  # a window whose frames all lie within this of frame 0 is static
     max_face_vertex_ratio: float = 2.5
@@ -48,6 +57,11 @@ class PrepConfig:
     identity_regex: str = ""  # a regex with one group that extracts the identity from a source id
     shard_max_samples: int = 1000
     shard_max_bytes: int = 1 << 30
+
+    def __post_init__(self):
+        if self.displacement_mode not in DISPLACEMENT_MODES:
+            raise ValueError(f"displacement_mode must be one of {DISPLACEMENT_MODES}, "
+                             f"got {self.displacement_mode!r}")
 
     def stride(self, window: int) -> int:
         if self.strides and window in self.strides:
@@ -83,6 +97,7 @@ class Window:
     center: np.ndarray  # (3,)
     scale: float
     max_step: float  # max inter-frame vertex displacement, normalised units
+    max_from_first: float  # max vertex distance from the window's first frame
 
 
 @dataclass
@@ -171,6 +186,20 @@ def max_step_displacement(vertices: np.ndarray) -> float:
     return float(np.sqrt((step * step).sum(-1)).max())
 
 
+def max_displacement_from_first(vertices: np.ndarray) -> float:
+    """Largest distance any vertex gets from its position in the first frame."""
+    d = vertices - vertices[:1]
+    return float(np.sqrt((d * d).sum(-1)).max())
+
+
+def window_displacement(vertices: np.ndarray, mode: str) -> float:
+    if mode == "consecutive":
+        return max_step_displacement(vertices)
+    if mode == "from_first":
+        return max_displacement_from_first(vertices)
+    raise ValueError(f"unknown displacement_mode {mode!r}")
+
+
 def window_starts(num_frames: int, window: int, stride: int, tail: bool = True) -> list[int]:
     if num_frames < window:
         return []
@@ -225,18 +254,21 @@ def iter_windows(clip: CleanClip, cfg: PrepConfig) -> Iterator[Window]:
                     key = f"{reason} ({size}f)"
                     clip.filtered[key] = clip.filtered.get(key, 0) + 1
                     continue
-                yield Window(start, size, rev, v, center, scale, max_step_displacement(v))
+                yield Window(start, size, rev, v, center, scale, max_step_displacement(v),
+                             max_displacement_from_first(v))
 
 
 def window_filter(v: np.ndarray, cfg: PrepConfig) -> str:
     """'' when the normalised window passes, else a short reason."""
     if np.abs(v - v[:1]).max() <= cfg.static_eps:
         return "static window"
-    step = max_step_displacement(v)
-    if step < cfg.min_displacement:
-        return f"max inter-frame displacement < {cfg.min_displacement}"
-    if step > cfg.max_displacement:
-        return f"max inter-frame displacement > {cfg.max_displacement}"
+    what = ("max inter-frame displacement" if cfg.displacement_mode == "consecutive"
+            else "max displacement from first frame")
+    d = window_displacement(v, cfg.displacement_mode)
+    if d < cfg.min_displacement:
+        return f"{what} < {cfg.min_displacement}"
+    if d > cfg.max_displacement:
+        return f"{what} > {cfg.max_displacement}"
     return ""
 
 

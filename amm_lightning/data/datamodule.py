@@ -29,7 +29,9 @@ from amm_lightning.data.curriculum import Stage, StagePosition, parse_stages, st
 from amm_lightning.data.pipeline import MeshStream, StreamSpec
 from amm_lightning.data.sources import resolve_shards
 
-DEFAULT_VERTEX_BUCKETS = (512, 1024, 2048, 4096, 8192)
+# sqrt(2)-spaced edges: on the demo data a batch pads 6-10% of its vertex slots, where
+# octave edges (512/1024/...) padded 23-30% (bench/loader_bench.py)
+DEFAULT_VERTEX_BUCKETS = (64, 128, 256, 512, 768, 1024, 1536, 2048, 3072, 4096, 6144, 8192)
 
 
 def _plain(x: Any) -> Any:

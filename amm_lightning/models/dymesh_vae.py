@@ -98,7 +98,7 @@ class DyMeshVAEFlex(nn.Module):
         gamma: float = 0.5,
         gamma_learnable: bool = False,
         plta_impl: str = "auto",
-        plta_block: int = 256,
+        plta_block: int = 512,
         plta_skip_far: bool = True,
         plta_dense_max_elems: int = 1 << 25,
         fps_ratio: float = 0.125,

@@ -39,13 +39,16 @@ class LatentStatsCallback(pl.Callback):
         self.last_written: tuple[Path, Path] | None = None
 
     def _dataloader(self, trainer: pl.Trainer):
+        """The stream to encode, or None. Decided from the configuration only, so every rank
+        decides the same (a rank that skipped would leave the others in the gather)."""
         dm = trainer.datamodule
         if dm is not None and hasattr(dm, f"{self.stream}_dataloader"):
-            return getattr(dm, f"{self.stream}_dataloader")()
-        loaders = trainer.val_dataloaders if self.stream == "val" else trainer.train_dataloader
-        if isinstance(loaders, (list, tuple)):
-            loaders = loaders[0] if loaders else None
-        return loaders
+            loader = getattr(dm, f"{self.stream}_dataloader")()
+        else:
+            loader = trainer.val_dataloaders if self.stream == "val" else trainer.train_dataloader
+        if isinstance(loader, (list, tuple)):  # Lightning allows several loaders: take the first
+            loader = loader[0] if loader else None
+        return loader
 
     def _out_dir(self, trainer: pl.Trainer) -> Path:
         if self.dirpath:

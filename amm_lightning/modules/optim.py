@@ -28,15 +28,23 @@ def warmup_cosine(
     warmup_steps: int = 1000,
     total_steps: int | None = None,
     min_lr_ratio: float = 0.0,
+    cycle_steps: int | None = None,
 ) -> LambdaLR:
-    """LambdaLR with linear warmup and cosine decay (see warmup_cosine_factor)."""
+    """LambdaLR with linear warmup and cosine decay (see warmup_cosine_factor).
+
+    cycle_steps: restart warmup + cosine every cycle_steps optimizer steps (e.g. once per
+    curriculum stage, ``${data.steps_per_stage}``); None = one cycle over total_steps."""
     if total_steps is None or total_steps <= 0:
         raise ValueError("warmup_cosine needs total_steps > 0 (the module fills it in from the trainer)")
-    warmup_steps = int(min(warmup_steps, total_steps))
-    return LambdaLR(
-        optimizer,
-        lambda step: warmup_cosine_factor(step, warmup_steps, int(total_steps), float(min_lr_ratio)),
-    )
+    length = int(cycle_steps) if cycle_steps else int(total_steps)
+    warmup_steps = int(min(warmup_steps, length))
+
+    def factor(step: int) -> float:
+        # one cycle: held at min_lr_ratio after total_steps; cycles: restart every length
+        return warmup_cosine_factor(step % length if cycle_steps else step, warmup_steps, length,
+                                    float(min_lr_ratio))
+
+    return LambdaLR(optimizer, factor)
 
 
 def constant_with_warmup(optimizer: Optimizer, warmup_steps: int = 1000, total_steps: int | None = None) -> LambdaLR:

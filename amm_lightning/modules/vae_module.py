@@ -120,7 +120,7 @@ class VAELitModule(pl.LightningModule):
         losses = self.losses(batch, out)
         loss = losses["loss"]
         # A non-finite loss anywhere zeroes the step on EVERY rank: skipping on one rank only
-        # leaves the others waiting in the gradient all-reduce (DESIGN sec. 9). The stand-in
+        # leaves the others waiting in the gradient all-reduce (DESIGN sec. 9). The replacement
         # loss touches every trainable parameter with gradient 0, so DDP's reducer is
         # satisfied and no NaN flows back through the network.
         if _any_rank_true(not bool(torch.isfinite(loss)), loss.device):

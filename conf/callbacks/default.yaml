@@ -3,4 +3,5 @@ defaults:
   - lr_monitor
   - model_summary
   - progress_bar
+  - curriculum
   - _self_

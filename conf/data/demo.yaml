@@ -8,7 +8,6 @@ steps_per_stage: null
 batch_size: 4
 stages:
   - {name: 16f, frames: 16, train: DM_4096v_16f_train, val: DM_4096v_16f_val, test: DM_4096v_16f_test}
-vertex_buckets: [256, 512, 1024, 2048, 4096]
 max_vertices: 4096
 epoch_steps: 50
 num_workers: 0

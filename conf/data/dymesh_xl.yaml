@@ -12,7 +12,7 @@ stages:
   - {name: 16f, frames: 16, train: DM_8192v_16f_train, val: DM_8192v_16f_val, test: DM_8192v_16f_test}
   - {name: 32f, frames: 32, train: DM_8192v_32f_train, val: DM_8192v_32f_val, test: DM_8192v_32f_test}
   - {name: 64f, frames: 64, train: DM_8192v_64f_train, val: DM_8192v_64f_val, test: DM_8192v_64f_test}
-vertex_buckets: [512, 1024, 2048, 4096, 8192]
+vertex_buckets: [64, 128, 256, 512, 768, 1024, 1536, 2048, 3072, 4096, 6144, 8192]  # sqrt(2) steps: ~8% padded slots
 max_vertices: 8192
 epoch_steps: 1000       # loader rebuild interval; also cut at stage boundaries
 num_workers: 8

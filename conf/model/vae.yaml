@@ -34,6 +34,7 @@ scheduler:
   warmup_steps: 1000
   total_steps: null        # null: the trainer's step budget (trainer.max_steps)
   min_lr_ratio: 0.1
+  cycle_steps: null        # e.g. ${data.steps_per_stage}: warmup + cosine again every curriculum stage
 
 kl_weight: 1.0e-6
 ema_decay: 0.999           # null or 0 turns EMA off

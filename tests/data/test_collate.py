@@ -4,8 +4,7 @@ import torch
 
 from amm_lightning.data.bucketing import Bucketer, vertex_bucket
 from amm_lightning.data.collate import LoaderSample, collate_samples
-from amm_lightning.data.mesh_features import (MeshTopology, TopologyCache, one_ring_edges_fast,
-                                              vertex_normals_fast)
+from amm_lightning.data.mesh_features import MeshTopology, TopologyCache
 from amm_lightning.geometry import one_ring_edges, vertex_normals_np
 from mesh_shards import animated_sample, grid_mesh
 
@@ -14,27 +13,44 @@ def _sample(n, t, seed, key):
     _, verts, faces, meta = animated_sample(n, t, np.random.default_rng(seed), key)
     chunks = -(-t // 16)
     return LoaderSample(key=key, vertices=verts, faces=faces,
-                        edges=one_ring_edges_fast(faces, verts.shape[1]),
-                        normals=vertex_normals_fast(verts[0], faces), caption=meta["caption"],
+                        edges=one_ring_edges(faces, verts.shape[1]),
+                        normals=vertex_normals_np(verts[0], faces), caption=meta["caption"],
                         center=np.asarray(meta["center"], np.float32), scale=meta["scale"],
                         num_chunks=chunks)
 
 
+def _edges_brute(faces, n):
+    pairs = {(int(a), int(b)) for f in faces if (f >= 0).all() for a in f for b in f if a != b}
+    return np.array(sorted(pairs), dtype=np.int64).T.reshape(2, -1)
+
+
+def _normals_brute(v, faces):
+    out = np.zeros((len(v), 3))
+    for f in faces:
+        if (f < 0).any():
+            continue
+        n = np.cross(v[f[1]] - v[f[0]], v[f[2]] - v[f[0]])  # |n| = 2 * area
+        for i in f:
+            out[i] += n
+    norm = np.linalg.norm(out, axis=1, keepdims=True)
+    return np.where(norm > 0, out / np.where(norm > 0, norm, 1), 0)
+
+
 @pytest.mark.parametrize("nx,ny", [(2, 2), (5, 7), (40, 33)])
-def test_fast_features_match_geometry(nx, ny):
+def test_features_match_brute_force(nx, ny):
     v, f = grid_mesh(nx, ny)
     rng = np.random.default_rng(nx)
     perm = rng.permutation(len(v))
     f = perm[f]  # scramble vertex order
     v = v[np.argsort(perm)] + rng.normal(0, 0.01, v.shape).astype(np.float32)
-    np.testing.assert_array_equal(one_ring_edges_fast(f, len(v)), one_ring_edges(f, len(v)))
+    np.testing.assert_array_equal(one_ring_edges(f, len(v)), _edges_brute(f, len(v)))
     # an isolated vertex and -1 padding rows
     fp = np.concatenate([f, -np.ones((2, 3), np.int64)])
-    np.testing.assert_array_equal(one_ring_edges_fast(fp, len(v) + 1), one_ring_edges(fp, len(v) + 1))
-    np.testing.assert_allclose(vertex_normals_fast(v, f), vertex_normals_np(v, f), atol=1e-6)
+    np.testing.assert_array_equal(one_ring_edges(fp, len(v) + 1), _edges_brute(fp, len(v) + 1))
+    np.testing.assert_allclose(vertex_normals_np(v, f), _normals_brute(v, f), atol=1e-5)
     topo = MeshTopology(f, len(v))
-    np.testing.assert_array_equal(topo.edges, one_ring_edges(f, len(v)))
-    np.testing.assert_allclose(topo.normals(v), vertex_normals_np(v, f), atol=1e-5)
+    np.testing.assert_array_equal(topo.edges, _edges_brute(f, len(v)))
+    np.testing.assert_allclose(topo.normals(v), _normals_brute(v, f), atol=1e-5)
 
 
 def test_topology_cache_lru():

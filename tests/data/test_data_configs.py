@@ -1,7 +1,6 @@
 """conf/data/*.yaml compose under the primary config and instantiate a MeshDataModule
 (shards are only resolved at setup, so no data is needed here)."""
 
-import shutil
 from pathlib import Path
 
 import hydra
@@ -17,14 +16,7 @@ OPTIONS = sorted(p.stem for p in (CONF / "data").glob("*.yaml"))
 def _data_cfg(option, tmp_path, extra=()):
     GlobalHydra.instance().clear()
     overrides = [f"data={option}", f"hydra.run.dir={tmp_path}", *extra]
-    conf = CONF
-    if not (CONF / "model" / "vae_tiny.yaml").is_file():
-        # only the data group is under test: stub the model config until it lands
-        conf = tmp_path / "conf"
-        shutil.copytree(CONF, conf, dirs_exist_ok=True)
-        (conf / "model").mkdir(exist_ok=True)
-        (conf / "model" / "vae_tiny.yaml").write_text("{}\n")
-    with initialize_config_dir(config_dir=str(conf), version_base="1.3"):
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
         cfg = compose("train", overrides=overrides, return_hydra_config=True)
     HydraConfig.instance().set_config(cfg)
     return cfg

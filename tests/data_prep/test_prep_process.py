@@ -4,8 +4,10 @@ import numpy as np
 import pytest
 
 from data_prep.pipeline import assign_splits
-from data_prep.process import (PrepConfig, Rejected, clean_clip, clean_faces, iter_windows,
-                               normalise, subsets_for, weld, window_starts)
+from data_prep.process import (DISPLACEMENT_MODES, PrepConfig, Rejected, clean_clip, clean_faces,
+                               iter_windows, max_displacement_from_first, max_step_displacement,
+                               normalise, subsets_for, weld, window_displacement, window_starts)
+from data_prep.readers import read_any
 from data_prep.types import AnimatedMesh
 
 
@@ -90,16 +92,65 @@ def test_displacement_filters_and_reverse_copies():
     rev = [w for w in windows if w.reversed and w.start == fwd.start][0]
     np.testing.assert_allclose(rev.vertices * rev.scale + rev.center,
                                (fwd.vertices * fwd.scale + fwd.center)[::-1], atol=1e-5)
-    slow = clean_clip(_mesh(_sheet(t=40, amp=0.003)[0], f), PrepConfig())
-    assert list(iter_windows(slow, PrepConfig())) == []
-    assert any("< 0.01" in k for k in slow.filtered)
+    # a wobble far below 1% of the box is effectively static in either mode
+    for mode in DISPLACEMENT_MODES:
+        slow = clean_clip(_mesh(_sheet(t=40, amp=0.0003)[0], f), PrepConfig())
+        assert list(iter_windows(slow, PrepConfig(displacement_mode=mode))) == []
+        assert any("< 0.01" in k for k in slow.filtered)
     jumpy = v.copy()
     # a vertex flying across the whole box between frames 20 and 21 (a glitch)
     jumpy[20, 0], jumpy[21, 0] = [10, 10, 10], [-10, -10, -10]
-    clip = clean_clip(_mesh(jumpy, f), PrepConfig(windows=(16,)))
-    kept = [w.start for w in iter_windows(clip, PrepConfig(windows=(16,)))]
+    cfg = PrepConfig(windows=(16,), displacement_mode="consecutive")
+    clip = clean_clip(_mesh(jumpy, f), cfg)
+    kept = [w.start for w in iter_windows(clip, cfg)]
     assert kept and all(s + 16 <= 21 or s > 20 for s in kept)
-    assert any("> 1.0" in k for k in clip.filtered)
+    assert any("inter-frame displacement > 1.0" in k for k in clip.filtered)
+
+
+def test_displacement_is_measured_from_the_first_frame_by_default():
+    v = np.zeros((5, 2, 3), np.float32)
+    v[:, 1, 0] = [0.0, 0.1, 0.2, 0.3, 0.4]  # steady drift: small steps, large total
+    assert PrepConfig().displacement_mode == "from_first"
+    assert max_displacement_from_first(v) == pytest.approx(0.4)
+    assert max_step_displacement(v) == pytest.approx(0.1)
+    assert window_displacement(v, "from_first") == pytest.approx(0.4)
+    assert window_displacement(v, "consecutive") == pytest.approx(0.1)
+    with pytest.raises(ValueError, match="displacement_mode"):
+        PrepConfig(displacement_mode="per_frame")
+
+
+def test_exploding_sequence_is_rejected_by_the_upper_bound():
+    # from frame 12 the sheet bursts: every vertex teleports to a random other vertex's
+    # place (a scrambled sequence), so vertices near one corner land near the opposite one,
+    # further than the whole cube (> 1.0) from frame 0. (A pure outward explosion from a
+    # compact start cannot exceed sqrt(3)/2 once the window is fitted into the cube; the
+    # upper bound catches vertices that cross it.)
+    v, f = _sheet(t=40, amp=0.2)
+    rng = np.random.default_rng(0)
+    exploding = v.copy()
+    for t in range(12, 40):
+        exploding[t] = v[t][rng.permutation(v.shape[1])]
+    cfg = PrepConfig(windows=(16, 32))
+    clip = clean_clip(_mesh(exploding, f), cfg)
+    assert list(iter_windows(clip, cfg)) == []
+    assert any(k.startswith("max displacement from first frame > 1.0") for k in clip.filtered)
+    calm = clean_clip(_mesh(v, f), cfg)
+    assert len(list(iter_windows(calm, cfg))) == len(window_starts(40, 16, 8)) + len(
+        window_starts(40, 32, 16))
+
+
+def test_slow_real_clip_passes_from_first_and_fails_consecutive(real_data_dir):
+    # RiggedFigure walks at 30 fps with per-frame steps of ~0.007 of the box, but the limbs
+    # move ~0.1 over a 16-frame window: real motion the consecutive measure throws away
+    mesh = read_any(real_data_dir / "RiggedFigure.glb")[0]
+    default = PrepConfig(windows=(16, 32))
+    kept = list(iter_windows(clean_clip(mesh, default), default))
+    assert kept and all(0.01 <= w.max_from_first <= 1.0 for w in kept)
+    assert all(w.max_step < 0.01 for w in kept)
+    consecutive = PrepConfig(windows=(16, 32), displacement_mode="consecutive")
+    clip = clean_clip(mesh, consecutive)
+    assert list(iter_windows(clip, consecutive)) == []
+    assert any("inter-frame displacement < 0.01" in k for k in clip.filtered)
 
 
 def test_subsets_cumulative_and_exclusive():

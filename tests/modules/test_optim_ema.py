@@ -37,6 +37,19 @@ def test_warmup_cosine_lambda_lr_steps_lr():
         warmup_cosine(opt, total_steps=None)
 
 
+def test_warmup_cosine_restarts_per_cycle():
+    p = nn.Parameter(torch.zeros(1))
+    opt = torch.optim.SGD([p], lr=1.0)
+    sched = warmup_cosine(opt, warmup_steps=2, total_steps=30, cycle_steps=10)
+    lrs = []
+    for _ in range(30):
+        lrs.append(opt.param_groups[0]["lr"])
+        opt.step()
+        sched.step()
+    assert lrs[:10] == pytest.approx(lrs[10:20]) and lrs[10:20] == pytest.approx(lrs[20:])
+    assert lrs[0] == pytest.approx(0.5) and lrs[2] == pytest.approx(1.0)
+
+
 def test_ema_update_matches_formula_and_swap_restores():
     net = nn.Linear(3, 2)
     ema = EMA(decay=0.9)

@@ -1,0 +1,2 @@
+curriculum:
+  _target_: amm_lightning.data.curriculum.CurriculumCallback
