@@ -6,6 +6,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 # CPU wheel here; on a GPU cluster use e.g. TORCH="torch==2.13.0 --index-url <cuda wheel index>"
 TORCH  ?= torch==2.13.0
+CONSTRAINTS ?= -c constraints.txt
 REAL_DATA ?= ../shared/data/real
 DEMO_DATA ?= data/demo
 DEMO_STEPS ?= 300
@@ -16,7 +17,7 @@ $(BIN)/.installed: pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q $(TORCH)
-	$(BIN)/python -m pip install -q -c constraints.txt -e '.[dev]'
+	$(BIN)/python -m pip install -q $(CONSTRAINTS) -e '.[dev]'
 	touch $@
 
 venv: $(BIN)/.installed

@@ -214,3 +214,75 @@ def test_cli_with_float16_and_reverse(tmp_path, bad_dir, capsys):
     starts = sorted((s.meta["start"], s.meta["reversed"]) for s in samples)
     assert starts == sorted([(s, r) for s in range(0, 25, 4) for r in (False, True)])
     assert manifest["prep_config"]["vertex_dtype"] == "float16"
+
+
+def test_displacement_mode_is_in_the_manifest_and_the_cache_key(tmp_path):
+    sources = synthetic_sources(3, seed=5)
+    first = prepare([], tmp_path, sources=sources, windows=(16,), subset_max_vertices=(4096,))
+    manifest = json.loads((tmp_path / "DM_4096v_16f_train" / "manifest.json").read_text())
+    assert manifest["prep_config"]["displacement_mode"] == "from_first"
+    assert first["skipped_finished"] == 0
+    # another measure means other windows: every source is staged again
+    other = prepare([], tmp_path, sources=sources, windows=(16,), subset_max_vertices=(4096,),
+                    displacement_mode="consecutive")
+    assert other["skipped_finished"] == 0
+    manifest = json.loads((tmp_path / "DM_4096v_16f_train" / "manifest.json").read_text())
+    assert manifest["prep_config"]["displacement_mode"] == "consecutive"
+    again = prepare([], tmp_path, sources=sources, windows=(16,), subset_max_vertices=(4096,),
+                    displacement_mode="consecutive")
+    assert again["skipped_finished"] == 3
+
+
+def _all_samples(out):
+    samples = []
+    for folder in sorted(out.glob("DM_*")):
+        samples += read_subset(out, folder.name)[1]
+    return samples
+
+
+def test_cli_one_run_mixes_real_and_synthetic_clips(tmp_path, real_data_dir, capsys):
+    out = tmp_path / "demo"
+    rc = cli_main([str(real_data_dir / "RiggedFigure.glb"), "--synthetic", "4",
+                   "--synthetic-seed", "0", "--out", str(out), "--windows", "16", "32",
+                   "--subsets", "4096", str(real_data_dir / "static"), "-q"])
+    assert rc == 0  # the static meshes are rejected, the run still succeeds
+    summary = json.loads((out / "prep_summary.json").read_text())
+    assert summary["sources"] == 4 + 1 + 2
+    assert {e["source"] for e in summary["rejected"]} >= {"static/alien.glb", "static/dragon.glb"}
+    assert sorted(p.name.split("_")[2] for p in out.glob("DM_*_train")) == ["16f", "32f"]
+    assert all(p.name.startswith("DM_4096v_") for p in out.glob("DM_*"))
+    samples = _all_samples(out)
+    sources = {s.meta["source"]: s.meta["synthetic"] for s in samples}
+    assert sources.pop("RiggedFigure.glb") is False
+    assert sources and all(sources.values())
+    assert all(k.startswith("synthetic/s0/") for k in sources)
+    assert {s.meta["T"] for s in samples} == {16, 32}
+
+
+def test_cli_exit_codes_and_list_spellings(tmp_path, real_data_dir, capsys):
+    # nothing accepted -> 1, with the reason on stderr
+    rc = cli_main([str(real_data_dir / "static"), "--out", str(tmp_path / "none"), "-q"])
+    assert rc == 1
+    assert "nothing accepted" in capsys.readouterr().err
+    # usage errors -> 2
+    assert cli_main(["--out", str(tmp_path / "u1")]) == 2
+    assert cli_main(["x", "--out", str(tmp_path / "u2"), "--task-index", "0"]) == 2
+    assert cli_main(["--synthetic", "-1", "--out", str(tmp_path / "u3")]) == 2
+    assert cli_main(["x", "--out", str(tmp_path / "u4"), "--windows", "16", "--min-frames",
+                     "16", "--displacement-mode", "consecutive", "--fps", "30",
+                     "--subsets", "4096", "--max-frames", "200", "--stride", "8",
+                     "--val-fraction", "0.1", "--shard-max-mb", "1", "--no-tail-window",
+                     "--json"]) == 1  # a missing input is a rejection, not a usage error
+    for bad in (["--windows", "16", "abc"], ["--displacement-mode", "per_frame"]):
+        with pytest.raises(SystemExit) as e:
+            cli_main(["--synthetic", "1", "--out", str(tmp_path / "u5"), *bad])
+        assert e.value.code == 2
+    capsys.readouterr()
+    # comma and space separated lists mean the same
+    from data_prep.cli import build_parser, _flat
+    a = build_parser().parse_intermixed_args(["--out", "o", "--windows", "16", "32",
+                                              "--subsets", "4096,8192"])
+    b = build_parser().parse_intermixed_args(["--out", "o", "--windows", "16,32",
+                                              "--subsets", "4096", "8192"])
+    assert _flat(a.windows) == _flat(b.windows) == (16, 32)
+    assert _flat(a.subsets) == _flat(b.subsets) == (4096, 8192)
