@@ -7,7 +7,8 @@ Bundle layout::
     model.safetensors     network weights (EMA-averaged when the run kept an EMA)
     config.json           {"net": {"_target_": ..., kwargs}, "source_checkpoint", "global_step",
                            "ema": bool, "format_version"}
-    latent_stats.json     per-channel latent mean/std for SGTT (copied when the run wrote one)
+    latent_stats.json     per-channel latent mean/std for SGTT (+ .safetensors, float64),
+                          copied when the run wrote them
 
 The network config comes from the run folder's ``config_resolved.yaml`` (written by train.py);
 the checkpoint itself is read with ``torch.load(weights_only=True)``.
@@ -81,9 +82,12 @@ def export_bundle(ckpt_path: str | Path, out_dir: str | Path, config_path: str |
         "source_checkpoint": str(ckpt_path.resolve()),
     }
     (out / CONFIG_NAME).write_text(json.dumps(meta, indent=2))
-    for cand in (ckpt_path.parent / LATENT_STATS_NAME, ckpt_path.parent.parent / LATENT_STATS_NAME):
-        if cand.is_file():
-            shutil.copyfile(cand, out / LATENT_STATS_NAME)
+    # LatentStatsCallback writes the stats into the checkpoint folder
+    for folder in (ckpt_path.parent, ckpt_path.parent.parent):
+        if (folder / LATENT_STATS_NAME).is_file():
+            for name in (LATENT_STATS_NAME, LATENT_STATS_NAME.replace(".json", ".safetensors")):
+                if (folder / name).is_file():
+                    shutil.copyfile(folder / name, out / name)
             break
     return out
 

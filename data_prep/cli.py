@@ -14,7 +14,13 @@ from data_prep.process import DISPLACEMENT_MODES, PrepConfig
 
 
 def _ints(text: str) -> tuple[int, ...]:
-    return tuple(int(x) for x in text.replace(",", " ").split())
+    try:
+        return tuple(int(x) for x in text.replace(",", " ").split())
+    except ValueError:
+        # nargs="+" swallows a following input path: say how to avoid that
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not an integer (put inputs before --windows/--subsets, or write "
+            f"the list with commas: 16,32)") from None
 
 
 def _flat(groups) -> tuple[int, ...]:

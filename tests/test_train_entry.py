@@ -77,6 +77,8 @@ def test_resume_continues_and_exports(repo_root, data_root, tmp_path):
     assert (bundle / "model.safetensors").is_file()
     net, meta = load_bundle(bundle)
     assert meta["ema"] and meta["global_step"] == 6
+    stats = meta["latent_stats"]  # written by LatentStatsCallback, copied by export
+    assert len(stats["traj"]["mean"]) == 32 and all(s >= 0 for s in stats["traj"]["std"])
     shadow = ckpt["ema_state_dict"]["shadow"]
     for name, p in net.named_parameters():
         torch.testing.assert_close(p.detach(), shadow[name].to(p.dtype))

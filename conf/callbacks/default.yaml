@@ -4,4 +4,5 @@ defaults:
   - model_summary
   - progress_bar
   - curriculum
+  - latent_stats
   - _self_

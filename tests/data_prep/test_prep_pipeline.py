@@ -243,12 +243,12 @@ def _all_samples(out):
 def test_cli_one_run_mixes_real_and_synthetic_clips(tmp_path, real_data_dir, capsys):
     out = tmp_path / "demo"
     rc = cli_main([str(real_data_dir / "RiggedFigure.glb"), "--synthetic", "4",
-                   "--synthetic-seed", "0", "--out", str(out), "--windows", "16", "32",
-                   "--subsets", "4096", str(real_data_dir / "static"), "-q"])
+                   "--synthetic-seed", "0", "--out", str(out), str(real_data_dir / "static"),
+                   "--windows", "16", "32", "--subsets", "4096", "-q"])
     assert rc == 0  # the static meshes are rejected, the run still succeeds
     summary = json.loads((out / "prep_summary.json").read_text())
     assert summary["sources"] == 4 + 1 + 2
-    assert {e["source"] for e in summary["rejected"]} >= {"static/alien.glb", "static/dragon.glb"}
+    assert {e["source"] for e in summary["rejected"]} == {"alien.glb", "dragon.glb"}
     assert sorted(p.name.split("_")[2] for p in out.glob("DM_*_train")) == ["16f", "32f"]
     assert all(p.name.startswith("DM_4096v_") for p in out.glob("DM_*"))
     samples = _all_samples(out)
@@ -277,7 +277,7 @@ def test_cli_exit_codes_and_list_spellings(tmp_path, real_data_dir, capsys):
         with pytest.raises(SystemExit) as e:
             cli_main(["--synthetic", "1", "--out", str(tmp_path / "u5"), *bad])
         assert e.value.code == 2
-    capsys.readouterr()
+    assert "not an integer (put inputs before" in capsys.readouterr().err
     # comma and space separated lists mean the same
     from data_prep.cli import build_parser, _flat
     a = build_parser().parse_intermixed_args(["--out", "o", "--windows", "16", "32",
