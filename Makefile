@@ -10,6 +10,7 @@ CONSTRAINTS ?= -c constraints.txt
 REAL_DATA ?= ../shared/data/real
 DEMO_DATA ?= data/demo
 DEMO_STEPS ?= 300
+DEMO_CLIPS ?= 120
 
 .PHONY: venv test demo demo-data clean-demo
 
@@ -25,9 +26,10 @@ venv: $(BIN)/.installed
 test: venv
 	$(BIN)/python -m pytest -q
 
+# real sample files (when present) + procedural clips, 16/32-frame windows, <= 4096 vertices
 $(DEMO_DATA)/.done: | venv
-	$(BIN)/python -m data_prep.synthetic --out $(DEMO_DATA)/synthetic_raw --clips 120 --seed 0
-	$(BIN)/python -m data_prep $(wildcard $(REAL_DATA)) $(DEMO_DATA)/synthetic_raw --out $(DEMO_DATA) --subsets 4096 --windows 16 32 --val-fraction 0.15
+	$(BIN)/python -m data_prep $(wildcard $(REAL_DATA)) --synthetic $(DEMO_CLIPS) --synthetic-seed 0 \
+	  --windows 16 32 --subsets 4096 -j 2 --out $(DEMO_DATA)
 	touch $@
 
 demo-data: $(DEMO_DATA)/.done
