@@ -1,5 +1,5 @@
 # Two commands do all the set-up on a fresh Linux machine:
-#   make demo   # venv + install + bundled data -> shards -> tiny CPU training -> export
+#   make demo   # venv + install + bundled data -> shards -> tiny CPU training -> export -> eval + GLBs
 #   make test   # venv + install + the test suite
 PYTHON ?= python3
 VENV   ?= .venv
@@ -36,6 +36,8 @@ demo-data: $(DEMO_DATA)/.done
 
 demo: venv demo-data
 	$(BIN)/python -m amm_lightning.train +experiment=vae_tiny trainer.max_steps=$(DEMO_STEPS) export=true
+	$(BIN)/python -m amm_lightning.evaluate --bundle exports/vae_tiny --shards $(DEMO_DATA)/DM_4096v_16f_test \
+	  --json exports/vae_tiny/eval_DM_4096v_16f_test.json --write-glb exports/vae_tiny/glb --num-glb 2
 
 clean-demo:
 	rm -rf $(DEMO_DATA) runs/vae_tiny exports/vae_tiny

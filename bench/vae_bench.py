@@ -124,6 +124,7 @@ def main():
         if i:
             times.append(time.perf_counter() - t0)
             cpu.append(time.process_time() - c0)
+    print("per-step wall:", " ".join(f"{t:.2f}" for t in times), " CPU:", " ".join(f"{c:.2f}" for c in cpu))
     print(f"train step: {np.mean(times):.2f}s (min {np.min(times):.2f}, {a.steps} steps after warm-up; "
           f"process CPU {np.min(cpu):.2f}s over {a.threads} threads) "
           f"peak RSS {peak_rss_mb():.0f} MB  loss={loss.item():.4g}")
