@@ -4,9 +4,10 @@
     python bench/vae_bench.py --n 50000 --batch 1 --frames 16 --forward-only
 
 The mesh is a triangulated grid cropped to --n vertices (or --mesh dragon: the real
-static dragon, 8,160 welded vertices). Hop bands depend only on the mesh, so they are
-timed separately ("hop") from the network step; pass --hop-in-step to recompute them
-inside every step as the model does when the loader does not precompute them.
+static dragon, 8,160 welded vertices). Hop bands and the sparse PLTA layout depend only on the
+mesh: the model caches them per sample topology (TOPOLOGY_CACHE), so they are timed
+separately ("topology") from the network step; --hop-in-step clears the cache before
+every step (cold topology, e.g. a stream of never-seen meshes).
 Peak RSS is the process high-water mark (VmHWM), so run one configuration per process.
 """
 
@@ -24,7 +25,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from amm_lightning.geometry import one_ring_edges, vertex_normals_np
-from amm_lightning.models.dymesh_vae import DyMeshVAEFlex
+from amm_lightning.models.dymesh_vae import TOPOLOGY_CACHE, DyMeshVAEFlex
+from amm_lightning.models.hop_bands import hop_bands
 
 
 def peak_rss_mb() -> float:
@@ -34,6 +36,16 @@ def peak_rss_mb() -> float:
     import resource
 
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def gemm_gflops() -> float:
+    """Calibration: fp32 2048^3 GEMM rate at the bench's thread count."""
+    a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
+    a @ b
+    t0 = time.perf_counter()
+    for _ in range(10):
+        a @ b
+    return 10 * 2 * 2048 ** 3 / (time.perf_counter() - t0) / 1e9
 
 
 def grid_mesh(n: int):
@@ -82,39 +94,56 @@ def main():
     p.add_argument("--mesh", default="grid", choices=["grid", "dragon"])
     p.add_argument("--hop-in-step", action="store_true")
     p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--ckpt", action="store_true", help="gradient checkpointing on")
+    p.add_argument("--ckpt", default="off", choices=["off", "all", "decoder"], help="gradient checkpointing")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
     v, f = dragon_mesh() if a.mesh == "dragon" else grid_mesh(a.n)
     N = len(v)
     batch = make_batch(v, f, a.batch, a.frames)
-    net = DyMeshVAEFlex(a.preset, plta_impl=a.plta_impl, grad_checkpoint=a.ckpt)
+    net = DyMeshVAEFlex(a.preset, plta_impl=a.plta_impl, grad_checkpoint={"off": False, "all": True, "decoder": "decoder"}[a.ckpt])
     nparam = sum(p.numel() for p in net.parameters())
+    print(f"load average {open('/proc/loadavg').read().split()[0]}, {gemm_gflops():.0f} GFLOPS fp32 GEMM "
+          f"(this VM's speed drifts; compare runs at similar GEMM rates)")
+    # topology analysis, once per mesh (then served from the model's TOPOLOGY_CACHE):
+    # hop bands of one sample, then the whole per-sample plan (bands + sparse layout)
     t0 = time.perf_counter()
-    hop = net.compute_hop_bands(batch["edge_index"], a.batch * N)
+    hop = hop_bands(torch.from_numpy(one_ring_edges(f, N)), N, net.l_hop)
     t_hop = time.perf_counter() - t0
-    print(f"load average {open('/proc/loadavg').read().split()[0]}")
+    t0 = time.perf_counter()
+    plan = net.plta_plan(batch["vertex_mask"], batch["edge_index"]) if len(net.plta) else None
+    t_topo = time.perf_counter() - t0
+    desc = "" if plan is None else f"plta={plan.mode} work={plan.work / (a.batch * N * N):.3f}xdense "
     print(f"mesh={a.mesh} N={N} B={a.batch} T={a.frames} preset={a.preset} params={nparam / 1e6:.2f}M "
-          f"plta_impl={a.plta_impl} hop_pairs/vertex={hop.num_pairs / (a.batch * N):.0f} hop={t_hop:.2f}s")
-    kw = dict(normals=batch["normals"], hop=None if a.hop_in_step else hop)
+          f"plta_impl={a.plta_impl} hop_pairs/vertex={hop.num_pairs / N:.0f} {desc}"
+          f"hop bands {t_hop:.2f}s, topology (bands + plan, all samples, cached) {t_topo:.2f}s")
+    del hop, plan  # the bench keeps nothing the model does not (the model caches what it needs)
+    kw = dict(normals=batch["normals"])
     args = (batch["vertices"], batch["vertex_mask"], batch["edge_index"])
     times, cpu = [], []
     if a.forward_only:
         net.eval()
         for _ in range(max(1, a.steps)):
-            t0, c0 = time.perf_counter(), time.process_time()
+            if a.hop_in_step:
+                TOPOLOGY_CACHE.clear()
             with torch.no_grad():
-                out = net(*args, sample_posterior=False, **kw)
-            times.append(time.perf_counter() - t0)
+                t0, c0 = time.perf_counter(), time.process_time()
+                enc = net.encode(*args, **kw)
+                t1 = time.perf_counter()
+                traj = net.decode(enc, enc.mu, a.frames)
+                t2 = time.perf_counter()
+            times.append(t2 - t0)
             cpu.append(time.process_time() - c0)
-        assert torch.isfinite(out.traj_rec).all()
+            print(f"  encode {t1 - t0:.2f}s  decode {t2 - t1:.2f}s")
+        assert torch.isfinite(traj).all()
         print(f"forward-only: {np.mean(times):.2f}s/iter (min {np.min(times):.2f}, CPU {np.min(cpu):.2f}s) "
-              f"peak RSS {peak_rss_mb():.0f} MB  tokens={out.token_mask.shape[1]}")
+              f"peak RSS {peak_rss_mb():.0f} MB  tokens={enc.shape.token_mask.shape[1]}")
         return
     opt = torch.optim.AdamW(net.parameters(), lr=2e-4)
     net.train()
     for i in range(a.steps + 1):  # first step is warm-up
+        if a.hop_in_step:
+            TOPOLOGY_CACHE.clear()
         t0, c0 = time.perf_counter(), time.process_time()
         out = net(*args, **kw)
         loss = (out.vertices_rec - batch["vertices"]).square().mean() + 1e-6 * net.kl_loss(out).mean()

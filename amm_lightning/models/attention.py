@@ -3,8 +3,76 @@
 from __future__ import annotations
 
 import torch
+import os
+LEAN = not os.environ.get('LEAN_OFF')
 import torch.nn as nn
 import torch.nn.functional as F
+
+
+class _GeluLinear(torch.autograd.Function):
+    """linear(gelu(a), w, b) that saves only the pre-activation ``a`` for backward and
+    recomputes gelu there (elementwise, cheap): one (tokens x hidden) tensor less per MLP
+    is kept, the largest activation of every block (4x the width)."""
+
+    @staticmethod
+    def forward(ctx, a, w, b):
+        ctx.save_for_backward(a, w)
+        return F.linear(F.gelu(a, approximate="tanh"), w, b)
+
+    @staticmethod
+    def backward(ctx, dy):
+        a, w = ctx.saved_tensors
+        dw = db = None
+        dy2 = dy.reshape(-1, dy.shape[-1])  # (tokens, out)
+        if ctx.needs_input_grad[1]:
+            h = F.gelu(a, approximate="tanh")
+            dw = dy2.t() @ h.reshape(-1, h.shape[-1])  # (out, hidden)
+            del h
+        if ctx.needs_input_grad[2]:
+            db = dy2.sum(0)
+        da = torch.ops.aten.gelu_backward(dy @ w, a, approximate="tanh") if ctx.needs_input_grad[0] else None
+        return da, dw, db
+
+
+class _LayerNormLinear(torch.autograd.Function):
+    """linear(layer_norm(x)) that saves x only (not the normalised copy) and recomputes the
+    normalisation in backward: one (tokens x width) activation less per norm -> linear."""
+
+    @staticmethod
+    def forward(ctx, x, g, beta, w, b, eps):
+        ctx.eps = eps
+        ctx.save_for_backward(x, g, beta, w)
+        return F.linear(F.layer_norm(x, x.shape[-1:], g, beta, eps), w, b)
+
+    @staticmethod
+    def backward(ctx, dy):
+        x, g, beta, w = ctx.saved_tensors
+        C = x.shape[-1]
+        x2 = x.reshape(-1, C)
+        dy2 = dy.reshape(-1, dy.shape[-1])  # (tokens, out)
+        mean = x2.mean(-1, keepdim=True)
+        rstd = torch.rsqrt(x2.var(-1, unbiased=False, keepdim=True) + ctx.eps)
+        xhat = (x2 - mean) * rstd  # (tokens, C)
+        need = ctx.needs_input_grad
+        dw = dy2.t() @ torch.addcmul(beta, xhat, g) if need[3] else None
+        db = dy2.sum(0) if need[4] else None
+        dln = dy2 @ w  # (tokens, C) gradient at the norm output
+        dg = (dln * xhat).sum(0) if need[1] else None
+        dbeta = dln.sum(0) if need[2] else None
+        dx = None
+        if need[0]:
+            dxh = dln * g
+            dx = rstd * (dxh - dxh.mean(-1, keepdim=True) - xhat * (dxh * xhat).mean(-1, keepdim=True))
+            dx = dx.view_as(x)
+        return dx, dg, dbeta, dw, db, None
+
+
+def norm_linear(norm: nn.LayerNorm, lin: nn.Linear, x: torch.Tensor) -> torch.Tensor:
+    """lin(norm(x)) with the memory-lean backward when it applies (training, fp32)."""
+    if (LEAN and torch.is_grad_enabled() and x.dtype == lin.weight.dtype and norm.elementwise_affine and norm.bias is not None
+            and lin.bias is not None and not torch.is_autocast_enabled(x.device.type)):
+        return _LayerNormLinear.apply(x, norm.weight, norm.bias, lin.weight, lin.bias, norm.eps)
+    return lin(norm(x))
 
 
 class MLP(nn.Module):
@@ -13,8 +81,12 @@ class MLP(nn.Module):
         hidden = int(width * ratio)
         self.fc1, self.act, self.fc2 = nn.Linear(width, hidden), nn.GELU(approximate="tanh"), nn.Linear(hidden, width)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.fc2(self.act(self.fc1(x)))
+    def forward(self, x: torch.Tensor, norm: nn.LayerNorm | None = None) -> torch.Tensor:
+        """mlp(x), or mlp(norm(x)) with the norm folded into fc1's lean backward."""
+        h = self.fc1(x) if norm is None else norm_linear(norm, self.fc1, x)  # (..., hidden)
+        if LEAN and torch.is_grad_enabled() and not torch.is_autocast_enabled(h.device.type) and h.dtype == self.fc2.weight.dtype:
+            return _GeluLinear.apply(h, self.fc2.weight, self.fc2.bias)
+        return self.fc2(self.act(h))
 
 
 def split_heads(x: torch.Tensor, heads: int) -> torch.Tensor:
@@ -30,13 +102,14 @@ def merge_heads(x: torch.Tensor) -> torch.Tensor:
 
 
 def sdpa_blocked(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor | None = None,
-                 max_elems: int = 1 << 26) -> torch.Tensor:
+                 max_elems: int = 1 << 26, scale: float | None = None) -> torch.Tensor:
     """softmax(q k^T / sqrt(d) + mask) v, queries processed in blocks so that one block's
     score map has at most ``max_elems`` entries (memory O(block x keys)).
 
     q (B, H, Lq, d), k (B, H, Lk, d), v (B, H, Lk, dv) (dv may differ from d: several value
     streams concatenated share one attention map), mask broadcastable to (B, H, Lq, Lk)
-    (bool: True = attend, or additive float) with a size-1 query dim or a full one."""
+    (bool: True = attend, or additive float) with a size-1 query dim or a full one.
+    ``scale`` defaults to 1/sqrt(q.shape[-1])."""
     B, H, Lq, _ = q.shape
     Lk = k.shape[-2]
     if mask is not None and mask.dtype != torch.bool:
@@ -44,11 +117,11 @@ def sdpa_blocked(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.
     per_query = max(1, B * H * Lk)
     block = max(1, max_elems // per_query)
     if block >= Lq:
-        return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, scale=scale)
     outs = []
     for s in range(0, Lq, block):
         m = mask
         if m is not None and m.shape[-2] != 1:
             m = m[..., s:s + block, :]
-        outs.append(F.scaled_dot_product_attention(q[:, :, s:s + block], k, v, attn_mask=m))
+        outs.append(F.scaled_dot_product_attention(q[:, :, s:s + block], k, v, attn_mask=m, scale=scale))
     return torch.cat(outs, dim=2)

@@ -26,13 +26,29 @@ import torch.nn as nn
 from torch.utils.checkpoint import checkpoint
 
 from ..geometry import vertex_normals
-from .attention import MLP
+from .attention import MLP, norm_linear
 from .chunking import blend_holistic, num_chunks_for, split_chunks, split_holistic, tdgw_blend
 from .embedding import PointEmbed, VertexEmbed
 from .fps import farthest_point_sampling
-from .hop_bands import HopBands, hop_bands
-from .plta import PLTABlock, build_plan
+from .hop_bands import HopBands, LRUBytes, edge_digest, hop_bands, split_batch_edges
+from .plta import PLTABlock, SamplePlan, assemble_sparse, build_dense_plan, build_plan, build_sample_plan, concat_hops
 from .sync_attention import SyncCrossAttention, SyncDecodeCross, SyncSelfBlock
+
+# Topology -> (hop bands, sparse PLTA layout) of single samples, shared by every model
+# instance in the process (it depends on the mesh only, not on weights; a module-level
+# cache also keeps it out of deepcopies such as EMA). Bounded by bytes.
+TOPOLOGY_CACHE = LRUBytes(1 << 30)
+
+
+@dataclass
+class _TopoEntry:
+    hop: HopBands | None  # kept only while a dense plan could still use it
+    splan: SamplePlan
+
+    @property
+    def nbytes(self) -> int:
+        return (self.hop.nbytes if self.hop is not None else 0) + self.splan.nbytes
+
 
 PRESETS: dict[str, dict] = {
     "tiny": dict(width=32, num_heads=2, plta_heads=1, dec_blocks=2, mlp_ratio=2.0),
@@ -98,12 +114,13 @@ class DyMeshVAEFlex(nn.Module):
         gamma: float = 0.5,
         gamma_learnable: bool = False,
         plta_impl: str = "auto",
-        plta_block: int = 512,
+        plta_block: int = 128,
         plta_skip_far: bool = True,
         plta_dense_max_elems: int = 1 << 25,
         fps_ratio: float = 0.125,
         fps_count: int | None = None,
-        grad_checkpoint: bool = False,
+        grad_checkpoint: bool | str = False,
+        zero_init: str = "head",
         attn_max_elems: int = 1 << 26,
         eps: float = 1e-9,
     ):
@@ -128,6 +145,9 @@ class DyMeshVAEFlex(nn.Module):
         self.plta_dense_max_elems = plta_dense_max_elems
         self.fps_ratio, self.fps_count = fps_ratio, fps_count
         self.grad_checkpoint = grad_checkpoint
+        if zero_init not in ("head", "residual", "none"):
+            raise ValueError(f"zero_init must be 'head', 'residual' or 'none', got {zero_init!r}")
+        self.zero_init = zero_init
 
         # ---- encoder ----
         self.vertex_embed = VertexEmbed(C, v0_bands, normal_mode)  # (B, N, 3) -> (B, N, C)
@@ -151,10 +171,29 @@ class DyMeshVAEFlex(nn.Module):
         self.config = dict(preset=preset, **size, latent_dim=latent_dim, chunking=chunking, tdgw=tdgw,
                            normal_mode=normal_mode, neighbourhood=neighbourhood, l_hop=l_hop, gamma=gamma,
                            gamma_learnable=gamma_learnable)
-        self._init_weights()
+        self.initialize_weights()
+
+    def zero_init_layers(self) -> list[nn.Linear]:
+        """Layers initialised to zero. "head" (default): the output head, so the untrained
+        decoder predicts no motion, i.e. the rest pose (a tiny model then starts at the
+        "no motion" error instead of ~30x it). "residual": also every residual branch's
+        output projection (DiT style, blocks start as the identity); on the real-shard test
+        (tiny, 300 steps) it reached AVE 0.0280 (EMA) vs 0.0251 for "head", so it is opt-in."""
+        if self.zero_init == "none":
+            return []
+        layers = [self.head]
+        if self.zero_init == "head":
+            return layers
+        for blk in self.plta:
+            layers += [blk.attn.proj, blk.mlp.fc2]
+        se = self.sync_enc
+        layers += [se.proj, se.proj_t, se.mlp.fc2, se.mlp_t.fc2]
+        for blk in self.dec:
+            layers += [blk.proj, blk.proj_t, blk.mlp.fc2, blk.mlp_t.fc2]
+        return layers
 
     # all initialisation in one place
-    def _init_weights(self):
+    def initialize_weights(self):
         for m in self.modules():
             if isinstance(m, nn.Linear):
                 nn.init.xavier_uniform_(m.weight)
@@ -163,9 +202,16 @@ class DyMeshVAEFlex(nn.Module):
                 nn.init.ones_(m.weight)
                 nn.init.zeros_(m.bias)
         nn.init.zeros_(self.to_moments.bias)
+        for lin in self.zero_init_layers():
+            nn.init.zeros_(lin.weight)
+            nn.init.zeros_(lin.bias)
 
-    def _ckpt(self, fn, *args):
-        if self.grad_checkpoint and self.training and torch.is_grad_enabled():
+    def _ckpt(self, fn, *args, part: str = ""):
+        """grad_checkpoint: True = every block; "decoder" = the decoder's self-attention
+        blocks only (their activations are the largest share at n = N/8 tokens x (K + 1)
+        streams; recomputing them costs ~10% of a step)."""
+        on = self.grad_checkpoint is True or (self.grad_checkpoint == "decoder" and part == "dec")
+        if on and self.training and torch.is_grad_enabled():
             return checkpoint(fn, *args, use_reentrant=False)
         return fn(*args)
 
@@ -175,6 +221,42 @@ class DyMeshVAEFlex(nn.Module):
         it as ``hop=`` (it only depends on the mesh and the padded layout)."""
         return hop_bands(edge_index, num_slots, self.l_hop)
 
+    def plta_plan(self, vertex_mask: torch.Tensor, edge_index: torch.Tensor, hop: HopBands | None = None):
+        """PLTA plan of a batch. Without ``hop`` the per-sample bands and sparse layouts come
+        from TOPOLOGY_CACHE (keyed by a digest of each sample's edge list), so a topology
+        is analysed once per process, whatever batch it lands in."""
+        B, N = vertex_mask.shape
+        impl, blk, skip, dmax = self.plta_impl, self.plta_block, self.plta_skip_far, self.plta_dense_max_elems
+        nv = vertex_mask.sum(1)
+        prefix = bool((vertex_mask == (torch.arange(N, device=nv.device)[None] < nv[:, None])).all())
+        if hop is not None or not prefix or TOPOLOGY_CACHE.max_bytes <= 0:
+            if hop is None:
+                hop = self.compute_hop_bands(edge_index, B * N)
+            return build_plan(hop, vertex_mask, impl, blk, skip, dmax)
+        nv = nv.tolist()
+        entries = []
+        for b, e in enumerate(split_batch_edges(edge_index, nv, N)):
+            key = (edge_digest(e, nv[b]), self.l_hop, blk, skip)
+            ent = TOPOLOGY_CACHE.get(key)
+            if ent is None:
+                h = hop_bands(e, nv[b], self.l_hop)
+                spl = build_sample_plan(h, None, blk, skip)
+                # the bands are only needed again by a dense plan: keep them for small meshes
+                # whose sparse layout is not much cheaper than dense
+                keep = nv[b] ** 2 <= dmax and spl.work > 0.3 * nv[b] ** 2
+                ent = _TopoEntry(h if keep else None, spl)
+                TOPOLOGY_CACHE.put(key, ent)
+            entries.append(ent)
+        fits = B * N * N <= dmax and all(e.hop is not None for e in entries)
+        dense = impl == "dense" or (impl == "auto" and fits and not skip)
+        if not dense:
+            plan = assemble_sparse([e.splan for e in entries], B, N, self.l_hop, vertex_mask.device)
+            if impl == "sparse" or not fits or plan.work <= 0.6 * B * N * N:
+                return plan
+        hops = [e.hop if e.hop is not None else hop_bands(ee, n, self.l_hop)
+                for e, ee, n in zip(entries, split_batch_edges(edge_index, nv, N), nv)]
+        return build_dense_plan(concat_hops(hops, N).to(vertex_mask.device), vertex_mask)
+
     def _shape_features(self, v0, vertex_mask, edge_index, normals, faces, hop):
         B, N, _ = v0.shape
         if self.vertex_embed.needs_normals and normals is None:
@@ -183,10 +265,7 @@ class DyMeshVAEFlex(nn.Module):
             normals = vertex_normals(v0.float(), faces).to(v0.dtype)
         feat = self.vertex_embed(v0, normals)  # (B, N, C)
         if len(self.plta):
-            if hop is None:
-                hop = self.compute_hop_bands(edge_index, B * N)
-            plan = build_plan(hop, vertex_mask, self.plta_impl, self.plta_block, self.plta_skip_far,
-                              self.plta_dense_max_elems)
+            plan = self.plta_plan(vertex_mask, edge_index, hop)
             for blk in self.plta:
                 feat = self._ckpt(blk, feat, plan)
         feat = self.vertex_embed.fuse_after(feat, normals)
@@ -252,9 +331,9 @@ class DyMeshVAEFlex(nn.Module):
         x = self.from_v0_latent(shape.v0_latent)  # (B, n, C)
         t = self.from_z(z)  # (B, K, n, C)
         for blk in self.dec:
-            x, t = self._ckpt(blk, x, t, shape.token_mask)
+            x, t = self._ckpt(blk, x, t, shape.token_mask, part="dec")
         o = self._ckpt(self.dec_cross, shape.v0_feat, x, t, shape.token_mask)  # (B, K, N, C)
-        out = self.head(self.head_norm(o)).view(B, K, N, self.L_C, 3).permute(0, 1, 3, 2, 4)  # (B, K, L_C, N, 3)
+        out = norm_linear(self.head_norm, self.head, o).view(B, K, N, self.L_C, 3).permute(0, 1, 3, 2, 4)  # (B, K, L_C, N, 3)
         if self.chunking == "holistic":
             traj = blend_holistic(out, num_frames)
         else:

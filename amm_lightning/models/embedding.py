@@ -5,7 +5,10 @@ from __future__ import annotations
 import math
 
 import torch
+import os
+LEAN = not os.environ.get('LEAN_OFF')
 import torch.nn as nn
+import torch.nn.functional as F
 
 
 class FourierEmbed(nn.Module):
@@ -22,6 +25,26 @@ class FourierEmbed(nn.Module):
         return torch.cat([x, xf.sin(), xf.cos()], dim=-1)
 
 
+class _FourierLinear(torch.autograd.Function):
+    """linear(fourier(x), w, b) for inputs that need no gradient (coordinates, trajectories):
+    keeps x instead of the (1 + 2 bands)x wider features and recomputes them for dW."""
+
+    @staticmethod
+    def forward(ctx, x, fourier, w, b):
+        ctx.fourier = fourier
+        ctx.save_for_backward(x)
+        return F.linear(fourier(x), w, b)
+
+    @staticmethod
+    def backward(ctx, dy):
+        (x,) = ctx.saved_tensors
+        feats = ctx.fourier(x)
+        dy2 = dy.reshape(-1, dy.shape[-1])
+        dw = dy2.t() @ feats.reshape(-1, feats.shape[-1]) if ctx.needs_input_grad[2] else None
+        db = dy2.sum(0) if ctx.needs_input_grad[3] else None
+        return None, None, dw, db
+
+
 class PointEmbed(nn.Module):
     """Fourier features followed by a linear layer to ``width``."""
 
@@ -31,6 +54,10 @@ class PointEmbed(nn.Module):
         self.proj = nn.Linear(self.fourier.out_dim, width)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        w = self.proj.weight
+        if (LEAN and torch.is_grad_enabled() and w.requires_grad and not x.requires_grad and x.dtype == w.dtype
+                and not torch.is_autocast_enabled(x.device.type)):
+            return _FourierLinear.apply(x, self.fourier, w, self.proj.bias)
         return self.proj(self.fourier(x))
 
 

@@ -33,12 +33,11 @@ def farthest_point_sampling(feat: torch.Tensor, mask: torch.Tensor, ratio: float
     dist = torch.where(mask, torch.full_like(norms, float("inf")), neg)  # (B, N)
     ar = torch.arange(B, device=x.device)
     sq = x.square().sum(-1)  # (B, N)
-    xf = x.reshape(B * N, C)
     for s in range(n):
         idx[:, s] = cur
         c = x[ar, cur]  # (B, C)
-        # |x - c|^2 = |x|^2 + |c|^2 - 2 x.c : one GEMM (B*N, C) x (C, B), keep each sample's column
-        dot = (xf @ c.T).view(B, N, B)[ar, :, ar]  # (B, N)
+        # |x - c|^2 = |x|^2 + |c|^2 - 2 x.c : one batched GEMV per sample
+        dot = torch.bmm(x, c[:, :, None]).squeeze(-1)  # (B, N)
         d = sq + sq[ar, cur, None] - 2.0 * dot
         dist = torch.minimum(dist, d)  # padding stays -inf
         cur = dist.argmax(dim=1)

@@ -8,10 +8,13 @@ Shapes: vertex stream (B, L, C); trajectory stream (B, K, L, C) with K chunks.
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
-from .attention import MLP, merge_heads, sdpa_blocked, split_heads
+from .attention import MLP, merge_heads, norm_linear, sdpa_blocked, split_heads
 
 
 def _sync_sdpa(q, k, v_vert, v_traj, heads: int, key_mask: torch.Tensor | None, max_elems: int):
@@ -27,7 +30,12 @@ def _sync_sdpa(q, k, v_vert, v_traj, heads: int, key_mask: torch.Tensor | None, 
     S = v.shape[-1] // C
     vh = v.view(B, Lk, S, heads, d).permute(0, 3, 1, 2, 4).reshape(B, heads, Lk, S * d)
     mask = None if key_mask is None else key_mask[:, None, None, :]  # (B, 1, 1, Lk) True = attend
-    o = sdpa_blocked(qh, kh, vh, mask, max_elems)  # (B, H, Lq, S*d)
+    if S > 1:
+        # the fused (flash) CPU kernel needs one head dim for q, k and v; zero-padding q and
+        # k to S*d leaves q.k unchanged (scale kept at 1/sqrt(d)) and is 2-3x faster and
+        # far smaller in memory than the unfused path a wider v falls back to
+        qh, kh = F.pad(qh, (0, (S - 1) * d)), F.pad(kh, (0, (S - 1) * d))
+    o = sdpa_blocked(qh, kh, vh, mask, max_elems, scale=1.0 / math.sqrt(d))  # (B, H, Lq, S*d)
     Lq = o.shape[2]
     o = o.view(B, heads, Lq, S, d).permute(0, 3, 2, 1, 4).reshape(B, S, Lq, C)  # (B, S, Lq, C)
     if v_vert is not None:
@@ -51,13 +59,13 @@ class SyncCrossAttention(nn.Module):
 
     def forward(self, tok, vert, tok_traj, traj, key_mask):
         # tok (B, n, C), vert (B, N, C), tok_traj (B, K, n, C), traj (B, K, N, C), key_mask (B, N)
-        k, v = self.kv(self.norm_kv(vert)).chunk(2, dim=-1)
-        o_v, o_t = _sync_sdpa(self.q(self.norm_q(tok)), k, v, self.v_t(self.norm_t(traj)),
+        k, v = norm_linear(self.norm_kv, self.kv, vert).chunk(2, dim=-1)
+        o_v, o_t = _sync_sdpa(norm_linear(self.norm_q, self.q, tok), k, v, norm_linear(self.norm_t, self.v_t, traj),
                               self.heads, key_mask, self.max_elems)
         tok = tok + self.proj(o_v)  # (B, n, C)
         tok_traj = tok_traj + self.proj_t(o_t)  # (B, K, n, C)
-        tok = tok + self.mlp(self.norm_m(tok))
-        tok_traj = tok_traj + self.mlp_t(self.norm_mt(tok_traj))
+        tok = tok + self.mlp(tok, self.norm_m)
+        tok_traj = tok_traj + self.mlp_t(tok_traj, self.norm_mt)
         return tok, tok_traj
 
 
@@ -76,12 +84,12 @@ class SyncSelfBlock(nn.Module):
 
     def forward(self, x, t, token_mask):
         # x (B, n, C) vertex tokens, t (B, K, n, C) trajectory tokens, token_mask (B, n)
-        q, k, v = self.qkv(self.norm(x)).chunk(3, dim=-1)
-        o_v, o_t = _sync_sdpa(q, k, v, self.v_t(self.norm_t(t)), self.heads, token_mask, self.max_elems)
+        q, k, v = norm_linear(self.norm, self.qkv, x).chunk(3, dim=-1)
+        o_v, o_t = _sync_sdpa(q, k, v, norm_linear(self.norm_t, self.v_t, t), self.heads, token_mask, self.max_elems)
         x = x + self.proj(o_v)
         t = t + self.proj_t(o_t)
-        x = x + self.mlp(self.norm_m(x))
-        t = t + self.mlp_t(self.norm_mt(t))
+        x = x + self.mlp(x, self.norm_m)
+        t = t + self.mlp_t(t, self.norm_mt)
         return x, t
 
 
@@ -98,6 +106,6 @@ class SyncDecodeCross(nn.Module):
 
     def forward(self, vert, x, t, token_mask):
         # vert (B, N, C) queries, x (B, n, C) keys, t (B, K, n, C) values -> (B, K, N, C)
-        _, o_t = _sync_sdpa(self.q(self.norm_q(vert)), self.k(self.norm_k(x)), None,
-                            self.v_t(self.norm_t(t)), self.heads, token_mask, self.max_elems)
+        _, o_t = _sync_sdpa(norm_linear(self.norm_q, self.q, vert), norm_linear(self.norm_k, self.k, x), None,
+                            norm_linear(self.norm_t, self.v_t, t), self.heads, token_mask, self.max_elems)
         return vert.unsqueeze(1) + self.proj_t(o_t)

@@ -26,3 +26,14 @@ def make_batch(meshes, T=16, seed=0, pad_to=None):
         faces[b, :len(m["f"])] = torch.from_numpy(m["f"])
         edges.append(torch.from_numpy(m["edges"]) + b * N)
     return dict(vertices=verts, vertex_mask=mask, edge_index=torch.cat(edges, 1), normals=normals, faces=faces)
+
+
+def randomize_zero_init(net, std=0.05, seed=123):
+    """Give the zero-initialised layers (head, residual output projections) random weights,
+    so that tests comparing two code paths compare non-trivial outputs."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for lin in net.zero_init_layers():
+            lin.weight.copy_(torch.randn(lin.weight.shape, generator=g) * std)
+            lin.bias.copy_(torch.randn(lin.bias.shape, generator=g) * std)
+    return net

@@ -11,15 +11,17 @@ def brute_force_bands(edges, n, l_hop):
     D = shortest_path(A, unweighted=True, directed=False)  # BFS per source, dense (test only)
     within = D <= 2 ** l_hop
     rows, cols = np.nonzero(within)
-    return rows, cols, band_of_distance(D[rows, cols].astype(np.int64))
+    d = D[rows, cols].astype(np.int64)
+    return rows, cols, band_of_distance(d), d
 
 
 def check(hb, edges, n, l_hop):
-    rows, cols, band = brute_force_bands(edges, n, l_hop)
+    rows, cols, band, dist = brute_force_bands(edges, n, l_hop)
     assert hb.num_pairs == len(rows)
     r = hb.rows().numpy()
     assert np.array_equal(r, rows) and np.array_equal(hb.indices.numpy(), cols)
     assert np.array_equal(hb.band.numpy().astype(np.int64), band)
+    assert np.array_equal(hb.dist.numpy().astype(np.int64), dist)
 
 
 def test_band_of_distance():
@@ -72,3 +74,17 @@ def test_flattened_padded_batch(real_meshes):
         sel = rows == p
         assert hb.indices.numpy()[sel].tolist() == [p] and hb.band.numpy()[sel].tolist() == [0]
     assert not np.any((rows < N) != (hb.indices.numpy() < N))  # no pair crosses samples
+
+
+def test_small_scratch_blocks_same_result(real_meshes):
+    """The BFS processes sources in blocks sized by a scratch budget: any budget gives the
+    same bands (block boundaries never leak between sources)."""
+    from amm_lightning.models.hop_bands import _symmetric_csr, truncated_bfs
+
+    m = real_meshes["robot"]  # many components
+    n = len(m["v"])
+    ip, ix = _symmetric_csr(m["edges"], n)
+    ref = truncated_bfs(ip, ix, 16)
+    for cells in (n, 7 * n + 3):
+        out = truncated_bfs(ip, ix, 16, max_cells=cells)
+        assert all(np.array_equal(a, b) for a, b in zip(ref, out))

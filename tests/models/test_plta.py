@@ -128,3 +128,40 @@ def test_learnable_gamma_gets_gradient(cesium_setup, mode):
     layer(x, build_plan(hb, batch["vertex_mask"], mode)).square().sum().backward()
     g = layer.band_weight.grad
     assert g is not None and torch.isfinite(g).all() and g.abs().sum() > 0
+
+
+@pytest.mark.parametrize("learnable", [False, True])
+def test_sparse_gradients_match_dense(real_meshes, learnable):
+    """The block-sparse kernel's hand-written backward agrees with autograd through the
+    dense SDPA (inputs, weights and learnable band weights), padded batch of two meshes."""
+    torch.manual_seed(4)
+    batch = make_batch([real_meshes["RiggedFigure"], real_meshes["greenman"]])
+    B, _, N, _ = batch["vertices"].shape
+    hb = hop_bands(batch["edge_index"], B * N, 4)
+    blk = PLTABlock(16, 2.0, num_heads=2, l_hop=4, gamma=0.5, gamma_learnable=learnable).double()
+    if learnable:
+        with torch.no_grad():
+            blk.attn.band_weight.copy_(torch.tensor([1.0, 0.6, 0.4, 0.3, 0.2]))
+    x0 = torch.randn(B, N, 16, dtype=torch.float64)
+    m = batch["vertex_mask"]
+    w = torch.randn(B, N, 16, dtype=torch.float64) * m[..., None]
+    grads = []
+    for mode, kw in (("dense", {}), ("sparse", dict(block_size=50)), ("sparse", dict(block_size=70, skip_far=False))):
+        blk.zero_grad()
+        x = x0.clone().requires_grad_(True)
+        (blk(x, build_plan(hb, m, mode, **kw)) * w).sum().backward()
+        grads.append([x.grad] + [p.grad.clone() for p in blk.parameters()])
+    for g_dense, g_sparse, g_blocked in zip(*grads):
+        assert (g_sparse - g_dense).abs().max() <= 1e-4 * max(1.0, g_dense.abs().max().item())
+        assert (g_blocked - g_dense).abs().max() <= 1e-8 * max(1.0, g_dense.abs().max().item())
+
+
+def test_sparse_blocks_are_compact(real_meshes):
+    """Cluster ordering keeps a block's key set near one neighbourhood's size (not a stripe
+    of the mesh): score work well below dense on a mesh whose 16-hop ball is 27% of it."""
+    m = real_meshes["CesiumMan"]
+    n = len(m["v"])
+    hb = hop_bands(m["edges"], n, 4)
+    plan = build_plan(hb, torch.ones(1, n, dtype=torch.bool), "sparse", block_size=128)
+    assert plan.work < 0.5 * n * n
+    assert sorted(plan.perm.tolist()) == list(range(n))

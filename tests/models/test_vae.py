@@ -3,7 +3,7 @@ import torch
 
 from amm_lightning.models.dymesh_vae import PRESETS, DyMeshVAEFlex, VAEOutput
 
-from model_helpers import make_batch
+from model_helpers import make_batch, randomize_zero_init
 
 
 def run(net, batch, **kw):
@@ -27,7 +27,7 @@ def mixed_batch(real_meshes):
 @pytest.mark.parametrize("impl", ["dense", "sparse"])
 def test_padded_batch_matches_single(mixed_batch, impl):
     torch.manual_seed(0)
-    net = DyMeshVAEFlex("tiny", plta_impl=impl, plta_block=64).eval()
+    net = randomize_zero_init(DyMeshVAEFlex("tiny", plta_impl=impl, plta_block=64)).eval()
     with torch.no_grad():
         out = run(net, mixed_batch, sample_posterior=False)
         assert torch.isfinite(out.traj_rec).all() and torch.isfinite(out.mu).all()
@@ -43,7 +43,7 @@ def test_padded_batch_matches_single(mixed_batch, impl):
 
 def test_contract_shapes_48_frames(real_meshes):
     batch = make_batch([real_meshes["RiggedFigure"], real_meshes["greenman"]], T=48)
-    net = DyMeshVAEFlex("tiny")
+    net = randomize_zero_init(DyMeshVAEFlex("tiny"))
     out = run(net, batch)
     B, T, N, _ = batch["vertices"].shape
     assert isinstance(out, VAEOutput)
@@ -70,7 +70,7 @@ def test_contract_shapes_48_frames(real_meshes):
 
 def test_normals_from_faces_and_frame_mask(real_meshes):
     batch = make_batch([real_meshes["greenman"]], T=32)
-    net = DyMeshVAEFlex("tiny").eval()
+    net = randomize_zero_init(DyMeshVAEFlex("tiny")).eval()
     with torch.no_grad():
         a = run(net, batch, sample_posterior=False)
         b = net(batch["vertices"], batch["vertex_mask"], batch["edge_index"], faces=batch["faces"],
@@ -84,7 +84,7 @@ def test_normals_from_faces_and_frame_mask(real_meshes):
 
 
 def test_bf16_autocast(mixed_batch):
-    net = DyMeshVAEFlex("tiny")
+    net = randomize_zero_init(DyMeshVAEFlex("tiny"))
     with torch.autocast("cpu", dtype=torch.bfloat16):
         out = run(net, mixed_batch)
         loss = out.traj_rec.float().square().mean() + net.kl_loss(out).mean()
@@ -95,7 +95,7 @@ def test_bf16_autocast(mixed_batch):
 
 def test_gradient_checkpointing_same_grads(mixed_batch):
     torch.manual_seed(0)
-    net = DyMeshVAEFlex("tiny")
+    net = randomize_zero_init(DyMeshVAEFlex("tiny"))
     grads = []
     for ckpt in (False, True):
         net.grad_checkpoint = ckpt
@@ -145,3 +145,96 @@ def test_presets_build():
         assert net.width == size["width"] and len(net.dec) == size["dec_blocks"]
     paper = DyMeshVAEFlex("paper")
     assert len(paper.plta) == 2 and paper.head.out_features == 72 and paper.latent_dim == 32
+
+
+def test_zero_init_starts_at_rest_pose(mixed_batch):
+    """Head and residual output projections start at zero: the untrained model predicts
+    no motion (vertices_rec == frame 0) and every block starts as the identity."""
+    net = DyMeshVAEFlex("tiny")
+    assert net.zero_init_layers() == [net.head]
+    for lin in net.zero_init_layers():
+        assert lin.weight.abs().max() == 0 and lin.bias.abs().max() == 0
+    assert net.head in net.zero_init_layers()
+    out = run(net, mixed_batch)
+    assert out.traj_rec.abs().max() == 0
+    assert torch.equal(out.vertices_rec, mixed_batch["vertices"][:, :1].expand_as(out.vertices_rec))
+    # training still reaches every layer: the head gets a gradient at step 0
+    out.traj_rec.sum().backward()
+    assert net.head.weight.grad is not None and net.head.weight.grad.abs().sum() > 0
+    # opt-in DiT-style variant: residual branches start as the identity too
+    res = DyMeshVAEFlex("tiny", zero_init="residual")
+    assert len(res.zero_init_layers()) > 1
+    assert all(lin.weight.abs().max() == 0 for lin in res.zero_init_layers())
+    assert run(res, mixed_batch).traj_rec.abs().max() == 0
+    assert DyMeshVAEFlex("tiny", zero_init="none").head.weight.abs().max() > 0
+
+
+@pytest.mark.parametrize("impl", ["dense", "sparse"])
+def test_cached_plan_matches_explicit_hop(mixed_batch, impl):
+    """The per-sample topology cache gives the same output as bands passed as hop=."""
+    from amm_lightning.models.dymesh_vae import TOPOLOGY_CACHE
+
+    torch.manual_seed(0)
+    net = randomize_zero_init(DyMeshVAEFlex("tiny", plta_impl=impl, plta_block=64)).eval()
+    B, _, N, _ = mixed_batch["vertices"].shape
+    hop = net.compute_hop_bands(mixed_batch["edge_index"], B * N)
+    with torch.no_grad():
+        a = run(net, mixed_batch, sample_posterior=False, hop=hop)
+        TOPOLOGY_CACHE.clear()
+        b = run(net, mixed_batch, sample_posterior=False)  # miss: builds and caches
+        hits = TOPOLOGY_CACHE.hits
+        c = run(net, mixed_batch, sample_posterior=False)  # hit
+    assert TOPOLOGY_CACHE.hits == hits + B
+    assert (a.traj_rec - b.traj_rec).abs().max() < 1e-5
+    assert torch.equal(b.traj_rec, c.traj_rec)
+
+
+def test_lean_mlp_matches_plain():
+    """attention.MLP's memory-lean backward (gelu recomputed) == autograd of the plain graph."""
+    from amm_lightning.models.attention import MLP
+
+    torch.manual_seed(0)
+    mlp = MLP(8, 4.0).double()
+    x = torch.randn(3, 5, 8, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda t: mlp(t), (x,))
+    y = mlp(x)
+    ref = mlp.fc2(mlp.act(mlp.fc1(x)))
+    g = torch.randn_like(y)
+    a = torch.autograd.grad(y, [x] + list(mlp.parameters()), g)
+    b = torch.autograd.grad(ref, [x] + list(mlp.parameters()), g)
+    assert torch.allclose(y, ref) and all(torch.allclose(u, v) for u, v in zip(a, b))
+
+
+def test_lean_point_embed_matches_plain():
+    """PointEmbed's recomputing backward (input without grad) == autograd of the plain graph."""
+    from amm_lightning.models.embedding import PointEmbed
+
+    torch.manual_seed(0)
+    pe = PointEmbed(6, 4, 16).double()
+    x = torch.randn(2, 7, 6, dtype=torch.float64)
+    y = pe(x)
+    ref = pe.proj(pe.fourier(x))
+    g = torch.randn_like(y)
+    a = torch.autograd.grad(y, list(pe.parameters()), g)
+    b = torch.autograd.grad(ref, list(pe.parameters()), g)
+    assert torch.allclose(y, ref) and all(torch.allclose(u, v) for u, v in zip(a, b))
+
+
+def test_lean_norm_linear_matches_plain():
+    """norm_linear's recomputing backward == autograd of lin(norm(x)) (all five gradients)."""
+    import torch.nn as nn
+
+    from amm_lightning.models.attention import norm_linear
+
+    torch.manual_seed(0)
+    norm, lin = nn.LayerNorm(8).double(), nn.Linear(8, 5).double()
+    with torch.no_grad():
+        norm.weight.add_(torch.randn(8, dtype=torch.float64) * 0.3)
+        norm.bias.add_(torch.randn(8, dtype=torch.float64) * 0.3)
+    x = torch.randn(2, 6, 8, dtype=torch.float64, requires_grad=True)
+    params = [x, norm.weight, norm.bias, lin.weight, lin.bias]
+    assert torch.autograd.gradcheck(lambda t: norm_linear(norm, lin, t), (x,))
+    y, ref = norm_linear(norm, lin, x), lin(norm(x))
+    g = torch.randn_like(y)
+    a, b = torch.autograd.grad(y, params, g), torch.autograd.grad(ref, params, g)
+    assert torch.allclose(y, ref) and all(torch.allclose(u, v) for u, v in zip(a, b))
