@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import torch
-import os
-LEAN = not os.environ.get('LEAN_OFF')
 import torch.nn as nn
 import torch.nn.functional as F
 
@@ -69,7 +67,7 @@ class _LayerNormLinear(torch.autograd.Function):
 
 def norm_linear(norm: nn.LayerNorm, lin: nn.Linear, x: torch.Tensor) -> torch.Tensor:
     """lin(norm(x)) with the memory-lean backward when it applies (training, fp32)."""
-    if (LEAN and torch.is_grad_enabled() and x.dtype == lin.weight.dtype and norm.elementwise_affine and norm.bias is not None
+    if (torch.is_grad_enabled() and x.dtype == lin.weight.dtype and norm.elementwise_affine and norm.bias is not None
             and lin.bias is not None and not torch.is_autocast_enabled(x.device.type)):
         return _LayerNormLinear.apply(x, norm.weight, norm.bias, lin.weight, lin.bias, norm.eps)
     return lin(norm(x))
@@ -84,7 +82,7 @@ class MLP(nn.Module):
     def forward(self, x: torch.Tensor, norm: nn.LayerNorm | None = None) -> torch.Tensor:
         """mlp(x), or mlp(norm(x)) with the norm folded into fc1's lean backward."""
         h = self.fc1(x) if norm is None else norm_linear(norm, self.fc1, x)  # (..., hidden)
-        if LEAN and torch.is_grad_enabled() and not torch.is_autocast_enabled(h.device.type) and h.dtype == self.fc2.weight.dtype:
+        if torch.is_grad_enabled() and not torch.is_autocast_enabled(h.device.type) and h.dtype == self.fc2.weight.dtype:
             return _GeluLinear.apply(h, self.fc2.weight, self.fc2.bias)
         return self.fc2(self.act(h))
 

@@ -5,8 +5,6 @@ from __future__ import annotations
 import math
 
 import torch
-import os
-LEAN = not os.environ.get('LEAN_OFF')
 import torch.nn as nn
 import torch.nn.functional as F
 
@@ -55,7 +53,7 @@ class PointEmbed(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         w = self.proj.weight
-        if (LEAN and torch.is_grad_enabled() and w.requires_grad and not x.requires_grad and x.dtype == w.dtype
+        if (torch.is_grad_enabled() and w.requires_grad and not x.requires_grad and x.dtype == w.dtype
                 and not torch.is_autocast_enabled(x.device.type)):
             return _FourierLinear.apply(x, self.fourier, w, self.proj.bias)
         return self.proj(self.fourier(x))
