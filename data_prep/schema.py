@@ -116,8 +116,24 @@ def _npy_bytes(a: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
+_NPY_HEADER = re.compile(rb"\{'descr': '([<|][fiu][1248])', 'fortran_order': False, 'shape': \(([0-9, ]*)\), \}")
+
+
 def _npy_load(data: bytes) -> np.ndarray:
-    # allow_pickle=False: an object array in a shard is rejected, never unpickled
+    # fast path for what _npy_bytes writes (numpy's own reader parses the header with
+    # ast.literal_eval, a tenth of the loader's time per sample); anything else goes
+    # through numpy with allow_pickle=False: an object array is rejected, never unpickled
+    if data[:8] == b"\x93NUMPY\x01\x00" and len(data) >= 10:
+        hlen = int.from_bytes(data[8:10], "little")
+        m = _NPY_HEADER.match(data, 10, 10 + hlen)
+        if m is not None:
+            shape = tuple(int(d) for d in m.group(2).split(b",") if d.strip())
+            dtype = np.dtype(m.group(1).decode())
+            count = int(np.prod(shape)) if shape else 1
+            if len(data) - 10 - hlen != count * dtype.itemsize:
+                raise ValueError(f"npy payload is {len(data) - 10 - hlen} bytes, header says "
+                                 f"{shape} x {dtype} = {count * dtype.itemsize}")
+            return np.frombuffer(data, dtype, count, 10 + hlen).reshape(shape)
     return np.lib.format.read_array(io.BytesIO(data), allow_pickle=False)
 
 

@@ -26,13 +26,22 @@ class MeshTopology:
     def __init__(self, faces: np.ndarray, num_vertices: int):
         self.faces = faces
         self.edges = one_ring_edges(faces, num_vertices)
-        self.incidence = vertex_face_incidence(faces, num_vertices)
+        self.incidence = vertex_face_incidence(faces, num_vertices).astype(np.float32)
+        f = np.asarray(faces, dtype=np.intp).reshape(-1, 3)
+        self._corners = [np.ascontiguousarray(f[:, k]) for k in range(3)]
 
     def normals(self, vertices: np.ndarray) -> np.ndarray:
-        tri = np.asarray(vertices, dtype=np.float32)[self.faces]  # (M, 3 corners, 3)
-        fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        vn = self.incidence @ fn.astype(np.float64)
-        norm = np.linalg.norm(vn, axis=1, keepdims=True)
+        """Area-weighted frame normals (N, 3) float32; vertices without faces get zeros."""
+        v = np.asarray(vertices, dtype=np.float32)
+        p0, p1, p2 = (v.take(c, axis=0) for c in self._corners)  # (M, 3) each; take: ~4x faster than v[c]
+        a, b = p1 - p0, p2 - p0
+        # the cross product by components: np.cross is several times slower on (M, 3)
+        fn = np.empty_like(a)
+        fn[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+        fn[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+        fn[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+        vn = self.incidence @ fn  # (N, 3)
+        norm = np.sqrt(np.einsum("ij,ij->i", vn, vn))[:, None]
         return np.where(norm > 1e-20, vn / np.maximum(norm, 1e-20), 0.0).astype(np.float32)
 
 

@@ -24,6 +24,7 @@ from amm_lightning.data.bucketing import Bucketer, bucketed
 from amm_lightning.data.collate import LoaderSample, collate_samples
 from amm_lightning.data.mesh_features import TopologyCache
 from amm_lightning.data.sources import open_url, plan_split, select_every
+from amm_lightning.data.tar_reader import iter_regular_members
 
 
 class BadSampleWarning(UserWarning):
@@ -78,23 +79,40 @@ def _opened(urls: Iterable[str], counter: SkipCounter) -> Iterator[dict]:
             stream.close()
 
 
+def _compressed(stream) -> bool:
+    """gzip / bzip2 / xz magic at the start of a seekable stream (position restored)."""
+    pos = stream.tell()
+    magic = stream.read(6)
+    stream.seek(pos)
+    return magic.startswith((b"\x1f\x8b", b"BZh", b"\xfd7zXZ"))
+
+
+def _tarfile_members(stream, seekable: bool) -> Iterator[tuple[str, bytes]]:
+    with tarfile.open(fileobj=stream, mode="r:*" if seekable else "r|*") as tar:
+        for info in tar:
+            if info.isreg():
+                data = tar.extractfile(info).read()
+                if not seekable:
+                    tar.members = []  # stream mode would otherwise keep every header
+                yield info.name, data
+
+
 def _tar_members(sources: Iterable[dict], counter: SkipCounter) -> Iterator[dict]:
     """{fname, data, __url__} per regular tar member, {} after each shard (the
-    group_by_keys end-of-shard marker). Seekable local files are read in random-access
-    mode: tarfile's stream mode copies every member through 10 KB chunks, which was a
-    third of the loader's time at 4096 vertices."""
+    group_by_keys end-of-shard marker). Seekable uncompressed files go through
+    tar_reader (direct header parsing); other streams through tarfile's stream mode,
+    which copies every member through 10 KB chunks."""
     for source in sources:
         url, stream = source["url"], source["stream"]
         try:
             seekable = getattr(stream, "seekable", lambda: False)() and not url.startswith("pipe:")
-            with tarfile.open(fileobj=stream, mode="r:" if seekable else "r|*") as tar:
-                for info in tar:
-                    if not info.isreg() or info.name.startswith("__"):
-                        continue
-                    data = tar.extractfile(info).read()
-                    if not seekable:
-                        tar.members = []  # stream mode would otherwise keep every header
-                    yield {"fname": info.name, "data": data, "__url__": url}
+            if seekable and not _compressed(stream):
+                members = iter_regular_members(stream)
+            else:
+                members = _tarfile_members(stream, seekable)
+            for name, data in members:
+                if not name.startswith("__"):
+                    yield {"fname": name, "data": data, "__url__": url}
         except Exception as exn:  # truncated or corrupt tar: keep what was read, go on
             counter.skip(f"shard {url}: {type(exn).__name__}: {exn}")
         yield {}
