@@ -17,6 +17,7 @@ from lightning.pytorch.utilities import rank_zero_only
 from omegaconf import DictConfig, OmegaConf
 
 from amm_lightning.utils.instantiate import instantiate_callbacks, instantiate_loggers
+from amm_lightning.utils.cpu_memory import set_mmap_threshold
 from amm_lightning.utils.seeding import RankSeedCallback
 
 CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
@@ -66,6 +67,7 @@ def _report(trainer: pl.Trainer, output_dir: str, metrics: dict) -> None:
 def train(cfg: DictConfig) -> dict:
     # same seed on every rank for the initial weights; RankSeedCallback then splits streams
     pl.seed_everything(cfg.seed, workers=True)
+    set_mmap_threshold(cfg.get("malloc_mmap_threshold_mb"))
     output_dir = cfg.paths.output_dir
 
     datamodule: pl.LightningDataModule = hydra.utils.instantiate(cfg.data, _convert_="object")

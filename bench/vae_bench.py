@@ -27,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from amm_lightning.geometry import one_ring_edges, vertex_normals_np
 from amm_lightning.models.dymesh_vae import TOPOLOGY_CACHE, DyMeshVAEFlex
 from amm_lightning.models.hop_bands import hop_bands
+from amm_lightning.utils.cpu_memory import set_mmap_threshold
 
 
 def peak_rss_mb() -> float:
@@ -95,7 +96,10 @@ def main():
     p.add_argument("--hop-in-step", action="store_true")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--ckpt", default="off", choices=["off", "all", "decoder"], help="gradient checkpointing")
+    p.add_argument("--mmap-threshold-mb", type=float, default=None,
+                   help="fix glibc's mmap threshold (the train.py key malloc_mmap_threshold_mb)")
     a = p.parse_args()
+    set_mmap_threshold(a.mmap_threshold_mb)
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
     v, f = dragon_mesh() if a.mesh == "dragon" else grid_mesh(a.n)
@@ -105,19 +109,23 @@ def main():
     nparam = sum(p.numel() for p in net.parameters())
     print(f"load average {open('/proc/loadavg').read().split()[0]}, {gemm_gflops():.0f} GFLOPS fp32 GEMM "
           f"(this VM's speed drifts; compare runs at similar GEMM rates)")
-    # topology analysis, once per mesh (then served from the model's TOPOLOGY_CACHE):
-    # hop bands of one sample, then the whole per-sample plan (bands + sparse layout)
-    t0 = time.perf_counter()
-    hop = hop_bands(torch.from_numpy(one_ring_edges(f, N)), N, net.l_hop)
-    t_hop = time.perf_counter() - t0
+    # topology analysis, once per mesh (then served from the model's TOPOLOGY_CACHE): the
+    # per-sample plan (hop bands + sparse layout); the bands alone are timed after the steps
     t0 = time.perf_counter()
     plan = net.plta_plan(batch["vertex_mask"], batch["edge_index"]) if len(net.plta) else None
     t_topo = time.perf_counter() - t0
     desc = "" if plan is None else f"plta={plan.mode} work={plan.work / (a.batch * N * N):.3f}xdense "
     print(f"mesh={a.mesh} N={N} B={a.batch} T={a.frames} preset={a.preset} params={nparam / 1e6:.2f}M "
-          f"plta_impl={a.plta_impl} hop_pairs/vertex={hop.num_pairs / N:.0f} {desc}"
-          f"hop bands {t_hop:.2f}s, topology (bands + plan, all samples, cached) {t_topo:.2f}s")
-    del hop, plan  # the bench keeps nothing the model does not (the model caches what it needs)
+          f"plta_impl={a.plta_impl} mmap_threshold={a.mmap_threshold_mb} MB {desc}"
+          f"topology (bands + plan, all samples, cached) {t_topo:.2f}s")
+    del plan  # the bench keeps nothing the model does not (the model caches what it needs)
+
+    def report_hop_bands():
+        t0 = time.perf_counter()
+        hop = hop_bands(torch.from_numpy(one_ring_edges(f, N)), N, net.l_hop)
+        print(f"hop bands alone (one sample): {time.perf_counter() - t0:.2f}s, "
+              f"{hop.num_pairs / N:.0f} pairs/vertex")
+
     kw = dict(normals=batch["normals"])
     args = (batch["vertices"], batch["vertex_mask"], batch["edge_index"])
     times, cpu = [], []
@@ -138,6 +146,7 @@ def main():
         assert torch.isfinite(traj).all()
         print(f"forward-only: {np.mean(times):.2f}s/iter (min {np.min(times):.2f}, CPU {np.min(cpu):.2f}s) "
               f"peak RSS {peak_rss_mb():.0f} MB  tokens={enc.shape.token_mask.shape[1]}")
+        report_hop_bands()
         return
     opt = torch.optim.AdamW(net.parameters(), lr=2e-4)
     net.train()
@@ -157,6 +166,7 @@ def main():
     print(f"train step: {np.mean(times):.2f}s (min {np.min(times):.2f}, {a.steps} steps after warm-up; "
           f"process CPU {np.min(cpu):.2f}s over {a.threads} threads) "
           f"peak RSS {peak_rss_mb():.0f} MB  loss={loss.item():.4g}")
+    report_hop_bands()
 
 
 if __name__ == "__main__":
