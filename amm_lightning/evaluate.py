@@ -15,7 +15,6 @@ Exit status: 0 ok, 1 no sample evaluated, 2 usage errors / missing bundle or sha
 from __future__ import annotations
 
 import argparse
-import inspect
 import json
 import math
 import re
@@ -77,17 +76,10 @@ def _to_device(batch: dict, device: torch.device) -> dict:
 
 
 def reconstruct(net: torch.nn.Module, batch: dict):
-    """The net's deterministic reconstruction of a batch, passing the optional inputs
-    its forward accepts (as VAELitModule.forward does)."""
-    accepts = set(inspect.signature(net.forward).parameters)
-    kwargs = {"frame_mask": batch["frame_mask"], "sample_posterior": False}
-    if "normals" in batch and "normals" in accepts:
-        kwargs["normals"] = batch["normals"]
-    if "faces" in accepts:
-        kwargs["faces"] = batch["faces"]
-    if "hop" in batch and "hop" in accepts:
-        kwargs["hop"] = batch["hop"]
-    return net(batch["vertices"], batch["vertex_mask"], batch["edge_index"], **kwargs)
+    """The net's deterministic reconstruction of a batch (posterior mean)."""
+    from amm_lightning.modules.vae_module import run_vae
+
+    return run_vae(net, batch, sample_posterior=False)
 
 
 def batch_metrics(pred: torch.Tensor, batch: dict,

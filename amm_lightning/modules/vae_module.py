@@ -48,6 +48,21 @@ def _any_rank_true(flag: bool, device: torch.device) -> bool:
     return bool(t.item() > 0)
 
 
+def run_vae(net: nn.Module, batch: dict, sample_posterior: bool = True, accepts: set[str] | None = None):
+    """net(batch) with the optional inputs its forward accepts (``accepts``: its parameter
+    names, computed once by the caller; None = inspect now)."""
+    if accepts is None:
+        accepts = set(inspect.signature(net.forward).parameters)
+    kwargs: dict[str, Any] = {"frame_mask": batch["frame_mask"], "sample_posterior": sample_posterior}
+    if "normals" in batch and "normals" in accepts:
+        kwargs["normals"] = batch["normals"]
+    if "faces" in accepts:  # lets the net compute normals itself when absent
+        kwargs["faces"] = batch["faces"]
+    if "hop" in batch and "hop" in accepts:  # hop bands precomputed by the loader
+        kwargs["hop"] = batch["hop"]
+    return net(batch["vertices"], batch["vertex_mask"], batch["edge_index"], **kwargs)
+
+
 class VAELitModule(pl.LightningModule):
     """Trains a DyMeshVAEFlex (or any net with its interface, docs/CONTRACTS.md).
 
@@ -100,14 +115,7 @@ class VAELitModule(pl.LightningModule):
 
     # ------------------------------------------------------------------ forward
     def forward(self, batch: dict, sample_posterior: bool = True):
-        kwargs: dict[str, Any] = {"frame_mask": batch["frame_mask"], "sample_posterior": sample_posterior}
-        if "normals" in batch and "normals" in self._net_accepts:
-            kwargs["normals"] = batch["normals"]
-        if "faces" in self._net_accepts:  # lets the net compute normals itself when absent
-            kwargs["faces"] = batch["faces"]
-        if "hop" in batch and "hop" in self._net_accepts:  # hop bands precomputed by the loader
-            kwargs["hop"] = batch["hop"]
-        return self.net(batch["vertices"], batch["vertex_mask"], batch["edge_index"], **kwargs)
+        return run_vae(self.net, batch, sample_posterior, self._net_accepts)
 
     def losses(self, batch: dict, out) -> dict[str, torch.Tensor]:
         rec = masked_mse(out.vertices_rec, batch["vertices"], batch["vertex_mask"], batch["frame_mask"])
