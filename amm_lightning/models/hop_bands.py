@@ -156,7 +156,14 @@ def split_batch_edges(edge_index: torch.Tensor, num_valid: list[int], N: int) ->
     if e.shape[1] > 1 and np.any(e[0, 1:] < e[0, :-1]):
         e = e[:, np.argsort(e[0], kind="stable")]
     bounds = np.searchsorted(e[0], np.arange(len(num_valid) + 1) * N)
-    return [e[:, bounds[b]:bounds[b + 1]] - b * N for b in range(len(num_valid))]
+    out = [e[:, bounds[b]:bounds[b + 1]] - b * N for b in range(len(num_valid))]
+    for b, eb in enumerate(out):
+        if eb.size and (eb.min() < 0 or eb.max() >= num_valid[b]):
+            bad = int(eb.max()) if eb.max() >= num_valid[b] else int(eb.min())
+            raise ValueError(f"edge_index of sample {b} references vertex slot {bad}, outside its "
+                             f"{num_valid[b]} valid vertices (edges must stay within a sample's "
+                             f"real vertices; padding has none)")
+    return out
 
 
 class LRUBytes:

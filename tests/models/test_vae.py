@@ -83,8 +83,9 @@ def test_normals_from_faces_and_frame_mask(real_meshes):
         assert torch.isfinite(net.kl_loss(c)).all()
 
 
-def test_bf16_autocast(mixed_batch):
-    net = randomize_zero_init(DyMeshVAEFlex("tiny"))
+@pytest.mark.parametrize("impl", ["dense", "sparse"])
+def test_bf16_autocast(mixed_batch, impl):
+    net = randomize_zero_init(DyMeshVAEFlex("tiny", plta_impl=impl, plta_block=64))
     with torch.autocast("cpu", dtype=torch.bfloat16):
         out = run(net, mixed_batch)
         loss = out.traj_rec.float().square().mean() + net.kl_loss(out).mean()
@@ -238,3 +239,14 @@ def test_lean_norm_linear_matches_plain():
     g = torch.randn_like(y)
     a, b = torch.autograd.grad(y, params, g), torch.autograd.grad(ref, params, g)
     assert torch.allclose(y, ref) and all(torch.allclose(u, v) for u, v in zip(a, b))
+
+
+def test_edges_into_padding_are_a_clear_error(mixed_batch):
+    """An edge list that reaches a padded slot is a malformed batch: say so, by sample."""
+    vm = mixed_batch["vertex_mask"].clone()
+    b = int(vm.sum(1).argmax())
+    last = int(vm[b].sum()) - 1
+    vm[b, last] = False  # the slot still has edges in edge_index
+    net = DyMeshVAEFlex("tiny")
+    with pytest.raises(ValueError, match=f"sample {b} references vertex slot {last}"):
+        run(net, dict(mixed_batch, vertex_mask=vm))
