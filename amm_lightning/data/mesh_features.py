@@ -8,6 +8,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from amm_lightning.geometry import one_ring_edges
+from amm_lightning.utils.lru import LRUCache
 
 
 def vertex_face_incidence(faces: np.ndarray, num_vertices: int) -> sp.csr_matrix:
@@ -51,22 +52,21 @@ class TopologyCache:
     samples hit; size 0 disables it."""
 
     def __init__(self, size: int = 64):
-        from collections import OrderedDict
+        self.lru = LRUCache(size)
 
-        self.size = int(size)
-        self.entries: "OrderedDict[tuple, MeshTopology]" = OrderedDict()
-        self.hits = self.misses = 0
+    @property
+    def hits(self) -> int:
+        return self.lru.hits
+
+    @property
+    def misses(self) -> int:
+        return self.lru.misses
 
     def get(self, key: tuple | None, faces: np.ndarray, num_vertices: int) -> MeshTopology:
-        if self.size <= 0 or key is None:
+        if key is None or not self.lru.enabled:
             return MeshTopology(faces, num_vertices)
-        topo = self.entries.get(key)
-        if topo is not None:
-            self.hits += 1
-            self.entries.move_to_end(key)
-            return topo
-        self.misses += 1
-        topo = self.entries[key] = MeshTopology(faces, num_vertices)
-        if len(self.entries) > self.size:
-            self.entries.popitem(last=False)
+        topo = self.lru.get(key)
+        if topo is None:
+            topo = MeshTopology(faces, num_vertices)
+            self.lru.put(key, topo)
         return topo

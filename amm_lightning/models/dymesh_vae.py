@@ -30,14 +30,15 @@ from .attention import MLP, norm_linear
 from .chunking import blend_holistic, num_chunks_for, split_chunks, split_holistic, tdgw_blend
 from .embedding import PointEmbed, VertexEmbed
 from .fps import farthest_point_sampling
-from .hop_bands import HopBands, LRUBytes, edge_digest, hop_bands, split_batch_edges
-from .plta import PLTABlock, SamplePlan, assemble_sparse, build_dense_plan, build_plan, build_sample_plan, concat_hops
+from ..utils.lru import LRUCache
+from .hop_bands import HopBands, edge_digest, hop_bands, split_batch_edges
+from .plta import PLTABlock, SamplePlan, build_plan, build_sample_plan, concat_hops, select_plan
 from .sync_attention import SyncCrossAttention, SyncDecodeCross, SyncSelfBlock
 
 # Topology -> (hop bands, sparse PLTA layout) of single samples, shared by every model
 # instance in the process (it depends on the mesh only, not on weights; a module-level
 # cache also keeps it out of deepcopies such as EMA). Bounded by bytes.
-TOPOLOGY_CACHE = LRUBytes(1 << 30)
+TOPOLOGY_CACHE = LRUCache(1 << 30, cost=lambda entry: entry.nbytes)
 
 
 @dataclass
@@ -229,13 +230,14 @@ class DyMeshVAEFlex(nn.Module):
         impl, blk, skip, dmax = self.plta_impl, self.plta_block, self.plta_skip_far, self.plta_dense_max_elems
         nv = vertex_mask.sum(1)
         prefix = bool((vertex_mask == (torch.arange(N, device=nv.device)[None] < nv[:, None])).all())
-        if hop is not None or not prefix or TOPOLOGY_CACHE.max_bytes <= 0:
+        if hop is not None or not prefix or not TOPOLOGY_CACHE.enabled:
             if hop is None:
                 hop = self.compute_hop_bands(edge_index, B * N)
             return build_plan(hop, vertex_mask, impl, blk, skip, dmax)
         nv = nv.tolist()
+        edges = split_batch_edges(edge_index, nv, N)
         entries = []
-        for b, e in enumerate(split_batch_edges(edge_index, nv, N)):
+        for b, e in enumerate(edges):
             key = (edge_digest(e, nv[b]), self.l_hop, blk, skip)
             ent = TOPOLOGY_CACHE.get(key)
             if ent is None:
@@ -247,15 +249,13 @@ class DyMeshVAEFlex(nn.Module):
                 ent = _TopoEntry(h if keep else None, spl)
                 TOPOLOGY_CACHE.put(key, ent)
             entries.append(ent)
-        fits = B * N * N <= dmax and all(e.hop is not None for e in entries)
-        dense = impl == "dense" or (impl == "auto" and fits and not skip)
-        if not dense:
-            plan = assemble_sparse([e.splan for e in entries], B, N, self.l_hop, vertex_mask.device)
-            if impl == "sparse" or not fits or plan.work <= 0.6 * B * N * N:
-                return plan
-        hops = [e.hop if e.hop is not None else hop_bands(ee, n, self.l_hop)
-                for e, ee, n in zip(entries, split_batch_edges(edge_index, nv, N), nv)]
-        return build_dense_plan(concat_hops(hops, N).to(vertex_mask.device), vertex_mask)
+        def batch_hop():  # bands dropped from the cache are recomputed (an explicit "dense" only)
+            hops = [e.hop if e.hop is not None else hop_bands(edges[b], nv[b], self.l_hop)
+                    for b, e in enumerate(entries)]
+            return concat_hops(hops, N).to(vertex_mask.device)
+
+        return select_plan(vertex_mask, self.l_hop, impl, skip, dmax, lambda: [e.splan for e in entries],
+                           batch_hop, dense_cheap=all(e.hop is not None for e in entries))
 
     def _shape_features(self, v0, vertex_mask, edge_index, normals, faces, hop):
         B, N, _ = v0.shape

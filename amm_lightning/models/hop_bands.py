@@ -20,7 +20,6 @@ list (windows of one clip and repeated epochs share a topology).
 from __future__ import annotations
 
 import hashlib
-from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -164,37 +163,3 @@ def split_batch_edges(edge_index: torch.Tensor, num_valid: list[int], N: int) ->
                              f"{num_valid[b]} valid vertices (edges must stay within a sample's "
                              f"real vertices; padding has none)")
     return out
-
-
-class LRUBytes:
-    """Small LRU cache bounded by total bytes (values expose ``nbytes``)."""
-
-    def __init__(self, max_bytes: int = 1 << 30):
-        self.max_bytes = int(max_bytes)
-        self.entries: OrderedDict = OrderedDict()
-        self.bytes = 0
-        self.hits = self.misses = 0
-
-    def get(self, key):
-        v = self.entries.get(key)
-        if v is None:
-            self.misses += 1
-            return None
-        self.hits += 1
-        self.entries.move_to_end(key)
-        return v
-
-    def put(self, key, value):
-        if self.max_bytes <= 0:
-            return
-        if key in self.entries:
-            self.bytes -= self.entries.pop(key).nbytes
-        self.entries[key] = value
-        self.bytes += value.nbytes
-        while self.bytes > self.max_bytes and len(self.entries) > 1:
-            _, old = self.entries.popitem(last=False)
-            self.bytes -= old.nbytes
-
-    def clear(self):
-        self.entries.clear()
-        self.bytes = 0

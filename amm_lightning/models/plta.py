@@ -65,20 +65,26 @@ class SamplePlan:
         b += sum(k.numel() * 8 + c.numel() * 5 for _, _, k, c in self.blocks)
         return b
 
-    def block_bias(self, i: int, table: torch.Tensor) -> torch.Tensor:
-        """table[codes] of block i (b, U); cached for a constant table."""
+    def block_bias(self, i: int, table: torch.Tensor, key: tuple | None) -> torch.Tensor:
+        """table[codes] of block i (b, U); cached under ``key`` (``table_key``: None for a
+        table that needs a gradient)."""
         codes = self.blocks[i][3]
-        if table.requires_grad:
-            return table[codes.long()]
-        ck = (table.dtype, table.device, tuple(table.tolist()))
-        cached = self._bias.get(ck)
+        if key is None:
+            return table[codes.to(table.device).long()]
+        cached = self._bias.get(key)
         if cached is None:
             if len(self._bias) >= 4:  # one entry per distinct table (per layer at most)
                 self._bias.clear()
-            cached = self._bias[ck] = [None] * len(self.blocks)
+            cached = self._bias[key] = [None] * len(self.blocks)
         if cached[i] is None:
             cached[i] = table[codes.to(table.device).long()]
         return cached[i]
+
+
+def table_key(table: torch.Tensor) -> tuple | None:
+    """Cache key of a constant bias table (values, dtype, device), None if it needs a
+    gradient. Computed once per kernel call: ``tolist`` is a device sync on GPU."""
+    return None if table.requires_grad else (table.dtype, table.device, tuple(table.tolist()))
 
 
 def _csr_gather(indptr: np.ndarray, rows: np.ndarray):
@@ -259,22 +265,37 @@ def build_dense_plan(hop: HopBands, vertex_mask: torch.Tensor) -> PLTAPlan:
     return PLTAPlan("dense", B, N, hop.l_hop, dense_valid=valid, dense_flat=flat, dense_band=hop.band.to(device).long())
 
 
-def build_plan(hop: HopBands, vertex_mask: torch.Tensor, mode: str = "auto", block_size: int = 128,
-               skip_far: bool = True, dense_max_elems: int = 1 << 25, dense_work_ratio: float = 0.6) -> PLTAPlan:
-    """hop: bands over the flattened (B*N) slots; vertex_mask (B, N) bool.
-    "auto": sparse unless its score work exceeds ``dense_work_ratio`` of the dense one and
-    the dense (B, N, N) bias fits ``dense_max_elems``."""
+def select_plan(vertex_mask: torch.Tensor, l_hop: int, mode: str, skip_far: bool, dense_max_elems: int,
+                sample_plans, batch_hop, dense_work_ratio: float = 0.6, dense_cheap: bool = True) -> PLTAPlan:
+    """The mode policy, shared by ``build_plan`` and the model's cached path.
+    ``sample_plans()`` -> per-sample SamplePlans, ``batch_hop()`` -> bands of the flattened
+    batch; each is only called when needed. "auto": sparse unless the dense (B, N, N) bias
+    fits ``dense_max_elems`` and sparse score work exceeds ``dense_work_ratio`` of dense
+    (or far pairs are not skipped); ``dense_cheap=False`` (batch_hop would have to run a
+    BFS again) keeps "auto" sparse."""
     B, N = vertex_mask.shape
     if mode not in ("auto", "dense", "sparse"):
         raise ValueError(f"unknown PLTA mode {mode!r}")
-    if mode == "dense" or (mode == "auto" and skip_far is False and B * N * N <= dense_max_elems):
-        return build_dense_plan(hop, vertex_mask)
-    vm = vertex_mask.cpu().numpy()
-    splans = [build_sample_plan(h, vm[b], block_size, skip_far) for b, h in enumerate(split_hop(hop.to("cpu"), B, N))]
-    plan = assemble_sparse(splans, B, N, hop.l_hop, vertex_mask.device)
-    if mode == "auto" and B * N * N <= dense_max_elems and plan.work > dense_work_ratio * B * N * N:
-        return build_dense_plan(hop, vertex_mask)
+    dense_ok = mode == "auto" and dense_cheap and B * N * N <= dense_max_elems
+    if mode == "dense" or (dense_ok and not skip_far):
+        return build_dense_plan(batch_hop(), vertex_mask)
+    plan = assemble_sparse(sample_plans(), B, N, l_hop, vertex_mask.device)
+    if dense_ok and plan.work > dense_work_ratio * B * N * N:
+        return build_dense_plan(batch_hop(), vertex_mask)
     return plan
+
+
+def build_plan(hop: HopBands, vertex_mask: torch.Tensor, mode: str = "auto", block_size: int = 128,
+               skip_far: bool = True, dense_max_elems: int = 1 << 25, dense_work_ratio: float = 0.6) -> PLTAPlan:
+    """hop: bands over the flattened (B*N) slots; vertex_mask (B, N) bool (see select_plan)."""
+    B, N = vertex_mask.shape
+
+    def sample_plans():
+        vm = vertex_mask.cpu().numpy()
+        return [build_sample_plan(h, vm[b], block_size, skip_far) for b, h in enumerate(split_hop(hop.to("cpu"), B, N))]
+
+    return select_plan(vertex_mask, hop.l_hop, mode, skip_far, dense_max_elems, sample_plans, lambda: hop,
+                       dense_work_ratio)
 
 
 # ------------------------------------------------------------------ block-sparse kernel
@@ -285,8 +306,9 @@ class _BlockSparseAttention(torch.autograd.Function):
     @staticmethod
     def forward(ctx, q, k, v, table, plan: PLTAPlan):
         out = torch.empty_like(v)
+        tkey = table_key(table)
         for r0, r1, keys, spl, i in plan.blocks:
-            bias = spl.block_bias(i, table).to(q.dtype)  # (b, U)
+            bias = spl.block_bias(i, table, tkey).to(q.dtype)  # (b, U)
             out[:, r0:r1] = F.scaled_dot_product_attention(
                 q[None, :, r0:r1], k[None][:, :, keys], v[None][:, :, keys], attn_mask=bias[None, None])[0]
         out[:, plan.self_start:] = v[:, plan.self_start:]  # softmax over the row's only key
@@ -303,8 +325,10 @@ class _BlockSparseAttention(torch.autograd.Function):
         dq, dk, dv = torch.zeros_like(q), torch.zeros_like(k), torch.zeros_like(v)
         gtab = torch.zeros_like(table) if ctx.needs_input_grad[3] else None
         delta = (dout * out).sum(-1, keepdim=True)  # (H, M, 1) rowsum(dO * O)
+        tab = table.detach()
+        tkey = table_key(tab)
         for r0, r1, keys, spl, i in plan.blocks:
-            bias = spl.block_bias(i, table.detach()).to(q.dtype)  # (b, U)
+            bias = spl.block_bias(i, tab, tkey).to(q.dtype)  # (b, U)
             qb, dob = q[:, r0:r1], dout[:, r0:r1]  # (H, b, d)
             kb, vb = k[:, keys], v[:, keys]  # (H, U, d)
             s = torch.baddbmm(bias.expand(q.shape[0], -1, -1), qb, kb.transpose(1, 2), alpha=scale)
