@@ -3,7 +3,7 @@
     vertices (B, T, N, 3) -> V0 = vertices[:, 0], relative trajectory V_T = vertices - V0
     V_T -> overlapping 24-frame chunks (B, K, 24, N, 3)            [chunking.py]
     V0 (+ normals) -> Fourier PE -> linear -> 2 x PLTA block -> V0bar (B, N, C)   [embedding, plta]
-    FPS on V0bar -> n tokens                                        [fps.py]
+    FPS on V0bar -> n = min(N, max(min_tokens, N/8)) tokens (or fps_count)   [fps.py]
     Sync cross-attention (map from V0bar, applied to V0bar and every chunk's PE(V_T))
     -> v0_latent (B, n, 32) deterministic, mu / logvar (B, K, n, 32)
     decode: 8 Sync self-attention blocks -> cross-attention with all N vertex features
@@ -120,6 +120,7 @@ class DyMeshVAEFlex(nn.Module):
         plta_dense_max_elems: int = 1 << 25,
         fps_ratio: float = 0.125,
         fps_count: int | None = None,
+        min_tokens: int = 512,
         grad_checkpoint: bool | str = False,
         zero_init: str = "head",
         attn_max_elems: int = 1 << 26,
@@ -144,7 +145,13 @@ class DyMeshVAEFlex(nn.Module):
         self.neighbourhood, self.l_hop = neighbourhood, (0 if neighbourhood == "one_ring" else l_hop)
         self.plta_impl, self.plta_block, self.plta_skip_far = plta_impl, plta_block, plta_skip_far
         self.plta_dense_max_elems = plta_dense_max_elems
-        self.fps_ratio, self.fps_count = fps_ratio, fps_count
+        if fps_count is not None and int(fps_count) < 1:
+            raise ValueError(f"fps_count must be >= 1 (or null for the ratio rule), got {fps_count!r}")
+        if int(min_tokens) < 0 or not fps_ratio > 0:
+            raise ValueError(f"need fps_ratio > 0 and min_tokens >= 0, got fps_ratio={fps_ratio!r}, "
+                             f"min_tokens={min_tokens!r}")
+        # tokens per sample: fps_count if given, else min(N, max(min_tokens, round(fps_ratio * N)))
+        self.fps_ratio, self.fps_count, self.min_tokens = fps_ratio, fps_count, int(min_tokens)
         self.grad_checkpoint = grad_checkpoint
         if zero_init not in ("head", "residual", "none"):
             raise ValueError(f"zero_init must be 'head', 'residual' or 'none', got {zero_init!r}")
@@ -171,7 +178,8 @@ class DyMeshVAEFlex(nn.Module):
         self.head = nn.Linear(C, self.L_C * 3)  # 24 x 3 offsets per chunk and vertex
         self.config = dict(preset=preset, **size, latent_dim=latent_dim, chunking=chunking, tdgw=tdgw,
                            normal_mode=normal_mode, neighbourhood=neighbourhood, l_hop=l_hop, gamma=gamma,
-                           gamma_learnable=gamma_learnable)
+                           gamma_learnable=gamma_learnable, fps_ratio=fps_ratio, fps_count=fps_count,
+                           min_tokens=self.min_tokens)
         self.initialize_weights()
 
     def zero_init_layers(self) -> list[nn.Linear]:
@@ -270,7 +278,7 @@ class DyMeshVAEFlex(nn.Module):
                 feat = self._ckpt(blk, feat, plan)
         feat = self.vertex_embed.fuse_after(feat, normals)
         feat = feat.masked_fill(~vertex_mask[..., None], 0.0)  # (B, N, C)
-        idx, tmask = farthest_point_sampling(feat, vertex_mask, self.fps_ratio, self.fps_count)
+        idx, tmask = farthest_point_sampling(feat, vertex_mask, self.fps_ratio, self.fps_count, self.min_tokens)
         return ShapeEncoding(feat, vertex_mask, idx, tmask)
 
     def _chunk(self, traj: torch.Tensor) -> torch.Tensor:

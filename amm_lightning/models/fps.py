@@ -11,20 +11,28 @@ from __future__ import annotations
 import torch
 
 
-def num_tokens(num_valid: torch.Tensor, ratio: float = 0.125, count: int | None = None) -> torch.Tensor:
-    """Tokens per sample: round(ratio * N_valid) (>= 1), or min(count, N_valid)."""
+def num_tokens(num_valid: torch.Tensor, ratio: float = 0.125, count: int | None = None,
+               min_tokens: int = 0) -> torch.Tensor:
+    """Tokens per sample (B,) long, always in [1, N_valid] (>= 1 for an empty sample).
+
+    The paper gives both rules: "1/8 of N" (ratio) and "a fixed number independent of N"
+    (count). ratio mode: min(N_valid, max(min_tokens, round(ratio * N_valid))); the floor
+    keeps small meshes from collapsing to a handful of tokens (round(N/8) is one token at
+    N = 8). count mode: min(count, N_valid)."""
+    nv = num_valid.long().clamp(min=1)
     if count is not None:
-        return num_valid.clamp(max=int(count)).clamp(min=1)
-    return torch.round(num_valid.double() * ratio).long().clamp(min=1).minimum(num_valid.clamp(min=1))
+        return nv.clamp(max=int(count))
+    n = torch.round(num_valid.double() * ratio).long().clamp(min=int(min_tokens))
+    return n.clamp(min=1).minimum(nv)
 
 
 @torch.no_grad()
 def farthest_point_sampling(feat: torch.Tensor, mask: torch.Tensor, ratio: float = 0.125,
-                            count: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                            count: int | None = None, min_tokens: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     """feat (B, N, C), mask (B, N) bool -> idx (B, n) long, token_mask (B, n) bool."""
     B, N, C = feat.shape
     x = feat.detach().float()
-    k_b = num_tokens(mask.sum(1), ratio, count)  # (B,)
+    k_b = num_tokens(mask.sum(1), ratio, count, min_tokens)  # (B,)
     n = int(k_b.max())
     neg = torch.tensor(-float("inf"), device=x.device)
     norms = torch.where(mask, x.square().sum(-1), neg)

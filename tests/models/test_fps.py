@@ -50,3 +50,11 @@ def test_num_tokens():
     nv = torch.tensor([8192, 100, 3, 1])
     assert num_tokens(nv).tolist() == [1024, 12, 1, 1]  # round(100/8)=12, never 0
     assert num_tokens(nv, count=256).tolist() == [256, 100, 3, 1]
+
+
+def test_num_tokens_floor():
+    """n = min(N, max(min_tokens, round(ratio N))); count mode ignores the floor."""
+    nv = torch.tensor([8192, 4096, 2338, 600, 8, 1, 0])
+    assert num_tokens(nv, min_tokens=512).tolist() == [1024, 512, 512, 512, 8, 1, 1]
+    assert num_tokens(nv, min_tokens=64).tolist() == [1024, 512, 292, 75, 8, 1, 1]
+    assert num_tokens(nv, count=16, min_tokens=512).tolist() == [16, 16, 16, 16, 8, 1, 1]

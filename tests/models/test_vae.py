@@ -49,7 +49,8 @@ def test_contract_shapes_48_frames(real_meshes):
     assert isinstance(out, VAEOutput)
     assert out.traj_rec.shape == (B, T, N, 3) and out.vertices_rec.shape == (B, T, N, 3)
     n = out.token_mask.shape[1]
-    assert n == round(int(batch["vertex_mask"].sum(1).max()) / 8)
+    n_max = int(batch["vertex_mask"].sum(1).max())
+    assert n == min(n_max, max(net.min_tokens, round(n_max / 8)))
     for t in (out.mu, out.logvar, out.z):
         assert t.shape == (B, 3, n, 32)
     assert out.v0_latent.shape == (B, n, 32) and out.token_mask.dtype == torch.bool
@@ -250,3 +251,45 @@ def test_edges_into_padding_are_a_clear_error(mixed_batch):
     net = DyMeshVAEFlex("tiny")
     with pytest.raises(ValueError, match=f"sample {b} references vertex slot {last}"):
         run(net, dict(mixed_batch, vertex_mask=vm))
+
+
+def cube_mesh():
+    """8 vertices, 12 triangles (the smallest closed mesh the token floor must not starve)."""
+    import numpy as np
+
+    from amm_lightning.geometry import one_ring_edges, vertex_normals_np
+
+    v = np.array([[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)], np.float32)
+    f = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                  [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]], np.int64)
+    return dict(v=v, f=f, edges=one_ring_edges(f, 8), normals=vertex_normals_np(v, f))
+
+
+def test_token_floor(real_meshes):
+    """Issue 9: n = min(N, max(min_tokens, round(N / 8))) per sample (default floor 512);
+    a padded batch mixes per-sample counts through token_mask; fps_count mode unchanged."""
+    assert DyMeshVAEFlex("tiny").min_tokens == 512
+    torch.manual_seed(0)
+    cube, cesium = cube_mesh(), real_meshes["CesiumMan"]  # 8 and 2338 vertices
+    with torch.no_grad():
+        out = run(randomize_zero_init(DyMeshVAEFlex("tiny")).eval(), make_batch([cube]))
+        assert out.token_mask.shape == (1, 8) and out.token_mask.all()  # min(N, 512): every vertex
+        assert sorted(out.token_idx[0].tolist()) == list(range(8))
+        out = run(randomize_zero_init(DyMeshVAEFlex("tiny")).eval(), make_batch([cesium]))
+        assert out.token_mask.shape == (1, 512) and out.token_mask.all()  # 2338 / 8 = 292 < floor
+        # above the floor the ratio rule applies; padded batch: per-sample counts, no NaN
+        net = randomize_zero_init(DyMeshVAEFlex("tiny", min_tokens=64)).eval()
+        batch = make_batch([cube, cesium], T=32)
+        out = run(net, batch)
+    assert out.token_mask.sum(1).tolist() == [8, 292] and out.token_mask.shape == (2, 292)
+    assert out.mu.shape == (2, 2, 292, 32)
+    for t in (out.traj_rec, out.mu, out.logvar, out.v0_latent, net.kl_loss(out)):
+        assert torch.isfinite(t).all()
+    assert batch["vertex_mask"][0, out.token_idx[0]].all()  # filler tokens are real vertices
+    assert (out.traj_rec[0, :, 8:] == 0).all()
+    # fixed-count mode ignores the floor
+    with torch.no_grad():
+        out = run(DyMeshVAEFlex("tiny", fps_count=16), batch)
+    assert out.token_mask.sum(1).tolist() == [8, 16]
+    with pytest.raises(ValueError, match="min_tokens"):
+        DyMeshVAEFlex("tiny", min_tokens=-1)
