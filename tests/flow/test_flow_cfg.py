@@ -1,0 +1,64 @@
+"""Classifier-free guidance: dropout and the one-call guided velocity."""
+
+import torch
+
+from amm_lightning.flow import cfg_dropout, guided_velocity
+
+
+class CountingNet(torch.nn.Module):
+    """Velocity depends on text (masked mean), shape latent and t; counts calls."""
+
+    def __init__(self):
+        super().__init__()
+        self.calls = 0
+
+    def forward(self, z_t, t, shape_latent=None, text=None, token_mask=None, chunk_mask=None, text_mask=None):
+        self.calls += 1
+        m = text_mask.float().unsqueeze(-1)
+        pooled = (text * m).sum(1) / m.sum(1).clamp_min(1)  # (B, D)
+        return z_t * t.view(-1, 1, 1, 1) + pooled[:, None, None, :4] + shape_latent[:, None, :, :]
+
+
+def _inputs(B=3, L=5, D=8):
+    g = torch.Generator().manual_seed(0)
+    z = torch.randn(B, 2, 6, 4, generator=g)
+    shape = torch.randn(B, 6, 4, generator=g)
+    text = torch.randn(B, L, D, generator=g)
+    mask = torch.ones(B, L, dtype=torch.bool)
+    null, null_mask = torch.zeros(1, 2, D), torch.ones(1, 2, dtype=torch.bool)  # shorter than L
+    return z, shape, text, mask, null, null_mask
+
+
+def test_scale_one_equals_conditional_and_one_call():
+    z, shape, text, mask, null, null_mask = _inputs()
+    net, t = CountingNet(), torch.full((3,), 0.4)
+    v = guided_velocity(net, z, t, text, mask, null, null_mask, scale=1.0, shape_latent=shape)
+    assert net.calls == 1
+    v_c = net(z, t, shape_latent=shape, text=text, text_mask=mask)
+    torch.testing.assert_close(v, v_c)
+
+
+def test_guidance_formula():
+    z, shape, text, mask, null, null_mask = _inputs()
+    net, t = CountingNet(), torch.full((3,), 0.7)
+    v = guided_velocity(net, z, t, text, mask, null, null_mask, scale=3.0, shape_latent=shape)
+    v_c = net(z, t, shape_latent=shape, text=text, text_mask=mask)
+    v_u = net(z, t, shape_latent=shape, text=null.expand(3, -1, -1), text_mask=null_mask.expand(3, -1))
+    torch.testing.assert_close(v, v_u + 3.0 * (v_c - v_u))
+    torch.testing.assert_close(guided_velocity(net, z, t, text, mask, null, null_mask, scale=0.0,
+                                               shape_latent=shape), v_u)
+
+
+def test_cfg_dropout_rate_and_seed():
+    B, L, D = 4000, 3, 2
+    text, mask = torch.ones(B, L, D), torch.ones(B, L, dtype=torch.bool)
+    null, null_mask = torch.zeros(1, 4, D), torch.tensor([[True, True, False, False]])
+    tok, m, dropped = cfg_dropout(text, mask, null, null_mask, p=0.1, generator=torch.Generator().manual_seed(0))
+    assert tok.shape == (B, 4, D) and m.shape == (B, 4)
+    assert abs(dropped.float().mean().item() - 0.1) < 0.02
+    assert (tok[dropped] == 0).all() and (tok[~dropped][:, :3] == 1).all()
+    assert torch.equal(m[dropped][0], null_mask[0]) and not m[~dropped][:, 3].any()
+    _, _, again = cfg_dropout(text, mask, null, null_mask, p=0.1, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(dropped, again)
+    _, _, none = cfg_dropout(text, mask, null, null_mask, p=0.0)
+    assert not none.any()
