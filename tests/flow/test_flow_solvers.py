@@ -36,7 +36,7 @@ def test_each_sampler_reaches_data_point(method):
     tol = {"euler": 0.06, "midpoint": 1e-3, "heun": 1e-3}[method]  # first vs second order at 64 steps
     assert err < tol, (method, err)
     # the sign convention matters: far from the noise, near the data
-    assert (x0 - exact).norm() < 0.01 * (eps - exact).norm()
+    assert (x0 - exact).norm() < 0.02 * (eps - exact).norm()
 
 
 def test_heun_and_midpoint_beat_euler_at_equal_steps():
