@@ -92,6 +92,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="regex (one group) extracting the split identity from a source id")
     p.add_argument("--shard-max-samples", type=int, default=d.shard_max_samples)
     p.add_argument("--shard-max-mb", type=float, default=d.shard_max_bytes / 2**20)
+    p.add_argument("--shuffle-seed", type=int, default=d.shuffle_seed, metavar="S",
+                   help="seed of the order samples are written in across a subset's shards "
+                        "(default %(default)s; the same seed gives byte-identical shards)")
+    p.add_argument("--no-shuffle", dest="shuffle_seed", action="store_const", const=None,
+                   help="write samples in source order (a loader shuffle buffer cannot mix that)")
     p.add_argument("--task-index", type=int, default=None,
                    help="array job: stage only sources i, i+K, ... (no shards written)")
     p.add_argument("--num-tasks", type=int, default=None)
@@ -131,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
             min_val_sources=args.min_val_sources, min_test_sources=args.min_test_sources,
             val_sources=args.val_sources, test_sources=args.test_sources,
             identity_regex=args.identity_regex, shard_max_samples=args.shard_max_samples,
-            shard_max_bytes=int(args.shard_max_mb * 2**20))
+            shard_max_bytes=int(args.shard_max_mb * 2**20), shuffle_seed=args.shuffle_seed)
         PrepConfig(**options)  # option errors are usage errors, before any work
     except ValueError as e:
         print(f"amm-prep: error: {e}", file=sys.stderr)

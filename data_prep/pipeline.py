@@ -1,6 +1,7 @@
 """The preparation run: collect sources, stage each one (read + process, cached per
-source so a re-run skips finished sources), then assemble the shards of every subset
-in sorted source order (so the output does not depend on -j or on resuming).
+source so a re-run skips finished sources), then assemble the shards of every subset:
+samples are assigned in sorted source order and written in a seeded shuffled order
+across the subset's shards (so the output does not depend on -j or on resuming).
 
 Split rule: a source identity goes to test when sha1(identity) maps below
 test_fraction, to val below test_fraction + val_fraction, else train. Identities
@@ -126,10 +127,6 @@ def _npy_bytes(a: np.ndarray) -> bytes:
     buf = io.BytesIO()
     np.lib.format.write_array(buf, np.ascontiguousarray(a), allow_pickle=False)
     return buf.getvalue()
-
-
-def _npy_from(blob: bytes, span: list[int]) -> np.ndarray:
-    return np.lib.format.read_array(io.BytesIO(blob[span[0]:span[0] + span[1]]), allow_pickle=False)
 
 
 def processing_hash(cfg: PrepConfig) -> str:
@@ -304,8 +301,34 @@ def assign_splits(identities: Iterable[str], cfg: PrepConfig) -> dict[str, str]:
 
 # --------------------------------------------------------------------------- assembly
 
+def shuffle_order(keys: list[str], seed: int | None, subset: str) -> list[int]:
+    """Write order of a subset's samples: a permutation that depends only on the seed,
+    the subset name and the sample keys (not on -j, resuming or numpy's RNG streams).
+    seed None keeps the given (source-sorted) order."""
+    if seed is None:
+        return list(range(len(keys)))
+    salt = f"{int(seed)}/{subset}/".encode()
+    rank = [hashlib.blake2b(salt + k.encode(), digest_size=8).digest() for k in keys]
+    return sorted(range(len(keys)), key=rank.__getitem__)
+
+
+def _read_span(path: Path, span: list[int]) -> np.ndarray:
+    """One array of a staging blob, read without loading the whole blob."""
+    with open(path, "rb") as fh:
+        fh.seek(span[0])
+        data = fh.read(span[1])
+    if len(data) != span[1]:
+        raise OSError(f"{path}: staging blob is truncated (re-run with --force)")
+    return np.lib.format.read_array(io.BytesIO(data), allow_pickle=False)
+
+
 def assemble(out_dir: Path, records: list[dict], cfg: PrepConfig, captions: CaptionIndex,
              rejected_inputs: list[dict]) -> dict:
+    """Write every subset's shards and manifest from the staged records.
+
+    Pass 1 decides, in sorted source order, which sample goes to which subset (and
+    drops duplicate keys); pass 2 writes each subset in its shuffle_order, reading
+    each sample's arrays from the staging blobs."""
     cache_dir = out_dir / CACHE_DIR
     records = sorted(records, key=lambda r: r["source"])
     stems = {r["source"]: SourceSpec(r["source"]).stem for r in records}
@@ -319,28 +342,40 @@ def assemble(out_dir: Path, records: list[dict], cfg: PrepConfig, captions: Capt
     prep_config = cfg.to_json()
     subsets = [schema.subset_name(m, t, s) for m in sorted(cfg.subset_max_vertices)
                for t in sorted(cfg.windows) for s in schema.SPLITS]
-    writers = {name: SubsetWriter(out_dir, name, cfg.shard_max_samples, cfg.shard_max_bytes)
-               for name in subsets}
+    # subset -> [(record index, sample index)], in sorted source order
+    members: dict[str, list[tuple[int, int]]] = {name: [] for name in subsets}
     keys_seen: dict[str, set] = {name: set() for name in subsets}
     duplicate_keys = 0
-
-    for r in records:
+    for ri, r in enumerate(records):
         if not r["samples"]:
             continue
         split = split_of[identities[r["source"]]]
-        blob = (cache_dir / f"{SourceSpec(r['source']).cache_name}.blob").read_bytes()
-        faces_of: dict[int, np.ndarray] = {}
-        for s in r["samples"]:
+        for si, s in enumerate(r["samples"]):
             if s["reversed"] and split != "train":
                 continue  # reverse-order copies are augmentation: train only
             clip = r["clips"][s["clip"]]
-            targets = [schema.subset_name(m, s["T"], split) for m in subsets_for(clip["N"], cfg)]
-            targets = [t for t in targets if t in writers]
-            if not targets:
-                continue
-            if s["clip"] not in faces_of:
-                faces_of[s["clip"]] = _npy_from(blob, clip["faces"])
-            vertices = _npy_from(blob, s["vertices"])
+            for m in subsets_for(clip["N"], cfg):
+                t = schema.subset_name(m, s["T"], split)
+                if t not in members:
+                    continue
+                if s["key"] in keys_seen[t]:
+                    duplicate_keys += 1
+                    continue
+                keys_seen[t].add(s["key"])
+                members[t].append((ri, si))
+
+    manifests = {}
+    for name in subsets:
+        writer = SubsetWriter(out_dir, name, cfg.shard_max_samples, cfg.shard_max_bytes)
+        refs = members[name]
+        order = shuffle_order([records[ri]["samples"][si]["key"] for ri, si in refs],
+                              cfg.shuffle_seed, name)
+        for i in order:
+            ri, si = refs[i]
+            r, s = records[ri], records[ri]["samples"][si]
+            clip = r["clips"][s["clip"]]
+            split = split_of[identities[r["source"]]]
+            blob = cache_dir / f"{SourceSpec(r['source']).cache_name}.blob"
             meta = {
                 "source": r["source"], "source_id": identities[r["source"]],
                 "clip": clip["clip"], "start": s["start"], "reversed": s["reversed"],
@@ -353,17 +388,11 @@ def assemble(out_dir: Path, records: list[dict], cfg: PrepConfig, captions: Capt
                 "max_step": s["max_step"], "max_from_first": s["max_from_first"],
                 "clip_frames": clip["frames"],
             }
-            for t in targets:
-                if s["key"] in keys_seen[t]:
-                    duplicate_keys += 1
-                    continue
-                keys_seen[t].add(s["key"])
-                sample = schema.encode_sample(s["key"], vertices, faces_of[s["clip"]],
-                                              {**meta, "subset": t}, cfg.vertex_dtype)
-                writers[t].write(sample, meta)
-
-    manifests = {name: w.close(prep_config, rejected, {"captions": captions.to_json()})
-                 for name, w in writers.items()}
+            sample = schema.encode_sample(s["key"], _read_span(blob, s["vertices"]),
+                                          _read_span(blob, clip["faces"]),
+                                          {**meta, "subset": name}, cfg.vertex_dtype)
+            writer.write(sample, meta)
+        manifests[name] = writer.close(prep_config, rejected, {"captions": captions.to_json()})
     split_table = {i: split_of[i] for i in sorted(split_of)}
     write_json_atomic(out_dir / SPLITS_NAME, split_table)
     filtered: dict[str, int] = {}

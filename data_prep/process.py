@@ -57,6 +57,10 @@ class PrepConfig:
     identity_regex: str = ""  # a regex with one group that extracts the identity from a source id
     shard_max_samples: int = 1000
     shard_max_bytes: int = 1 << 30
+    # samples of a subset are written in a seeded pseudo-random order across all of its
+    # shards (a loader's shuffle buffer cannot mix shards written source by source);
+    # None keeps source order
+    shuffle_seed: int | None = 0
 
     def __post_init__(self):
         if self.displacement_mode not in DISPLACEMENT_MODES:
@@ -83,7 +87,7 @@ class PrepConfig:
         d = self.to_json()
         for k in ("val_fraction", "test_fraction", "min_val_sources", "min_test_sources",
                   "val_sources", "test_sources", "identity_regex", "shard_max_samples",
-                  "shard_max_bytes"):
+                  "shard_max_bytes", "shuffle_seed"):
             d.pop(k)
         return d
 
