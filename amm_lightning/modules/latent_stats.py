@@ -15,7 +15,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-import torch.distributed as dist
+
+from amm_lightning.utils.distributed import all_gather_tensors
 
 
 @dataclass
@@ -88,11 +89,9 @@ def merge(a: RunningStats, b: RunningStats) -> RunningStats:
 def all_gather_merge(stats: RunningStats, group=None) -> RunningStats:
     """Merge the stats of every rank (identical result on all ranks). No-op without an
     initialised process group. The backend must handle float64 (gloo and NCCL do)."""
-    if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size(group) == 1:
+    gathered = all_gather_tensors(stats.pack(), group)
+    if len(gathered) == 1:
         return stats
-    packed = stats.pack().contiguous()
-    gathered = [torch.empty_like(packed) for _ in range(dist.get_world_size(group))]
-    dist.all_gather(gathered, packed, group=group)
     out = RunningStats.unpack(gathered[0])
     for g in gathered[1:]:  # fixed rank order: every rank computes the same floats
         out = merge(out, RunningStats.unpack(g))

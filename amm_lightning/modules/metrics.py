@@ -129,3 +129,39 @@ def rho_abn(
             bad = ok & ((ratio > tau) | (ratio < 1.0 / tau))
             abnormal[tau].index_add_(0, sample, bad.double().sum(dim=1))
     return {tau: _reduce((abnormal[tau] / total.clamp(min=1.0)).float(), reduction) for tau in taus}
+
+
+# ---------------------------------------------------------------- one metric set
+RHO_TAUS = (2.0, 5.0, 10.0)
+
+
+def rho_name(tau: float) -> str:
+    """Metric key of rho_abn at threshold tau: rho_abn_2, rho_abn_5, rho_abn_10, rho_abn_2.5."""
+    return f"rho_abn_{tau:g}"
+
+
+def metric_names(taus: Sequence[float] = RHO_TAUS) -> list[str]:
+    """The names reconstruction_metrics returns, in report order (static_ave next to ave)."""
+    return ["ave", "static_ave", *[rho_name(t) for t in taus], "amd_rec", "amd_gt"]
+
+
+@torch.no_grad()
+def reconstruction_metrics(pred: torch.Tensor, batch: dict,
+                           taus: Sequence[float] = RHO_TAUS) -> dict[str, torch.Tensor]:
+    """Per-sample metrics {name: (B,)} of a reconstruction ``pred`` (B, T, N, 3) of a batch
+    (docs/CONTRACTS.md format), on valid frames and vertices; keys = metric_names(taus).
+
+    ``static_ave`` is the AVE of the rest-pose baseline (frame 0 predicted for every frame):
+    a model that learned motion has ave well below it. Used by the VAE module's validation
+    and test loops and by amm-eval, so both report the same numbers."""
+    pred, gt = pred.float(), batch["vertices"].float()
+    vm, fm = batch["vertex_mask"], batch["frame_mask"]
+    res = {
+        "ave": ave(pred, gt, vm, fm),
+        "static_ave": ave(gt[:, :1].expand_as(gt), gt, vm, fm),
+    }
+    for tau, v in rho_abn(pred, gt, batch["edge_index"], vm, fm, taus=tuple(taus)).items():
+        res[rho_name(tau)] = v
+    res["amd_rec"] = amd(pred, vm, fm)
+    res["amd_gt"] = amd(gt, vm, fm)
+    return res

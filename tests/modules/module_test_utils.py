@@ -152,7 +152,9 @@ class StandInVAE(nn.Module):
         self.value_from_z = nn.Linear(latent_dim, width)
         self.head = nn.Sequential(nn.GELU(), nn.Linear(width, 3 * CHUNK))
 
-    def forward(self, vertices, vertex_mask, edge_index, normals=None, frame_mask=None, sample_posterior=True):
+    def forward(self, vertices, vertex_mask, edge_index, normals=None, frame_mask=None, sample_posterior=True,
+                faces=None, hop=None):
+        del normals, faces, hop  # the stand-in uses positions only
         B, T, N, _ = vertices.shape
         C = T // CHUNK
         v0 = vertices[:, 0]

@@ -117,7 +117,7 @@ def test_resume_restores_ema_and_validation_uses_it(tmp_path):
     # validation with ema_eval swaps the EMA weights in and the live ones back
     m2.load_state_dict(state["state_dict"])
     live = {n: p.detach().clone() for n, p in m2.net.named_parameters()}
-    m2._eval_start()
+    m2.eval_start()
     assert all(torch.equal(p.detach(), saved[n]) for n, p in m2.net.named_parameters())
     m2.ema.restore(m2.net)
     assert all(torch.equal(p.detach(), live[n]) for n, p in m2.net.named_parameters())
@@ -174,8 +174,8 @@ def test_latent_stats_callback_writes_next_to_checkpoints(tmp_path):
     assert direct["vertex"].mean.tolist() == pytest.approx(doc["vertex"]["mean"], abs=1e-9)
 
 
-def test_minimal_interface_net_without_faces_or_hop_kwargs(tmp_path):
-    """Any net with the CONTRACTS call signature works (no faces=/hop= parameters)."""
+def test_minimal_stand_in_net(tmp_path):
+    """Any net with the CONTRACTS call signature works (the stand-in ignores faces/hop)."""
     m = make_module(net=StandInVAE())
     make_trainer(tmp_path, max_steps=2, limit_val_batches=1).fit(m, datamodule=ListDataModule([padded_batch()]))
     stats = m.compute_latent_stats([padded_batch()])
