@@ -33,6 +33,12 @@ FACES_KEY = "faces.npy"
 META_KEY = "meta.json"
 SAMPLE_MEMBERS = (VERTICES_KEY, FACES_KEY, META_KEY)
 
+# data_prep normalises every window into [-VERTEX_BOUND, VERTEX_BOUND]^3; the validator
+# allows VERTEX_BOUND_TOLERANCE beyond it (float16 storage rounds by < 2.5e-4 there) and
+# rejects anything further out as implausible, like NaN
+VERTEX_BOUND = 0.5
+VERTEX_BOUND_TOLERANCE = 1e-3
+
 # frames per chunk of DyMeshVAE-Flex (the non-overlapping part L_S)
 CHUNK_FRAMES = 16
 WINDOW_FRAMES = (16, 32, 64)
@@ -178,8 +184,15 @@ def validate(where: str, vertices: np.ndarray, faces: np.ndarray, meta: dict[str
     T, N, _ = vertices.shape
     if T < 1 or N < 3:
         raise SampleError(f"{where}: need T >= 1 and N >= 3, got T={T} N={N}")
-    if not np.isfinite(vertices).all():
+    # max/min propagate NaN and keep +-Inf: one pass each, no temporary array
+    lo, hi = float(vertices.min()), float(vertices.max())
+    if not (np.isfinite(lo) and np.isfinite(hi)):
         raise SampleError(f"{where}: vertices contain NaN or Inf")
+    peak = max(-lo, hi)
+    if peak > VERTEX_BOUND + VERTEX_BOUND_TOLERANCE:
+        raise SampleError(f"{where}: vertex coordinate {lo if -lo > hi else hi:.6g} outside the "
+                          f"normalised range [-{VERTEX_BOUND}, {VERTEX_BOUND}] "
+                          f"(tolerance {VERTEX_BOUND_TOLERANCE})")
     if faces.size and (faces.min() < 0 or faces.max() >= N):
         raise SampleError(f"{where}: face index out of range [0, {N})")
     if not isinstance(meta, dict):
