@@ -4,8 +4,9 @@
         [--frames 16] [--batch-size 4] [--max-batches N] [--write-glb OUT --num-glb 4] [--json out.json]
 
 Reads the split through the datamodule's deterministic test stream, reconstructs each
-batch with the posterior mean (sample_posterior=False) and reports AVE, rho_abn (2/5/10)
-and AMD (reconstruction and ground truth) from amm_lightning.modules.metrics, averaged
+batch with the posterior mean (sample_posterior=False) and reports AVE, rho_abn (2/5/10),
+AMD (reconstruction and ground truth) and static_ave (the AVE of predicting frame 0 for
+every frame: a model that learned motion beats it) from amm_lightning.modules.metrics, averaged
 over samples (every clip weighs the same, as in validation). Metrics are in shard
 (unit-cube) units; GLBs are written in original coordinates (v * scale + center).
 
@@ -25,12 +26,9 @@ from typing import Iterable, Iterator
 
 import torch
 
-RHO_TAUS = (2.0, 5.0, 10.0)
+from amm_lightning.modules.metrics import RHO_TAUS, metric_names, reconstruction_metrics
+
 DEFAULT_FRAMES = 64  # a spec without DM_<maxv>v_<T>f_<split> in its name
-
-
-def metric_names(taus: Iterable[float] = RHO_TAUS) -> list[str]:
-    return ["ave", *[f"rho_abn_{t:g}" for t in taus], "amd_rec", "amd_gt"]
 
 
 def shard_source(shards: str, data_dir: str | None = None) -> tuple[str, str | None, int | None]:
@@ -77,25 +75,16 @@ def _to_device(batch: dict, device: torch.device) -> dict:
 
 def reconstruct(net: torch.nn.Module, batch: dict):
     """The net's deterministic reconstruction of a batch (posterior mean)."""
-    from amm_lightning.modules.vae_module import run_vae
+    from amm_lightning.models.vae_batch import run_vae
 
     return run_vae(net, batch, sample_posterior=False)
 
 
 def batch_metrics(pred: torch.Tensor, batch: dict,
                   taus: Iterable[float] = RHO_TAUS) -> dict[str, torch.Tensor]:
-    """Per-sample metrics {name: (B,)} on the valid vertices/frames of one batch."""
-    from amm_lightning.modules import metrics
-
-    gt = batch["vertices"].float()
-    pred = pred.float()
-    vm, fm = batch["vertex_mask"], batch["frame_mask"]
-    res = {"ave": metrics.ave(pred, gt, vm, fm)}
-    for tau, v in metrics.rho_abn(pred, gt, batch["edge_index"], vm, fm, taus=tuple(taus)).items():
-        res[f"rho_abn_{tau:g}"] = v
-    res["amd_rec"] = metrics.amd(pred, vm, fm)
-    res["amd_gt"] = metrics.amd(gt, vm, fm)
-    return res
+    """Per-sample metrics {name: (B,)} on the valid vertices/frames of one batch
+    (the module's validation uses the same function: modules/metrics.py)."""
+    return reconstruction_metrics(pred, batch, tuple(taus))
 
 
 def _safe_name(key: str) -> str:

@@ -60,7 +60,8 @@ def _direct(net, shards_root):
             pred, gt = out.vertices_rec, batch["vertices"]
             vm, fm = batch["vertex_mask"], batch["frame_mask"]
             rho = metrics.rho_abn(pred, gt, batch["edge_index"], vm, fm, taus=(2.0, 5.0, 10.0))
-            values = {"ave": metrics.ave(pred, gt, vm, fm), "rho_abn_2": rho[2.0],
+            values = {"ave": metrics.ave(pred, gt, vm, fm),
+                      "static_ave": metrics.ave(gt[:, :1].expand_as(gt), gt, vm, fm), "rho_abn_2": rho[2.0],
                       "rho_abn_5": rho[5.0], "rho_abn_10": rho[10.0],
                       "amd_rec": metrics.amd(pred, vm, fm), "amd_gt": metrics.amd(gt, vm, fm)}
             for b, key in enumerate(batch["keys"]):
@@ -83,7 +84,8 @@ def test_metrics_json_matches_a_direct_computation_and_glbs(setup, capsys):
     assert res["frames"] == 16 and res["num_batches"] == BATCHES
     assert res["num_samples"] == BATCH * BATCHES
     assert all(math.isfinite(v) for v in res["metrics"].values())
-    assert set(res["metrics"]) == {"ave", "rho_abn_2", "rho_abn_5", "rho_abn_10", "amd_rec", "amd_gt"}
+    assert set(res["metrics"]) == {"ave", "static_ave", "rho_abn_2", "rho_abn_5", "rho_abn_10", "amd_rec",
+                                   "amd_gt"}
 
     rows, batches = _direct(net, root / "shards")
     assert [r["key"] for r in res["samples"]] == [r["key"] for r in rows]

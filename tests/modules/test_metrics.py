@@ -125,3 +125,22 @@ def test_perfect_reconstruction():
     r = metrics.rho_abn(gt * 3, gt, faces, vm, taus=(2, 5))
     assert r[2].item() == pytest.approx(1.0) and r[5].item() == 0.0
     assert math.isclose(metrics.amd(gt * 3, vm).item(), 3 * metrics.amd(gt, vm).item(), rel_tol=1e-5)
+
+
+def test_reconstruction_metrics_names_and_static_baseline():
+    """One list of names; static_ave = AVE of holding frame 0: vertex 0 moves by 1 in
+    frame 1 and 2 in frame 2, vertex 1 stays (frame 3 padded, garbage) -> (0 + 1 + 2) / 6."""
+    gt = torch.zeros(1, 4, 2, 3)
+    gt[0, 1, 0, 0], gt[0, 2, 0, 0] = 1.0, 2.0  # vertex 0 slides along x; vertex 1 still
+    gt[0, 3] = 77.0
+    batch = {"vertices": gt, "vertex_mask": torch.tensor([[True, True]]),
+             "frame_mask": torch.tensor([[True, True, True, False]]),
+             "edge_index": torch.tensor([[0, 1], [1, 0]])}
+    res = metrics.reconstruction_metrics(gt.clone(), batch, taus=(2.0, 5.0))
+    assert list(res) == metrics.metric_names((2.0, 5.0)) == [
+        "ave", "static_ave", "rho_abn_2", "rho_abn_5", "amd_rec", "amd_gt"]
+    # two vertices, three frames: vertex 0 is off by 0, 1, 2; vertex 1 never
+    assert res["static_ave"].item() == pytest.approx((0 + 1 + 2) / 6)
+    assert res["ave"].item() == 0.0 and res["amd_gt"].item() == pytest.approx((1 + 1) / 4)
+    static = metrics.reconstruction_metrics(gt[:, :1].expand_as(gt), batch)
+    assert static["ave"].item() == pytest.approx(res["static_ave"].item())
