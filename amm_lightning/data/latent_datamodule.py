@@ -1,0 +1,189 @@
+"""SGTT data: mesh shards encoded on the fly by the frozen VAE, or cached latent shards.
+
+``SGTTDataModule(source="raw")`` is exactly ``MeshDataModule``: the SGTT module sees a mesh
+batch and encodes it with its frozen VAE. ``source="latents"`` streams the shards that
+``python -m amm_lightning.encode_latents`` wrote (latent_shards.py), bucketed by chunk
+count and token count, and refuses shards encoded by another VAE bundle than
+``vae_bundle`` (compared by bundle hash at setup). Stages, curriculum, rank/worker
+splitting and the trainer settings are those of MeshDataModule (datamodule.py).
+
+Latent batch (collate_latents), one chunk count per batch:
+    shape_latent (B, n, D) float32   V0^n, padding 0
+    mu, logvar   (B, C, n, D) float32 posterior moments, padding 0
+    token_mask   (B, n) bool;  chunk_mask (B, C) bool
+    num_tokens, num_chunks, num_frames (B,) int64
+    text (B, L, D_text) float32 + text_mask (B, L) bool: only when every sample has cached text
+    rest_vertices list of (N_i, 3) float32, rest_faces list of (M_i, 3) int64 (sampling runs)
+    center (B, 3), scale (B,), captions, keys, skipped
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Iterable, Iterator, Sequence
+
+import numpy as np
+import torch
+
+from amm_lightning.data.bucketing import Bucketer, bucketed
+from amm_lightning.data.datamodule import MeshDataModule
+from amm_lightning.data.latent_shards import (LatentSample, LatentShardError, bundle_hash,
+                                              check_latent_shards, decode_latent_sample)
+from amm_lightning.data.pipeline import MeshStream, SkipCounter, StreamSpec, raw_samples
+from amm_lightning.data.sources import select_every
+from data_prep.schema import num_chunks
+
+# n = N / 8 tokens for the vertex buckets of datamodule.DEFAULT_VERTEX_BUCKETS
+DEFAULT_TOKEN_BUCKETS = (8, 16, 32, 64, 96, 128, 192, 256, 384, 512, 768, 1024)
+
+
+def collate_latents(samples: list[LatentSample], skipped: int = 0) -> dict:
+    """Pad to the batch's largest token count (and text length); one chunk count."""
+    if not samples:
+        raise ValueError("empty batch")
+    C = samples[0].num_chunks
+    if any(s.num_chunks != C for s in samples):
+        raise ValueError("a latent batch must have one chunk count")
+    B, D = len(samples), samples[0].shape_latent.shape[1]
+    n = max(s.num_tokens for s in samples)
+    shape = np.zeros((B, n, D), np.float32)
+    mu = np.zeros((B, C, n, D), np.float32)
+    logvar = np.zeros((B, C, n, D), np.float32)
+    token_mask = np.zeros((B, n), bool)
+    for b, s in enumerate(samples):
+        k = s.num_tokens
+        shape[b, :k], mu[b, :, :k], logvar[b, :, :k] = s.shape_latent, s.mu, s.logvar
+        token_mask[b, :k] = True
+    batch = {
+        "shape_latent": torch.from_numpy(shape),
+        "mu": torch.from_numpy(mu),
+        "logvar": torch.from_numpy(logvar),
+        "token_mask": torch.from_numpy(token_mask),
+        "chunk_mask": torch.ones(B, C, dtype=torch.bool),
+        "num_tokens": torch.tensor([s.num_tokens for s in samples], dtype=torch.int64),
+        "num_chunks": torch.full((B,), C, dtype=torch.int64),
+        "num_frames": torch.tensor([int(s.meta["num_frames"]) for s in samples], dtype=torch.int64),
+        "rest_vertices": [torch.from_numpy(s.rest) for s in samples],
+        "rest_faces": [torch.from_numpy(s.faces) for s in samples],
+        "center": torch.tensor([list(map(float, s.meta["center"])) for s in samples], dtype=torch.float32),
+        "scale": torch.tensor([float(s.meta["scale"]) for s in samples], dtype=torch.float32),
+        "captions": [s.caption for s in samples],
+        "keys": [s.key for s in samples],
+        "skipped": torch.tensor(int(skipped), dtype=torch.int64),
+    }
+    if all(s.text is not None for s in samples):
+        L, Dt = max(s.text.shape[0] for s in samples), samples[0].text.shape[1]
+        if any(s.text.shape[1] != Dt for s in samples):
+            raise ValueError("cached text states of different widths in one batch")
+        text = np.zeros((B, L, Dt), np.float32)
+        text_mask = np.zeros((B, L), bool)
+        for b, s in enumerate(samples):
+            text[b, :s.text.shape[0]] = s.text
+            text_mask[b, :s.text.shape[0]] = True
+        batch["text"], batch["text_mask"] = torch.from_numpy(text), torch.from_numpy(text_mask)
+    return batch
+
+
+class LatentStream(MeshStream):
+    """IterableDataset of collated latent batches (same splitting/shuffling/quota rules as
+    MeshStream: training resamples shards forever, evaluation reads each sample once).
+    In its StreamSpec, ``vertex_buckets`` holds token-count bucket edges and ``max_tokens``
+    bounds padded tokens x chunks x batch size."""
+
+    def _decoded(self, raws: Iterable[dict], rng: np.random.Generator,
+                 counter: SkipCounter) -> Iterator[LatentSample]:
+        s = self.spec
+        for raw in raws:
+            try:
+                sample = decode_latent_sample(raw)
+            except LatentShardError as exn:
+                counter.skip(str(exn))
+                continue
+            counter.ok()
+            if s.max_vertices is not None and sample.rest.shape[0] > s.max_vertices:
+                continue
+            if sample.num_chunks > num_chunks(s.frames):
+                # encoded windows cannot be cropped: a longer one means the stage names the
+                # wrong folder (counted, so a stream of only such samples stops with an error)
+                counter.skip(f"{raw.get('__url__', '?')}:{sample.key}: {sample.num_chunks} chunks, more than "
+                             f"the stage's {s.frames} frames allow (encode that stage's own subset)")
+                continue
+            yield sample
+
+    def __iter__(self) -> Iterator[dict]:
+        s = self.spec
+        worker, num_workers = self._worker()
+        rng = self._rng(worker)
+        counter = self.counter = SkipCounter()
+        urls, sample_filter = self._shard_urls(worker, num_workers, rng)
+        decoded = self._decoded(select_every(raw_samples(urls, counter), sample_filter), rng, counter)
+        if s.train:
+            decoded = self._shuffled(decoded, s.shuffle_buffer, rng)
+        bucketer = Bucketer(s.vertex_buckets, s.batch_size, s.max_tokens,
+                            size_of=lambda x: (x.num_tokens, x.num_chunks))
+        quota = None
+        if s.train:
+            quota = s.num_batches // num_workers + (1 if worker < s.num_batches % num_workers else 0)
+            if quota == 0:
+                return
+        for i, group in enumerate(bucketed(decoded, bucketer, flush=not s.train)):
+            yield collate_latents(group, skipped=counter.take())
+            if quota is not None and i + 1 >= quota:
+                return
+
+
+class SGTTDataModule(MeshDataModule):
+    """MeshDataModule with a ``source`` switch (see the module docstring).
+
+    Args (besides MeshDataModule's):
+        source: "raw" (mesh shards, the module encodes) or "latents" (encode_latents output;
+            ``data_dir`` is then the latent root and stage specs name its folders).
+        vae_bundle: the VAE bundle the model uses; latent shards whose manifest records a
+            different bundle hash are refused at setup. None skips the check (not advised).
+        token_buckets: token-count bucket edges for latent batches.
+        text_encoder_id: {"name", "weights_hash"} of the model's text encoder; cached text
+            states of another encoder are refused (None: not checked).
+    """
+
+    def __init__(self, *args, source: str = "raw", vae_bundle: str | None = None,
+                 token_buckets: Sequence[int] = DEFAULT_TOKEN_BUCKETS,
+                 text_encoder_id: dict | None = None, **kwargs):
+        super().__init__(*args, **kwargs)
+        if source not in ("raw", "latents"):
+            raise ValueError(f"data.source must be 'raw' or 'latents', got {source!r}")
+        self.source = source
+        self.vae_bundle = None if vae_bundle is None else str(vae_bundle)
+        self.token_buckets = sorted(int(e) for e in token_buckets)
+        self.text_encoder_id = text_encoder_id
+        self.manifests: list[dict] = []
+        self._vae_hash: str | None = None
+
+    @property
+    def vae_hash(self) -> str | None:
+        if self._vae_hash is None and self.vae_bundle is not None:
+            self._vae_hash = bundle_hash(self.vae_bundle)
+        return self._vae_hash
+
+    def setup(self, stage: str | None = None) -> None:
+        super().setup(stage)
+        if self.source != "latents":
+            return
+        urls: list[str] = []
+        for key in list(self._urls):
+            urls.extend(self._urls[key])
+        self.manifests = check_latent_shards(urls, self.vae_hash, self.text_encoder_id)
+
+    def _latent_stream(self, spec: StreamSpec) -> LatentStream:
+        return LatentStream(replace(spec, vertex_buckets=self.token_buckets))
+
+    def train_stream(self, global_step: int, epoch: int = 0, accumulate: int = 1,
+                     rank: int | None = None, world_size: int | None = None) -> MeshStream:
+        stream = super().train_stream(global_step, epoch, accumulate, rank, world_size)
+        return stream if self.source == "raw" else self._latent_stream(stream.spec)
+
+    def eval_stream(self, split: str, stage_index: int | None = None, rank: int | None = None,
+                    world_size: int | None = None) -> MeshStream | None:
+        stream = super().eval_stream(split, stage_index, rank, world_size)
+        if stream is None or self.source == "raw":
+            return stream
+        return self._latent_stream(stream.spec)

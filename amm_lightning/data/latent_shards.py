@@ -1,0 +1,245 @@
+"""Latent shards: the frozen VAE's encoding of mesh shards, for SGTT training (writer:
+``amm_lightning.encode_latents``; reader: ``latent_datamodule``). The one definition of
+the layout; both sides import it.
+
+Layout: one folder per source subset, same name as the raw subset, so the stage configs of
+conf/data/ resolve unchanged against the latent root::
+
+    OUT/<subset>/<subset>-latents-000000.tar
+    OUT/<subset>/manifest.json       (the LATENT_MANIFEST_FIELDS below)
+
+Tar members per sample (arrays as .npy without pickle, as data_prep/schema.py does):
+
+    <key>.shape_latent.npy  (n, 32) float32  deterministic shape latent V0^n
+    <key>.mu.npy            (C, n, 32) float32  posterior mean per chunk
+    <key>.logvar.npy        (C, n, 32) float32  posterior log-variance per chunk
+    <key>.rest.npy          (N, 3) float32   rest pose (normalised), for sampling runs
+    <key>.faces.npy         (M, 3) int32     faces of the rest pose
+    <key>.text.npy          (L, D) float16   optional: frozen text encoder states of the
+                                             caption (valid tokens only)
+    <key>.meta.json         key, caption, num_chunks, num_tokens, num_frames, num_vertices,
+                            center, scale
+
+Only the n valid tokens of a sample are stored (FPS puts them first), so the token mask is
+``arange(n_batch) < num_tokens``; every one of the C = ceil(T/16) stored chunks holds real
+frames, so the chunk mask is ``arange(C_batch) < num_chunks``. Latents are stored raw (not
+normalised): the trainer normalises them with the VAE bundle's latent statistics.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from data_prep.schema import _npy_bytes, _npy_load
+
+LATENT_FORMAT_VERSION = 1
+LATENT_KIND = "sgtt_latents"
+MANIFEST_NAME = "manifest.json"  # same name as raw subsets: sources.resolve_shards reads it
+
+SHAPE_KEY = "shape_latent.npy"
+MU_KEY = "mu.npy"
+LOGVAR_KEY = "logvar.npy"
+REST_KEY = "rest.npy"
+FACES_KEY = "faces.npy"
+TEXT_KEY = "text.npy"
+META_KEY = "meta.json"
+REQUIRED_MEMBERS = (SHAPE_KEY, MU_KEY, LOGVAR_KEY, REST_KEY, FACES_KEY, META_KEY)
+META_FIELDS = ("caption", "num_chunks", "num_tokens", "num_frames", "num_vertices", "center", "scale")
+
+LATENT_MANIFEST_FIELDS = (
+    "kind",  # "sgtt_latents"
+    "latent_format_version",
+    "subset",  # folder name (the raw subset it came from)
+    "vae_bundle",  # path of the bundle as given to encode_latents (informative)
+    "vae_bundle_hash",  # bundle_hash() of it: what readers check
+    "latent_dim",
+    "text_encoder",  # null, or {"name", "weights_hash", "dim"} when text.npy is present
+    "num_samples",
+    "shards",
+    "shard_samples",
+    "chunk_histogram",
+    "token_histogram",
+    "source_shards",
+)
+
+
+class LatentShardError(ValueError):
+    """A latent sample or manifest that does not follow this format (message names it)."""
+
+
+class VAEMismatchError(LatentShardError):
+    """Latent shards encoded with a different VAE bundle than the one in use."""
+
+
+def bundle_hash(bundle_dir: str | os.PathLike) -> str:
+    """sha256 over a bundle's model.safetensors then config.json (bytes, with their names):
+    two bundles with the same hash decode the same latents the same way. Latent stats are
+    not part of it (they only normalise; the trainer reads them from the bundle itself)."""
+    bundle = Path(bundle_dir)
+    h = hashlib.sha256()
+    for name in ("model.safetensors", "config.json"):
+        path = bundle / name
+        if not path.is_file():
+            raise FileNotFoundError(f"VAE bundle {bundle} lacks {name}")
+        h.update(name.encode() + b"\0")
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+    return h.hexdigest()
+
+
+@dataclass
+class LatentSample:
+    key: str
+    shape_latent: np.ndarray  # (n, D) float32
+    mu: np.ndarray  # (C, n, D) float32
+    logvar: np.ndarray  # (C, n, D) float32
+    rest: np.ndarray  # (N, 3) float32
+    faces: np.ndarray  # (M, 3) int64
+    meta: dict[str, Any]
+    text: np.ndarray | None = None  # (L, D_text) float32
+
+    @property
+    def num_tokens(self) -> int:
+        return self.shape_latent.shape[0]
+
+    @property
+    def num_chunks(self) -> int:
+        return self.mu.shape[0]
+
+    @property
+    def caption(self) -> str:
+        return str(self.meta.get("caption", ""))
+
+
+def encode_latent_sample(key: str, shape_latent: np.ndarray, mu: np.ndarray, logvar: np.ndarray,
+                         rest: np.ndarray, faces: np.ndarray, meta: dict[str, Any],
+                         text: np.ndarray | None = None) -> dict[str, Any]:
+    """The dict webdataset's TarWriter takes (member name -> bytes). Validates first."""
+    sample = LatentSample(key, np.asarray(shape_latent, np.float32), np.asarray(mu, np.float32),
+                          np.asarray(logvar, np.float32), np.asarray(rest, np.float32),
+                          np.asarray(faces).astype(np.int64), dict(meta),
+                          None if text is None else np.asarray(text, np.float32))
+    validate_latent_sample(key, sample)
+    raw = {
+        "__key__": key,
+        SHAPE_KEY: _npy_bytes(sample.shape_latent),
+        MU_KEY: _npy_bytes(sample.mu),
+        LOGVAR_KEY: _npy_bytes(sample.logvar),
+        REST_KEY: _npy_bytes(sample.rest),
+        FACES_KEY: _npy_bytes(sample.faces.astype(np.int32)),
+        META_KEY: json.dumps(sample.meta, sort_keys=True).encode("utf-8"),
+    }
+    if sample.text is not None:
+        raw[TEXT_KEY] = _npy_bytes(sample.text.astype(np.float16))
+    return raw
+
+
+def decode_latent_sample(raw: dict[str, Any]) -> LatentSample:
+    """Raw tar member group -> LatentSample. Raises LatentShardError naming shard and key."""
+    key = raw.get("__key__", "?")
+    where = f"{raw.get('__url__', '?')}:{key}"
+    missing = [m for m in REQUIRED_MEMBERS if m not in raw]
+    if missing:
+        raise LatentShardError(f"{where}: missing members {missing} (not a latent shard? "
+                               "make one with python -m amm_lightning.encode_latents)")
+    try:
+        sample = LatentSample(
+            key=key,
+            shape_latent=_npy_load(raw[SHAPE_KEY]).astype(np.float32),
+            mu=_npy_load(raw[MU_KEY]).astype(np.float32),
+            logvar=_npy_load(raw[LOGVAR_KEY]).astype(np.float32),
+            rest=_npy_load(raw[REST_KEY]).astype(np.float32),
+            faces=_npy_load(raw[FACES_KEY]).astype(np.int64),
+            meta=json.loads(raw[META_KEY].decode("utf-8")),
+            text=_npy_load(raw[TEXT_KEY]).astype(np.float32) if TEXT_KEY in raw else None,
+        )
+    except Exception as e:  # corrupt member
+        raise LatentShardError(f"{where}: unreadable member ({type(e).__name__}: {e})") from e
+    validate_latent_sample(where, sample)
+    return sample
+
+
+def validate_latent_sample(where: str, s: LatentSample) -> None:
+    if s.shape_latent.ndim != 2:
+        raise LatentShardError(f"{where}: shape_latent must be (n, D), got {s.shape_latent.shape}")
+    n, D = s.shape_latent.shape
+    if n < 1:
+        raise LatentShardError(f"{where}: no latent tokens")
+    if s.mu.ndim != 3 or s.mu.shape[1:] != (n, D) or s.mu.shape[0] < 1:
+        raise LatentShardError(f"{where}: mu must be (C, {n}, {D}), got {s.mu.shape}")
+    if s.logvar.shape != s.mu.shape:
+        raise LatentShardError(f"{where}: logvar {s.logvar.shape} != mu {s.mu.shape}")
+    for name, a in (("shape_latent", s.shape_latent), ("mu", s.mu), ("logvar", s.logvar), ("rest", s.rest)):
+        if not np.isfinite(a).all():
+            raise LatentShardError(f"{where}: {name} contains NaN or Inf")
+    if s.rest.ndim != 2 or s.rest.shape[1] != 3 or s.rest.shape[0] < n:
+        raise LatentShardError(f"{where}: rest must be (N >= {n}, 3), got {s.rest.shape}")
+    if s.faces.ndim != 2 or s.faces.shape[1] != 3 or (s.faces.size and (s.faces.min() < 0
+                                                                          or s.faces.max() >= s.rest.shape[0])):
+        raise LatentShardError(f"{where}: faces must be (M, 3) with indices in [0, {s.rest.shape[0]})")
+    if s.text is not None and (s.text.ndim != 2 or s.text.shape[0] < 1 or not np.isfinite(s.text).all()):
+        raise LatentShardError(f"{where}: text must be finite (L >= 1, D), got {s.text.shape}")
+    if not isinstance(s.meta, dict):
+        raise LatentShardError(f"{where}: meta.json is not an object")
+    lacking = [f for f in META_FIELDS if f not in s.meta]
+    if lacking:
+        raise LatentShardError(f"{where}: meta.json lacks {lacking}")
+    if (int(s.meta["num_chunks"]), int(s.meta["num_tokens"])) != (s.mu.shape[0], n):
+        raise LatentShardError(f"{where}: meta num_chunks/num_tokens {s.meta['num_chunks']}/"
+                               f"{s.meta['num_tokens']} do not match arrays {s.mu.shape[0]}/{n}")
+
+
+# ------------------------------------------------------------------------ manifests
+
+def read_latent_manifest(folder: str) -> dict:
+    """manifest.json of a latent folder (local or fsspec URL); LatentShardError when it is
+    missing or is not a latent manifest."""
+    from amm_lightning.data.sources import _read_manifest
+
+    manifest = _read_manifest(folder)
+    if manifest is None:
+        raise LatentShardError(f"{folder}: no {MANIFEST_NAME}; latent shards need the manifest "
+                               "that encode_latents writes (it records the VAE bundle hash)")
+    if manifest.get("kind") != LATENT_KIND:
+        raise LatentShardError(f"{folder}/{MANIFEST_NAME}: not a latent manifest (kind="
+                               f"{manifest.get('kind')!r}); raw mesh shards go with data.source=raw")
+    version = manifest.get("latent_format_version")
+    if version != LATENT_FORMAT_VERSION:
+        raise LatentShardError(f"{folder}/{MANIFEST_NAME}: latent_format_version {version!r}, "
+                               f"this code reads {LATENT_FORMAT_VERSION}")
+    return manifest
+
+
+def shard_folder(url: str) -> str:
+    return url.rsplit("/", 1)[0] if "/" in url else "."
+
+
+def check_latent_shards(urls: list[str], vae_hash: str | None, text_encoder: dict | None = None) -> list[dict]:
+    """Read the manifest of every folder the shards come from and refuse a mismatch:
+    latents made by another VAE bundle (VAEMismatchError), or cached text states of another
+    encoder (LatentShardError). ``vae_hash=None`` skips the VAE check (tools only).
+    Returns the manifests."""
+    manifests = []
+    for folder in dict.fromkeys(shard_folder(u) for u in urls):
+        m = read_latent_manifest(folder)
+        if vae_hash is not None and m.get("vae_bundle_hash") != vae_hash:
+            raise VAEMismatchError(
+                f"{folder}/{MANIFEST_NAME}: latents were encoded by VAE bundle "
+                f"{m.get('vae_bundle')!r} (hash {str(m.get('vae_bundle_hash'))[:12]}...), not the bundle in "
+                f"use (hash {vae_hash[:12]}...); re-run python -m amm_lightning.encode_latents with it")
+        cached = m.get("text_encoder")
+        if cached and text_encoder and cached.get("weights_hash") != text_encoder.get("weights_hash"):
+            raise LatentShardError(
+                f"{folder}/{MANIFEST_NAME}: cached text states come from encoder {cached.get('name')!r} "
+                f"(hash {str(cached.get('weights_hash'))[:12]}...), the model uses {text_encoder.get('name')!r} "
+                f"(hash {str(text_encoder.get('weights_hash'))[:12]}...); re-encode or drop the cached text")
+        manifests.append(m)
+    return manifests
