@@ -1,0 +1,336 @@
+"""SGTT: the Shape-Guided Text-to-Trajectory velocity network (paper Sec. "Shape-Guided
+Text-to-Trajectory Model"), plain nn.Module. It predicts the rectified-flow velocity
+v = Z - eps (see amm_lightning/flow) of the trajectory latents.
+
+    z_t (B, C, n, 32)  noisy trajectory latent: C chunks of n tokens
+    t (B,)             flow time, 1 = noise, 0 = data
+    V0^n (B, n, 32)    deterministic shape latent of the rest pose (DyMeshVAE-Flex encoder)
+    text (B, L, D)     frozen text-encoder token states (models/text_encoder.py), not a submodule
+    -> v (B, C, n, 32)
+
+    input:  x = Linear([z_t, V0^n])  (V0^n concatenated with each chunk's latent; paper: "the
+            concatenated latent Z^n")                                   (B, C, n, W)
+            c = t_emb (+ Linear-MLP(V0^n) per token: shape guidance in every block)   (B, 1, n|1, W)
+            ctx = Linear(LayerNorm(text))                               (B, L, W)
+    N_sgtt x block, each in order (AdaLN-Zero: shift/scale before, gate after, residual):
+      (1) temporal self-attention across the C chunks of each token, RoPE over the chunk index
+      (2) spatial self-attention across the n tokens of each chunk
+      (3) MMDiT joint self-attention over [flattened C*n latent tokens ; L text tokens],
+          separate qkv / q-k norms / output projections / modulation per stream
+      (4) FFN (latent stream; the text stream has its own FFN)
+    final: AdaLN -> Linear(W, 32)
+
+Shape guidance switch (DESIGN.md sec. 10: the literal reading vs the addition to measure):
+    shape_guidance="input"       V0^n concatenated at the input only
+    shape_guidance="every_block" V0^n added to every block's modulation condition (per token) only
+    shape_guidance="both"        (default) both
+
+Padding: token_mask (B, n), chunk_mask (B, C), text_mask (B, L), bool, True = real. Attention
+uses key-padding masks; a sequence whose keys are all padding attends to everything instead
+(finite garbage, never NaN) and padded positions are zeroed after every block, so a padded
+batch gives each sample's own result and the output is 0 on padding.
+Zero-init (all in ``initialize_weights``): every modulation and the output head start at 0, so a
+fresh block is the identity and a fresh network predicts v = 0.
+The last block's text stream stops after the joint attention's keys/values (as SD3): its text
+output projection and FFN would feed nothing.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from torch.utils.checkpoint import checkpoint
+
+from .attention import MLP
+
+SGTT_PRESETS: dict[str, dict] = {
+    "tiny": dict(width=64, depth=2, heads=4, mlp_ratio=2.0),  # CPU tests
+    "small": dict(width=256, depth=6, heads=4, mlp_ratio=4.0),
+    "base": dict(width=512, depth=12, heads=8, mlp_ratio=4.0),  # paper: 12 blocks, width 512
+    "large": dict(width=768, depth=16, heads=12, mlp_ratio=4.0),
+}
+
+SHAPE_GUIDANCE = ("input", "every_block", "both")
+
+
+def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    return x * (1 + scale) + shift
+
+
+def timestep_embedding(t: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
+    """Sinusoidal features of 1000 t (DiT uses integer steps 0..999; t in [0, 1] here). (B,) -> (B, dim)."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(max_period) * torch.arange(half, dtype=torch.float32, device=t.device) / half)
+    args = 1000.0 * t.float()[:, None] * freqs[None]  # (B, half)
+    return torch.cat([args.cos(), args.sin()], dim=-1)
+
+
+class TimestepEmbedder(nn.Module):
+    """t (B,) -> (B, W): sinusoidal features -> MLP."""
+
+    def __init__(self, width: int, freq_dim: int = 256):
+        super().__init__()
+        self.freq_dim = freq_dim
+        self.mlp = nn.Sequential(nn.Linear(freq_dim, width), nn.SiLU(), nn.Linear(width, width))
+
+    def forward(self, t: torch.Tensor) -> torch.Tensor:
+        return self.mlp(timestep_embedding(t, self.freq_dim).to(self.mlp[0].weight.dtype))
+
+
+def rope_cos_sin(num_pos: int, head_dim: int, base: float, device) -> tuple[torch.Tensor, torch.Tensor]:
+    """RoPE tables for positions 0..num_pos-1: cos, sin (num_pos, head_dim / 2), float32."""
+    inv = base ** (-torch.arange(0, head_dim, 2, dtype=torch.float32, device=device) / head_dim)
+    ang = torch.arange(num_pos, dtype=torch.float32, device=device)[:, None] * inv[None]  # (P, d/2)
+    return ang.cos(), ang.sin()
+
+
+def apply_rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    """Rotate (..., P, d) by position (half-split pairs); computed in float32."""
+    x1, x2 = x.float().chunk(2, dim=-1)  # (..., P, d/2) each
+    return torch.cat([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-1).to(x.dtype)
+
+
+def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, key_mask: torch.Tensor | None) -> torch.Tensor:
+    """SDPA with a key-padding mask. q, k, v (S, H, L, d); key_mask (S, L) bool, True = real.
+
+    A sequence with no real key at all attends to all keys (its outputs are padding and get
+    zeroed by the caller): never an all-False softmax row, so never NaN."""
+    if key_mask is None:
+        return F.scaled_dot_product_attention(q, k, v)
+    key_mask = key_mask | ~key_mask.any(dim=-1, keepdim=True)  # (S, L)
+    if bool(key_mask.all()):
+        return F.scaled_dot_product_attention(q, k, v)
+    return F.scaled_dot_product_attention(q, k, v, attn_mask=key_mask[:, None, None, :])
+
+
+class QKV(nn.Module):
+    """Linear to q, k, v with per-head RMS q/k norms (computed in float32: stable logits in bf16).
+    ``with_q=False`` gives keys and values only (the last block's text stream)."""
+
+    def __init__(self, width: int, heads: int, with_q: bool = True):
+        super().__init__()
+        self.heads, self.head_dim, self.with_q = heads, width // heads, with_q
+        self.qkv = nn.Linear(width, (3 if with_q else 2) * width)
+        if with_q:
+            self.q_norm = nn.RMSNorm(self.head_dim, eps=1e-6)
+        self.k_norm = nn.RMSNorm(self.head_dim, eps=1e-6)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor, torch.Tensor]:
+        # x (S, L, W) -> q (or None), k, v (S, H, L, d)
+        S, L, _ = x.shape
+        parts = self.qkv(x).view(S, L, -1, self.heads, self.head_dim).permute(2, 0, 3, 1, 4).unbind(0)
+        v = parts[-1]
+        k = self.k_norm(parts[-2].float()).to(v.dtype)
+        q = self.q_norm(parts[0].float()).to(v.dtype) if self.with_q else None
+        return q, k, v
+
+
+def merge(o: torch.Tensor) -> torch.Tensor:
+    # (S, H, L, d) -> (S, L, H*d)
+    S, H, L, d = o.shape
+    return o.transpose(1, 2).reshape(S, L, H * d)
+
+
+class SelfAttention(nn.Module):
+    """Self-attention over (S, L, W) sequences with a key-padding mask, optional RoPE."""
+
+    def __init__(self, width: int, heads: int):
+        super().__init__()
+        self.qkv = QKV(width, heads)
+        self.proj = nn.Linear(width, width)
+
+    def forward(self, x: torch.Tensor, key_mask: torch.Tensor | None,
+                rope: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+        q, k, v = self.qkv(x)  # (S, H, L, d)
+        if rope is not None:
+            q, k = apply_rope(q, *rope), apply_rope(k, *rope)
+        return self.proj(merge(attend(q, k, v, key_mask)))
+
+
+class SGTTBlock(nn.Module):
+    """Temporal attn -> spatial attn -> joint (MMDiT) attn -> FFN, each AdaLN-Zero modulated."""
+
+    def __init__(self, width: int, heads: int, mlp_ratio: float = 4.0, text_out: bool = True):
+        super().__init__()
+        self.text_out = text_out
+        norm = lambda: nn.LayerNorm(width, elementwise_affine=False, eps=1e-6)  # noqa: E731
+        self.norm_t, self.attn_t = norm(), SelfAttention(width, heads)
+        self.norm_s, self.attn_s = norm(), SelfAttention(width, heads)
+        self.norm_jx, self.qkv_x, self.proj_x = norm(), QKV(width, heads), nn.Linear(width, width)
+        self.norm_jc, self.qkv_c = norm(), QKV(width, heads, with_q=text_out)
+        self.norm_f, self.mlp = norm(), MLP(width, mlp_ratio)
+        if text_out:
+            self.proj_c = nn.Linear(width, width)
+            self.norm_fc, self.mlp_c = norm(), MLP(width, mlp_ratio)
+        # latent: (shift, scale, gate) x (temporal, spatial, joint, ffn); text: (shift, scale[, gate]) x (joint[, ffn])
+        self.mod_x = nn.Sequential(nn.SiLU(), nn.Linear(width, 12 * width))
+        self.mod_c = nn.Sequential(nn.SiLU(), nn.Linear(width, (6 if text_out else 2) * width))
+
+    def forward(self, x: torch.Tensor, ctx: torch.Tensor, cond_x: torch.Tensor, cond_c: torch.Tensor,
+                rope: tuple[torch.Tensor, torch.Tensor], token_mask: torch.Tensor, chunk_mask: torch.Tensor,
+                text_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """x (B, C, n, W), ctx (B, L, W), cond_x (B, 1, n|1, W), cond_c (B, 1, W); masks (B, n), (B, C), (B, L)."""
+        B, C, n, W = x.shape
+        (sh_t, sc_t, g_t, sh_s, sc_s, g_s, sh_j, sc_j, g_j, sh_f, sc_f, g_f) = self.mod_x(cond_x).chunk(12, dim=-1)
+        mc = self.mod_c(cond_c).chunk(6 if self.text_out else 2, dim=-1)  # each (B, 1, W)
+
+        # (1) temporal: each token's C chunks form one sequence; RoPE over the chunk index
+        h = modulate(self.norm_t(x), sh_t, sc_t).transpose(1, 2).reshape(B * n, C, W)  # (B n, C, W)
+        km = chunk_mask[:, None, :].expand(B, n, C).reshape(B * n, C)
+        h = self.attn_t(h, km, rope).view(B, n, C, W).transpose(1, 2)  # (B, C, n, W)
+        x = x + g_t * h
+
+        # (2) spatial: the n tokens of each chunk
+        h = modulate(self.norm_s(x), sh_s, sc_s).reshape(B * C, n, W)  # (B C, n, W)
+        km = token_mask[:, None, :].expand(B, C, n).reshape(B * C, n)
+        x = x + g_s * self.attn_s(h, km).view(B, C, n, W)
+
+        # (3) joint: [latent tokens ; text tokens], one softmax, separate weights per stream
+        hx = modulate(self.norm_jx(x), sh_j, sc_j).reshape(B, C * n, W)  # (B, C n, W)
+        hc = modulate(self.norm_jc(ctx), mc[0], mc[1])  # (B, L, W)
+        qx, kx, vx = self.qkv_x(hx)  # (B, H, C n, d)
+        qc, kc, vc = self.qkv_c(hc)  # (B, H, L, d); qc is None in the last block
+        km = torch.cat([(chunk_mask[:, :, None] & token_mask[:, None, :]).reshape(B, C * n), text_mask], dim=1)
+        if self.text_out:
+            o = merge(attend(torch.cat([qx, qc], 2), torch.cat([kx, kc], 2), torch.cat([vx, vc], 2), km))
+            ox, oc = o[:, :C * n], o[:, C * n:]  # (B, C n, W), (B, L, W)
+            ctx = ctx + mc[2] * self.proj_c(oc)
+        else:  # last block: text only provides keys/values
+            ox = merge(attend(qx, torch.cat([kx, kc], 2), torch.cat([vx, vc], 2), km))
+        x = x + g_j * self.proj_x(ox).view(B, C, n, W)
+
+        # (4) FFN per stream
+        x = x + g_f * self.mlp(modulate(self.norm_f(x), sh_f, sc_f))
+        if self.text_out:
+            ctx = ctx + mc[5] * self.mlp_c(modulate(self.norm_fc(ctx), mc[3], mc[4]))
+
+        # keep padding at exactly 0 (finite, and no garbage carried into the next block)
+        real = chunk_mask[:, :, None, None] & token_mask[:, None, :, None]  # (B, C, n, 1)
+        x = torch.where(real, x, torch.zeros((), dtype=x.dtype, device=x.device))
+        ctx = torch.where(text_mask[:, :, None], ctx, torch.zeros((), dtype=ctx.dtype, device=ctx.device))
+        return x, ctx
+
+
+class FinalLayer(nn.Module):
+    """AdaLN (shift, scale) -> Linear to the latent channels."""
+
+    def __init__(self, width: int, out_dim: int):
+        super().__init__()
+        self.norm = nn.LayerNorm(width, elementwise_affine=False, eps=1e-6)
+        self.mod = nn.Sequential(nn.SiLU(), nn.Linear(width, 2 * width))
+        self.linear = nn.Linear(width, out_dim)
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        shift, scale = self.mod(cond).chunk(2, dim=-1)
+        return self.linear(modulate(self.norm(x), shift, scale))
+
+
+class SGTT(nn.Module):
+    """The velocity network v_theta(Z_t; V0^n, c_text, t)."""
+
+    def __init__(self, latent_dim: int = 32, width: int = 512, depth: int = 12, heads: int = 8,
+                 text_dim: int = 384, mlp_ratio: float = 4.0, shape_dim: int | None = None,
+                 shape_guidance: str = "both", rope_base: float = 10000.0, grad_checkpoint: bool = False):
+        super().__init__()
+        if shape_guidance not in SHAPE_GUIDANCE:
+            raise ValueError(f"SGTT: shape_guidance must be one of {SHAPE_GUIDANCE}, got {shape_guidance!r}")
+        if width % heads or (width // heads) % 2:
+            raise ValueError(f"SGTT: width {width} must split into {heads} heads of even size (RoPE)")
+        self.latent_dim, self.width, self.depth, self.heads = latent_dim, width, depth, heads
+        self.text_dim, self.shape_dim = text_dim, shape_dim or latent_dim
+        self.shape_guidance, self.rope_base, self.grad_checkpoint = shape_guidance, rope_base, grad_checkpoint
+        self.shape_at_input = shape_guidance in ("input", "both")
+        self.shape_in_blocks = shape_guidance in ("every_block", "both")
+
+        self.x_embed = nn.Linear(latent_dim + (self.shape_dim if self.shape_at_input else 0), width)
+        self.t_embed = TimestepEmbedder(width)
+        if self.shape_in_blocks:
+            self.shape_embed = nn.Sequential(nn.Linear(self.shape_dim, width), nn.SiLU(), nn.Linear(width, width))
+        self.text_norm = nn.LayerNorm(text_dim, elementwise_affine=False, eps=1e-6)  # encoders differ in scale
+        self.text_embed = nn.Linear(text_dim, width)
+        self.blocks = nn.ModuleList(SGTTBlock(width, heads, mlp_ratio, text_out=i < depth - 1) for i in range(depth))
+        self.final = FinalLayer(width, latent_dim)
+        self.initialize_weights()
+
+    @classmethod
+    def from_preset(cls, name: str, **overrides) -> "SGTT":
+        if name not in SGTT_PRESETS:
+            raise ValueError(f"unknown SGTT preset {name!r}; expected one of {sorted(SGTT_PRESETS)}")
+        return cls(**{**SGTT_PRESETS[name], **overrides})
+
+    def initialize_weights(self) -> None:
+        """DiT init: Xavier linears, N(0, 0.02) timestep MLP, and every AdaLN modulation and the
+        output head at zero (fresh blocks are the identity, a fresh network outputs 0)."""
+        for m in self.modules():
+            if isinstance(m, nn.Linear):
+                nn.init.xavier_uniform_(m.weight)
+                nn.init.zeros_(m.bias)
+        for lin in (self.t_embed.mlp[0], self.t_embed.mlp[2]):
+            nn.init.normal_(lin.weight, std=0.02)
+        zero = [self.final.mod[-1], self.final.linear]
+        for blk in self.blocks:
+            zero += [blk.mod_x[-1], blk.mod_c[-1]]
+        for lin in zero:
+            nn.init.zeros_(lin.weight)
+            nn.init.zeros_(lin.bias)
+
+    def _check(self, z_t, t, shape_latent, text, token_mask, chunk_mask, text_mask):
+        if z_t.dim() != 4 or z_t.shape[-1] != self.latent_dim:
+            raise ValueError(f"SGTT: z_t must be (B, C, n, {self.latent_dim}), got {tuple(z_t.shape)}")
+        B, C, n, _ = z_t.shape
+        want = {"t": (t, (B,)), "shape_latent": (shape_latent, (B, n, self.shape_dim)),
+                "token_mask": (token_mask, (B, n)), "chunk_mask": (chunk_mask, (B, C))}
+        if text.dim() != 3 or text.shape[0] != B or text.shape[2] != self.text_dim:
+            raise ValueError(f"SGTT: text must be (B={B}, L, {self.text_dim}), got {tuple(text.shape)}")
+        want["text_mask"] = (text_mask, (B, text.shape[1]))
+        for name, (x, shape) in want.items():
+            if x is not None and tuple(x.shape) != shape:
+                raise ValueError(f"SGTT: {name} must be {shape}, got {tuple(x.shape)}")
+
+    def forward(self, z_t: torch.Tensor, t: torch.Tensor, shape_latent: torch.Tensor, text: torch.Tensor,
+                token_mask: torch.Tensor | None = None, chunk_mask: torch.Tensor | None = None,
+                text_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """z_t (B, C, n, 32), t (B,), shape_latent (B, n, 32), text (B, L, D) -> v (B, C, n, 32)."""
+        t = t.expand(z_t.shape[0]) if t.dim() == 0 else t
+        self._check(z_t, t, shape_latent, text, token_mask, chunk_mask, text_mask)
+        B, C, n, _ = z_t.shape
+        dev = z_t.device
+        token_mask = torch.ones(B, n, dtype=torch.bool, device=dev) if token_mask is None else token_mask.bool()
+        chunk_mask = torch.ones(B, C, dtype=torch.bool, device=dev) if chunk_mask is None else chunk_mask.bool()
+        text_mask = (torch.ones(B, text.shape[1], dtype=torch.bool, device=dev) if text_mask is None
+                     else text_mask.bool())
+        real = chunk_mask[:, :, None, None] & token_mask[:, None, :, None]  # (B, C, n, 1)
+        zero = torch.zeros((), dtype=z_t.dtype, device=dev)
+        z_t = torch.where(real, z_t, zero)  # padding may hold anything (even NaN) on input
+        shape_latent = torch.where(token_mask[:, :, None], shape_latent, zero.to(shape_latent.dtype))
+        text = torch.where(text_mask[:, :, None], text, torch.zeros((), dtype=text.dtype, device=dev))
+
+        if self.shape_at_input:  # V0^n joins every chunk's latent: (B, C, n, 32 + 32)
+            x = torch.cat([z_t, shape_latent[:, None].expand(B, C, n, -1).to(z_t.dtype)], dim=-1)
+        else:
+            x = z_t
+        x = torch.where(real, self.x_embed(x), zero.to(self.x_embed.weight.dtype))  # (B, C, n, W)
+        temb = self.t_embed(t)  # (B, W)
+        cond_x = temb[:, None, None, :]  # (B, 1, 1, W)
+        if self.shape_in_blocks:
+            cond_x = cond_x + self.shape_embed(shape_latent.to(temb.dtype))[:, None]  # (B, 1, n, W)
+        cond_c = temb[:, None, :]  # (B, 1, W)
+        ctx = self.text_embed(self.text_norm(text))  # (B, L, W)
+        ctx = torch.where(text_mask[:, :, None], ctx, torch.zeros((), dtype=ctx.dtype, device=dev))
+        rope = rope_cos_sin(C, self.width // self.heads, self.rope_base, dev)
+
+        for blk in self.blocks:
+            args = (x, ctx, cond_x, cond_c, rope, token_mask, chunk_mask, text_mask)
+            if self.grad_checkpoint and self.training and torch.is_grad_enabled():
+                x, ctx = checkpoint(blk, *args, use_reentrant=False)
+            else:
+                x, ctx = blk(*args)
+        v = self.final(x, cond_x)  # (B, C, n, 32)
+        return torch.where(real, v, torch.zeros((), dtype=v.dtype, device=dev))
+
+    def extra_repr(self) -> str:
+        return (f"latent_dim={self.latent_dim}, width={self.width}, depth={self.depth}, heads={self.heads}, "
+                f"text_dim={self.text_dim}, shape_guidance={self.shape_guidance!r}")

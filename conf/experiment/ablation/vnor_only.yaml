@@ -1,9 +1,0 @@
-# @package _global_
-# Ablation row "vnor_only" (conf/model/ablation/vnor_only.yaml), trained like vae_curriculum and
-# evaluated on DM_8192v_64f_test / DM_50000v_64f_test as in the paper's ablation tables.
-defaults:
-  - /experiment/vae_curriculum
-  - override /model: ablation/vnor_only
-
-task_name: ablation_vnor_only
-tags: [vae, ablation, vnor_only]

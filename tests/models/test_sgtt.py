@@ -1,0 +1,144 @@
+"""SGTT velocity network: padding invariance, zero-init identity, NaN safety, chunks, bf16, grads."""
+
+import pytest
+import torch
+
+from amm_lightning.models.sgtt import SGTT, SGTT_PRESETS
+
+D_TEXT = 24
+
+
+def _net(**kw):
+    torch.manual_seed(0)
+    net = SGTT.from_preset("tiny", text_dim=D_TEXT, **kw)
+    _perturb_zero_init(net)
+    return net.eval()
+
+
+def _perturb_zero_init(net, std=0.05):
+    # Fresh zero-init makes every block the identity and the output 0; give the zero-initialised
+    # layers random weights so the tests see the whole computation.
+    g = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for blk in net.blocks:
+            for lin in (blk.mod_x[-1], blk.mod_c[-1]):
+                lin.weight.copy_(torch.randn(lin.weight.shape, generator=g) * std)
+                lin.bias.copy_(torch.randn(lin.bias.shape, generator=g) * std)
+        for lin in (net.final.mod[-1], net.final.linear):
+            lin.weight.copy_(torch.randn(lin.weight.shape, generator=g) * std)
+
+
+def _sample(C, n, L, seed):
+    g = torch.Generator().manual_seed(seed)
+    return (torch.randn(1, C, n, 32, generator=g), torch.rand(1, generator=g),
+            torch.randn(1, n, 32, generator=g), torch.randn(1, L, D_TEXT, generator=g))
+
+
+@pytest.mark.parametrize("guidance", ["both", "input", "every_block"])
+def test_padded_batch_equals_each_sample_alone(guidance):
+    net = _net(shape_guidance=guidance)
+    sizes = [(2, 7, 5), (1, 4, 3), (3, 5, 6)]  # (chunks, tokens, text length) per sample
+    samples = [_sample(*s, seed=i) for i, s in enumerate(sizes)]
+    Cm, nm, Lm = (max(s[i] for s in sizes) for i in range(3))
+    B = len(sizes)
+    z = torch.full((B, Cm, nm, 32), float("nan"))  # padding holds garbage, even NaN
+    shape = torch.full((B, nm, 32), 7.0)
+    text = torch.full((B, Lm, D_TEXT), -3.0)
+    t = torch.zeros(B)
+    tm, cm, xm = (torch.zeros(B, k, dtype=torch.bool) for k in (nm, Cm, Lm))
+    for b, ((C, n, L), (zs, ts, ss, xs)) in enumerate(zip(sizes, samples)):
+        z[b, :C, :n], t[b], shape[b, :n], text[b, :L] = zs[0], ts[0], ss[0], xs[0]
+        tm[b, :n], cm[b, :C], xm[b, :L] = True, True, True
+    with torch.no_grad():
+        v = net(z, t, shape, text, token_mask=tm, chunk_mask=cm, text_mask=xm)
+        assert torch.isfinite(v).all()
+        for b, ((C, n, L), (zs, ts, ss, xs)) in enumerate(zip(sizes, samples)):
+            alone = net(zs, ts, ss, xs)
+            torch.testing.assert_close(v[b, :C, :n], alone[0], atol=2e-5, rtol=1e-4)
+            assert (v[b, C:] == 0).all() and (v[b, :, n:] == 0).all()
+
+
+def test_fresh_blocks_are_identity_and_output_zero():
+    torch.manual_seed(0)
+    net = SGTT.from_preset("tiny", text_dim=D_TEXT)
+    zs, ts, ss, xs = _sample(2, 6, 4, seed=3)
+    x = torch.randn(1, 2, 6, net.width)
+    ctx = torch.randn(1, 4, net.width)
+    cond_x = torch.randn(1, 1, 6, net.width)
+    cond_c = torch.randn(1, 1, net.width)
+    from amm_lightning.models.sgtt import rope_cos_sin
+    rope = rope_cos_sin(2, net.width // net.heads, 10000.0, "cpu")
+    masks = (torch.ones(1, 6, dtype=torch.bool), torch.ones(1, 2, dtype=torch.bool), torch.ones(1, 4, dtype=torch.bool))
+    for blk in net.blocks:
+        x2, ctx2 = blk(x, ctx, cond_x, cond_c, rope, *masks)
+        assert torch.equal(x2, x) and torch.equal(ctx2, ctx)
+    assert (net(zs, ts, ss, xs) == 0).all()
+
+
+def test_no_nan_with_fully_padded_rows():
+    net = _net()
+    B, C, n, L = 3, 2, 5, 4
+    z, shape, text = torch.randn(B, C, n, 32), torch.randn(B, n, 32), torch.randn(B, L, D_TEXT)
+    tm = torch.ones(B, n, dtype=torch.bool)
+    cm = torch.ones(B, C, dtype=torch.bool)
+    xm = torch.ones(B, L, dtype=torch.bool)
+    xm[0] = False  # no text at all (a null condition may be empty)
+    tm[1] = False  # a sample with no real token
+    cm[2] = False  # a sample with no real chunk
+    with torch.no_grad():
+        v = net(z, torch.rand(B), shape, text, token_mask=tm, chunk_mask=cm, text_mask=xm)
+    assert torch.isfinite(v).all()
+    assert (v[1] == 0).all() and (v[2] == 0).all() and v[0].abs().sum() > 0
+
+
+def test_any_number_of_chunks_and_rope_orders_chunks():
+    net = _net()
+    zs, ts, ss, xs = _sample(3, 6, 4, seed=5)  # 3 chunks = 48 frames, never a training length
+    with torch.no_grad():
+        v = net(zs, ts, ss, xs)
+        assert v.shape == (1, 3, 6, 32) and torch.isfinite(v).all()
+        # RoPE makes the network see chunk order: swapping chunks does not just swap outputs
+        v_swapped = net(zs[:, [1, 0, 2]], ts, ss, xs)
+    assert not torch.allclose(v_swapped[:, [1, 0, 2]], v, atol=1e-5)
+
+
+def test_bf16_autocast_cpu():
+    net = _net()
+    zs, ts, ss, xs = _sample(2, 6, 4, seed=6)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        v = net(zs, ts, ss, xs, token_mask=torch.tensor([[True] * 5 + [False]]))
+    assert torch.isfinite(v.float()).all()
+    ref = net(zs, ts, ss, xs, token_mask=torch.tensor([[True] * 5 + [False]])).detach()
+    assert (v.float() - ref).abs().max() < 0.1 * ref.abs().max() + 1e-3
+
+
+@pytest.mark.parametrize("ckpt", [False, True])
+def test_gradient_reaches_every_parameter(ckpt):
+    net = _net(grad_checkpoint=ckpt).train()
+    zs, ts, ss, xs = _sample(2, 6, 4, seed=7)
+    net(zs, ts, ss, xs).square().mean().backward()
+    for name, p in net.named_parameters():
+        assert p.grad is not None and torch.isfinite(p.grad).all(), name
+        assert p.grad.abs().sum() > 0, name
+
+
+def test_fresh_model_trains_output_head():
+    torch.manual_seed(0)
+    net = SGTT.from_preset("tiny", text_dim=D_TEXT)
+    zs, ts, ss, xs = _sample(1, 6, 4, seed=8)
+    (net(zs, ts, ss, xs) - 1).square().mean().backward()
+    assert net.final.linear.weight.grad.abs().sum() > 0
+
+
+def test_presets_and_bad_inputs():
+    assert SGTT_PRESETS["base"]["depth"] == 12 and SGTT_PRESETS["base"]["width"] == 512
+    with pytest.raises(ValueError, match="preset"):
+        SGTT.from_preset("huge")
+    with pytest.raises(ValueError, match="shape_guidance"):
+        SGTT.from_preset("tiny", shape_guidance="nowhere")
+    net = SGTT.from_preset("tiny", text_dim=D_TEXT)
+    zs, ts, ss, xs = _sample(1, 6, 4, seed=9)
+    with pytest.raises(ValueError, match="shape_latent"):
+        net(zs, ts, ss[:, :5], xs)
+    with pytest.raises(ValueError, match="text"):
+        net(zs, ts, ss, xs[..., :10])
