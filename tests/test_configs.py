@@ -82,3 +82,25 @@ def test_cli_prints_composed_config(repo_root):
     cfg = OmegaConf.create(out.stdout)
     assert cfg.model._target_.endswith("VAELitModule")
     assert cfg.data._target_.endswith("MeshDataModule")
+
+
+ABLATION_ROWS = [o for o in _options("model") if o.startswith("ablation/")]
+
+
+@pytest.mark.parametrize("row", ABLATION_ROWS)
+def test_ablation_row_is_a_model_choice_of_one_experiment(row, tmp_path):
+    """`-m +experiment=ablation/tiny model=ablation/a,ablation/b` sweeps the rows: the
+    command-line model choice beats the experiment's default row, and the run is tagged."""
+    cfg = _compose(["+experiment=ablation/tiny", f"model={row}", f"hydra.run.dir={tmp_path}"])
+    resolved = _resolve(cfg)
+    assert row in resolved.tags
+    row_net = OmegaConf.load(CONF / "model" / f"{row}.yaml").net
+    for key, value in row_net.items():  # the row's switches arrive unchanged
+        assert resolved.model.net[key] == value, key
+    assert resolved.model.net.width == 48  # on the tiny widths of the experiment
+    model = hydra.utils.instantiate(cfg.model, _convert_="object")
+    assert model.net.width == 48
+
+
+def test_ablation_experiments_are_one_per_schedule():
+    assert {o for o in EXPERIMENTS if o.startswith("ablation/")} == {"ablation/curriculum", "ablation/tiny"}
