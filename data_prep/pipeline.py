@@ -14,6 +14,7 @@ only on the set of identities in the run.
 
 from __future__ import annotations
 
+import fnmatch
 import glob
 import hashlib
 import io
@@ -23,7 +24,7 @@ import re
 import time
 from dataclasses import dataclass, field, fields
 from pathlib import Path, PurePosixPath
-from typing import Callable, Iterable
+from typing import Callable, Iterable, Iterator
 
 import numpy as np
 
@@ -75,6 +76,72 @@ def _is_gltf_buffer(path: Path) -> bool:
         path.with_suffix(s).exists() for s in (".gltf", ".GLTF"))
 
 
+def walk_dirs(root: Path) -> Iterator[tuple[Path, list[str], list[str]]]:
+    """Depth-first, sorted (folder, subfolder names, file names), like os.walk top-down
+    (the caller may prune the subfolder list in place). Folder symlinks are followed,
+    but every real folder is entered once, so a symlink loop ends the descent."""
+    seen: set[tuple[int, int]] = set()
+    stack = [Path(root)]
+    while stack:
+        folder = stack.pop()
+        try:
+            st = folder.stat()
+            if (st.st_dev, st.st_ino) in seen:
+                continue
+            seen.add((st.st_dev, st.st_ino))
+            entries = sorted(os.scandir(folder), key=lambda e: e.name)
+        except OSError:  # vanished, unreadable or a dangling link: nothing to collect
+            continue
+        dirs, files = [], []
+        for e in entries:
+            try:
+                (dirs if e.is_dir() else files).append(e.name)
+            except OSError:
+                continue
+        yield folder, dirs, files
+        stack.extend(folder / d for d in reversed(dirs))
+
+
+def expand_glob(pattern: str) -> list[Path]:
+    """glob.glob(pattern, recursive=True) without its loop: `**` descends through
+    walk_dirs, so a symlink loop below the pattern terminates. Hidden names match
+    only a part that starts with a dot, as in glob."""
+    parts = Path(pattern).parts
+    fixed = next(i for i, part in enumerate(parts + ("*",)) if glob.has_magic(part))
+    root = Path(*parts[:fixed]) if fixed else Path(".")
+    return sorted(set(_glob_parts(root, list(parts[fixed:]))))
+
+
+def _glob_parts(base: Path, pats: list[str]) -> Iterator[Path]:
+    if not pats:
+        yield base
+        return
+    head, rest = pats[0], pats[1:]
+    if head == "**":
+        for folder, dirs, files in walk_dirs(base):
+            dirs[:] = [d for d in dirs if not d.startswith(".")]
+            if rest:
+                yield from _glob_parts(folder, rest)
+            else:
+                yield folder
+                yield from (folder / f for f in files if not f.startswith("."))
+        return
+    if not glob.has_magic(head):
+        p = base / head
+        if p.is_dir() if rest else p.exists():
+            yield from _glob_parts(p, rest)
+        return
+    try:
+        names = sorted(os.listdir(base))
+    except OSError:
+        return
+    for name in names:
+        if name.startswith(".") and not head.startswith("."):
+            continue
+        if fnmatch.fnmatch(name, head) and (not rest or (base / name).is_dir()):
+            yield from _glob_parts(base / name, rest)
+
+
 def collect_sources(inputs: Iterable[str | Path]) -> tuple[list[SourceSpec], list[dict], list[Path]]:
     """Expand files, folders and globs into sources (sorted by name).
     Returns (sources, rejected inputs, caption sidecars found next to the inputs)."""
@@ -90,24 +157,22 @@ def collect_sources(inputs: Iterable[str | Path]) -> tuple[list[SourceSpec], lis
 
     for item in inputs:
         item = str(item)
-        paths = sorted(glob.glob(item, recursive=True)) if glob.has_magic(item) else [item]
+        paths = expand_glob(item) if glob.has_magic(item) else [Path(item)]
         if not paths:
             rejected.append({"source": item, "clip": "", "reason": "no file matches"})
-        for p in map(Path, paths):
+        for p in paths:
             if p.is_dir():
                 if (p / CAPTIONS_FILE).is_file():
                     sidecars.append(p / CAPTIONS_FILE)
                 if is_frame_folder(p):
                     add(p, p.name)
                     continue
-                for root, dirs, files in os.walk(p):
-                    dirs.sort()
-                    root_p = Path(root)
+                for root_p, dirs, files in walk_dirs(p):
                     if root_p != p and is_frame_folder(root_p):
                         add(root_p, str(root_p.relative_to(p)))
                         dirs[:] = []
                         continue
-                    for f in sorted(files):
+                    for f in files:
                         fp = root_p / f
                         if fp.suffix.lower() in INPUT_SUFFIXES and not _is_gltf_buffer(fp):
                             add(fp, str(fp.relative_to(p)))
