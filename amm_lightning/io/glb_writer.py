@@ -138,6 +138,11 @@ def build_glb(vertices, faces, fps: float = 30.0, name: str = "animation",
             "channels": [{"sampler": 0, "target": {"node": 0, "path": "weights"}}],
             "extras": {"fps": float(fps), "frames": int(num_frames)},
         }]
+    return pack_glb(doc, b)
+
+
+def pack_glb(doc: dict, b: _Bin) -> bytes:
+    """GLB container bytes of a document whose single buffer is b (views/accessors set)."""
     pad = (-len(b.data)) % 4
     b.data.extend(b"\0" * pad)
     doc["buffers"] = [{"byteLength": len(b.data)}]
@@ -150,6 +155,27 @@ def build_glb(vertices, faces, fps: float = 30.0, name: str = "animation",
     return b"".join([struct.pack("<III", GLB_MAGIC, 2, total),
                      struct.pack("<II", len(js), CHUNK_JSON), js,
                      struct.pack("<II", len(b.data), CHUNK_BIN), bytes(b.data)])
+
+
+def unpack_glb(data: bytes) -> tuple[dict, _Bin]:
+    """(document, BIN chunk as a _Bin holding the file's views and accessors) of GLB bytes
+    with one buffer (as written here or by trimesh)."""
+    magic, version, length = struct.unpack_from("<III", data, 0)
+    if magic != GLB_MAGIC or version != 2 or length != len(data):
+        raise ValueError("not a glTF 2.0 binary")
+    js_len, js_type = struct.unpack_from("<II", data, 12)
+    doc = json.loads(data[20:20 + js_len])
+    b = _Bin()
+    if 20 + js_len < len(data):
+        bin_len, bin_type = struct.unpack_from("<II", data, 20 + js_len)
+        if bin_type != CHUNK_BIN:
+            raise ValueError("second GLB chunk is not BIN")
+        b.data = bytearray(data[28 + js_len:28 + js_len + bin_len])
+    if len(doc.get("buffers", [])) > 1 or any("uri" in buf for buf in doc.get("buffers", [])):
+        raise ValueError("GLB with external or several buffers is not supported here")
+    b.views = doc.get("bufferViews", [])
+    b.accessors = doc.get("accessors", [])
+    return doc, b
 
 
 def write_animated_glb(path, vertices, faces, fps: float = 30.0, name: str = "animation",
