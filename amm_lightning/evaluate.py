@@ -10,7 +10,8 @@ every frame: a model that learned motion beats it) from amm_lightning.modules.me
 over samples (every clip weighs the same, as in validation). Metrics are in shard
 (unit-cube) units; GLBs are written in original coordinates (v * scale + center).
 
-Exit status: 0 ok, 1 no sample evaluated, 2 usage errors / missing bundle or shards.
+Exit status: 0 ok, 1 no sample evaluated, 2 usage errors / missing or refused bundle
+(amm_lightning.bundle: one-line reason, --debug for the traceback) / missing shards.
 """
 
 from __future__ import annotations
@@ -191,6 +192,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fps", type=float, default=30.0, help="frame rate of the written GLBs")
     p.add_argument("--json", default=None, metavar="PATH", help="write the results here")
     p.add_argument("--per-sample", action="store_true", help="also print one line per sample")
+    p.add_argument("--debug", action="store_true", help="show tracebacks of refused bundles")
     return p
 
 
@@ -201,16 +203,14 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 2
     bundle = Path(args.bundle)
-    if not bundle.is_dir():
-        print(f"amm-eval: error: bundle folder not found: {bundle}", file=sys.stderr)
-        return 2
-    from amm_lightning.export import load_bundle
+    from amm_lightning.bundle import cli_errors, load_bundle
 
     try:
-        net, meta = load_bundle(bundle)
-    except (FileNotFoundError, ValueError) as e:
-        print(f"amm-eval: error: cannot load bundle {bundle}: {e}", file=sys.stderr)
-        return 2
+        with cli_errors("amm-eval", args.debug):  # refused bundle: one line, exit 2
+            loaded = load_bundle(bundle)
+    except SystemExit as e:
+        return int(e.code)
+    net, meta = loaded.net, loaded.config
     spec, data_dir, subset_frames = shard_source(args.shards, args.data_dir)
     frames = args.frames or subset_frames or DEFAULT_FRAMES
     try:

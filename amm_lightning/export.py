@@ -1,131 +1,149 @@
-"""Lightning checkpoint -> user bundle (safetensors weights + JSON), and loading it back.
+"""Lightning checkpoint -> user bundle (safetensors weights + JSON).
 
-    python -m amm_lightning.export runs/vae_64f/<run>/checkpoints/last.ckpt --out exports/vae_64f
+    amm-export runs/vae_64f/<run>/checkpoints/last.ckpt --out exports/vae_64f [--config FILE]
 
-Bundle layout::
+Bundle layout (format_version 2, read back by amm_lightning.bundle.load_bundle)::
 
     model.safetensors     network weights (EMA-averaged when the run kept an EMA)
-    config.json           {"net": {"_target_": ..., kwargs}, "source_checkpoint", "global_step",
-                           "ema": bool, "format_version"}
+    config.json           {"format_version": 2, "net": {"class": "DyMeshVAEFlex", "kwargs": {...}},
+                           "ema": bool, "global_step": int, "source_checkpoint": str}
     latent_stats.json     per-channel latent mean/std for SGTT (+ .safetensors, float64),
                           copied when the run wrote them
 
-The network config comes from the run folder's ``config_resolved.yaml`` (written by train.py);
-the checkpoint itself is read with ``torch.load(weights_only=True)``.
+The network config comes from the run folder's ``config_resolved.yaml`` (written by train.py):
+the checkpoint's own folder, or the run folder when the checkpoint sits in ``checkpoints/``;
+no folder above the run folder is searched (pass --config otherwise). The checkpoint is read
+with ``torch.load(weights_only=True)`` only. Refusals are one line and exit status 2
+(``--debug`` shows the traceback).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
+import os
 import shutil
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
-from safetensors.torch import load_file, save_file
 
-BUNDLE_FORMAT_VERSION = 1
-WEIGHTS_NAME = "model.safetensors"
-CONFIG_NAME = "config.json"
-LATENT_STATS_NAME = "latent_stats.json"
-# a bundle's config names the class to build; only networks of this package are admitted,
-# so a bundle from elsewhere cannot make us call an arbitrary function
-ALLOWED_TARGET_PREFIX = "amm_lightning.models."
+from amm_lightning.bundle import (BUNDLE_FORMAT_VERSION, CONFIG_NAME, LATENT_STATS_NAME,  # noqa: F401
+                                  LATENT_STATS_WEIGHTS_NAME, WEIGHTS_NAME, BundleError, cli_errors,
+                                  load_bundle, network_name_for_target, write_bundle_config)
+from amm_lightning.cluster import read_checkpoint
+
+RUN_CONFIG_NAME = "config_resolved.yaml"
 
 
-def _find_run_config(ckpt: Path) -> Path:
-    for parent in [ckpt.parent, *ckpt.parents]:
-        cand = parent / "config_resolved.yaml"
+def find_run_config(ckpt: Path) -> Path:
+    """config_resolved.yaml of the checkpoint's run: next to it, or one level up when the
+    checkpoint is in the run's checkpoints/ folder. Nothing further up is looked at: a config
+    found in some parent folder would describe a different network."""
+    ckpt = Path(ckpt)
+    folders = [ckpt.parent]
+    if ckpt.parent.name == "checkpoints":
+        folders.append(ckpt.parent.parent)
+    for folder in folders:
+        cand = folder / RUN_CONFIG_NAME
         if cand.is_file():
             return cand
-        if parent == parent.parent:
-            break
-    raise FileNotFoundError(f"no config_resolved.yaml in any folder above {ckpt}; "
-                            "pass --config with the run's resolved config")
+    raise BundleError(f"{ckpt}: no {RUN_CONFIG_NAME} in {' or '.join(str(f) for f in folders)}; "
+                      "pass --config with the run's resolved config")
 
 
-def _net_state_dict(checkpoint: dict, use_ema: bool) -> tuple[dict[str, torch.Tensor], bool]:
-    sd = {k[len("net."):]: v for k, v in checkpoint["state_dict"].items() if k.startswith("net.")}
+def read_net_config(config_path: Path) -> tuple[str, dict]:
+    """The run config's model.net -> (registered class name, kwargs)."""
+    from omegaconf import OmegaConf  # yaml safe loader: no object tags
+
+    config_path = Path(config_path)
+    if not config_path.is_file():
+        raise BundleError(f"{config_path}: run config not found")
+    try:
+        run_cfg = OmegaConf.load(config_path)
+        net_cfg = OmegaConf.to_container(run_cfg.model.net, resolve=True)
+    except Exception as e:
+        raise BundleError(f"{config_path}: cannot read model.net ({type(e).__name__}: {e})") from None
+    if not isinstance(net_cfg, dict) or not isinstance(net_cfg.get("_target_"), str):
+        raise BundleError(f"{config_path}: model.net has no _target_ naming the network")
+    name = network_name_for_target(net_cfg.pop("_target_"), str(config_path))
+    return name, net_cfg
+
+
+def _net_state_dict(checkpoint: dict, use_ema: bool, where: str) -> tuple[dict[str, torch.Tensor], bool]:
+    state = checkpoint.get("state_dict")
+    if not isinstance(state, dict):
+        raise BundleError(f"{where}: checkpoint has no state_dict")
+    sd = {k[len("net."):]: v for k, v in state.items() if k.startswith("net.")}
     if not sd:
-        raise ValueError("checkpoint state_dict has no 'net.' entries: not a VAELitModule checkpoint?")
+        raise BundleError(f"{where}: state_dict has no 'net.' entries (not a VAELitModule checkpoint?)")
     ema = checkpoint.get("ema_state_dict")
     used_ema = False
-    if use_ema and ema and ema.get("shadow"):
+    if use_ema and isinstance(ema, dict) and ema.get("shadow"):
         for name, value in ema["shadow"].items():
             if name in sd:
                 sd[name] = value.to(sd[name].dtype)
         used_ema = True
     # compiled nets prefix parameter names with _orig_mod.
     sd = {k.replace("_orig_mod.", ""): v.contiguous() for k, v in sd.items()}
+    for k, v in sd.items():
+        if not isinstance(v, torch.Tensor):
+            raise BundleError(f"{where}: state_dict entry net.{k} is a {type(v).__name__}, not a tensor")
     return sd, used_ema
+
+
+def _replace_atomically(write, path: Path) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def export_bundle(ckpt_path: str | Path, out_dir: str | Path, config_path: str | Path | None = None,
                   use_ema: bool = True) -> Path:
+    """Write the bundle, then load it back the way users will (checks kwargs, names, shapes)."""
+    from safetensors.torch import save_file
+
     ckpt_path = Path(ckpt_path)
-    if not ckpt_path.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {ckpt_path}")
-    run_cfg = OmegaConf.load(config_path or _find_run_config(ckpt_path))
-    net_cfg = OmegaConf.to_container(run_cfg.model.net, resolve=True)
-    checkpoint = torch.load(ckpt_path, map_location="cpu", weights_only=True)
-    state_dict, used_ema = _net_state_dict(checkpoint, use_ema)
+    checkpoint = read_checkpoint(ckpt_path)  # refuses missing / empty / truncated / pickles
+    name, kwargs = read_net_config(Path(config_path) if config_path else find_run_config(ckpt_path))
+    state_dict, used_ema = _net_state_dict(checkpoint, use_ema, str(ckpt_path))
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    save_file(state_dict, str(out / WEIGHTS_NAME))
-    meta = {
-        "format_version": BUNDLE_FORMAT_VERSION,
-        "net": net_cfg,
-        "ema": used_ema,
-        "global_step": int(checkpoint.get("global_step", -1)),
-        "source_checkpoint": str(ckpt_path.resolve()),
-    }
-    (out / CONFIG_NAME).write_text(json.dumps(meta, indent=2))
+    _replace_atomically(lambda p: save_file(state_dict, str(p)), out / WEIGHTS_NAME)
+    write_bundle_config(out, name, kwargs, ema=used_ema,
+                        global_step=int(checkpoint.get("global_step", -1)),
+                        source_checkpoint=str(ckpt_path.resolve()))
     # LatentStatsCallback writes the stats into the checkpoint folder
     for folder in (ckpt_path.parent, ckpt_path.parent.parent):
         if (folder / LATENT_STATS_NAME).is_file():
-            for name in (LATENT_STATS_NAME, LATENT_STATS_NAME.replace(".json", ".safetensors")):
-                if (folder / name).is_file():
-                    shutil.copyfile(folder / name, out / name)
+            for fname in (LATENT_STATS_NAME, LATENT_STATS_WEIGHTS_NAME):
+                if (folder / fname).is_file():
+                    _replace_atomically(lambda p, f=fname: shutil.copyfile(folder / f, p), out / fname)
             break
+    load_bundle(out)  # what we wrote must load under the user-side rules
     return out
 
 
-def load_bundle(bundle_dir: str | Path, map_location: str = "cpu") -> tuple[torch.nn.Module, dict]:
-    """-> (network in eval mode, config dict)."""
-    import hydra
-
-    bundle = Path(bundle_dir)
-    cfg_file, weights = bundle / CONFIG_NAME, bundle / WEIGHTS_NAME
-    for f in (cfg_file, weights):
-        if not f.is_file():
-            raise FileNotFoundError(f"bundle {bundle} lacks {f.name}")
-    meta = json.loads(cfg_file.read_text())
-    target = str(meta.get("net", {}).get("_target_", ""))
-    if not target.startswith(ALLOWED_TARGET_PREFIX):
-        raise ValueError(f"{cfg_file}: net _target_ {target!r} is not a network of {ALLOWED_TARGET_PREFIX}*")
-    net = hydra.utils.instantiate(meta["net"], _convert_="object")
-    missing, unexpected = net.load_state_dict(load_file(str(weights), device=map_location), strict=False)
-    if missing or unexpected:
-        raise ValueError(f"{weights}: weights do not match {target} "
-                         f"(missing {missing[:5]}, unexpected {unexpected[:5]})")
-    stats = bundle / LATENT_STATS_NAME
-    if stats.is_file():
-        meta["latent_stats"] = json.loads(stats.read_text())
-    return net.eval(), meta
-
-
-def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="amm-export", description=__doc__.split("\n\n")[0])
     p.add_argument("checkpoint", help="Lightning .ckpt written by amm_lightning.train")
     p.add_argument("--out", required=True, help="bundle folder to write")
-    p.add_argument("--config", default=None, help="run config (default: config_resolved.yaml above the checkpoint)")
+    p.add_argument("--config", default=None,
+                   help=f"run config (default: {RUN_CONFIG_NAME} next to the checkpoint or in its run folder)")
     p.add_argument("--no-ema", action="store_true", help="export the raw weights, not the EMA")
-    args = p.parse_args(argv)
-    out = export_bundle(args.checkpoint, args.out, args.config, use_ema=not args.no_ema)
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    with cli_errors("amm-export", args.debug):
+        out = export_bundle(args.checkpoint, args.out, args.config, use_ema=not args.no_ema)
     print(f"bundle written to {out}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -11,7 +11,7 @@ from safetensors.torch import save_file
 
 from amm_lightning.data.datamodule import MeshDataModule
 from amm_lightning.evaluate import main
-from amm_lightning.export import CONFIG_NAME, WEIGHTS_NAME
+from amm_lightning.bundle import WEIGHTS_NAME, write_bundle_config
 from amm_lightning.models.dymesh_vae import DyMeshVAEFlex
 from amm_lightning.modules import metrics
 from data_prep.pipeline import prepare
@@ -32,9 +32,7 @@ def setup(tmp_path_factory):
     bundle = root / "bundle"
     bundle.mkdir()
     save_file({k: v.contiguous() for k, v in net.state_dict().items()}, str(bundle / WEIGHTS_NAME))
-    (bundle / CONFIG_NAME).write_text(json.dumps({
-        "format_version": 1, "ema": False, "global_step": 0,
-        "net": {"_target_": "amm_lightning.models.dymesh_vae.DyMeshVAEFlex", "preset": "tiny"}}))
+    write_bundle_config(bundle, "DyMeshVAEFlex", {"preset": "tiny"}, ema=False, global_step=0)
     sources = [s for i in CLIPS for s in synthetic_sources(1, 0, start=i)]
     summary = prepare([], root / "shards", sources=sources, windows=(16,),
                       subset_max_vertices=(4096,),

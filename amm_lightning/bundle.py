@@ -1,0 +1,498 @@
+"""Safe loading of user bundles (what `amm-export` writes, what `amm-eval` and sampling read).
+
+A bundle is something people download and share, so loading one must never run code that
+the bundle chose. The rules:
+
+- The network is named by an exact class name looked up in ``NETWORK_REGISTRY`` (a fixed
+  table filled by this package); no dotted name is ever imported or resolved, no nested
+  object is ever instantiated.
+- Every constructor keyword must be a name of the class's constructor and a plain JSON
+  value (null, bool, int, float, str, list, dict) of the type its annotation allows;
+  unknown names, Hydra keys (``_target_``, ``_args_``, ``_partial_``, ...) anywhere in the
+  file, non-finite floats and deep nesting are refused.
+- Weights are read only as safetensors, after checking the 8-byte header length against
+  the file size and every tensor's byte range; a pickle (or anything else) is refused and
+  never handed to ``torch.load``. Tensor names and shapes must match the built network.
+
+Every refusal is a ``BundleError`` with a one-line message naming the file and the problem;
+the CLIs print it and exit with status 2 (``cli_errors``).
+
+Layout (format_version 2)::
+
+    config.json        {"format_version": 2,
+                        "net": {"class": "DyMeshVAEFlex", "kwargs": {"preset": "tiny", ...}},
+                        "ema": bool, "global_step": int, "source_checkpoint": str, ...}
+    model.safetensors  the network's state_dict
+    latent_stats.json  (+ latent_stats.safetensors) per-channel latent statistics, optional
+
+format_version 1 bundles (``"net": {"_target_": "amm_lightning.models.dymesh_vae.DyMeshVAEFlex",
+kwargs...}``) still load: the top-level ``_target_`` is compared as a whole string against a
+fixed table of the names this package used to write (``LEGACY_TARGETS``), never imported.
+
+Registering a network is one line: ``register_network("SGTT", SGTT)`` (allowed keywords and
+types come from the constructor signature; pass ``kwarg_types`` to narrow or override).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import inspect
+import json
+import math
+import os
+import sys
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator
+
+import torch
+
+BUNDLE_FORMAT_VERSION = 2
+WEIGHTS_NAME = "model.safetensors"
+CONFIG_NAME = "config.json"
+LATENT_STATS_NAME = "latent_stats.json"
+LATENT_STATS_WEIGHTS_NAME = "latent_stats.safetensors"
+
+MAX_JSON_BYTES = 16 << 20  # a config or stats file is kilobytes; refuse a JSON bomb
+MAX_JSON_DEPTH = 16
+MAX_SAFETENSORS_HEADER = 64 << 20
+# dtypes a safetensors header may name -> bytes per element
+_ST_DTYPE_BYTES = {"BOOL": 1, "U8": 1, "I8": 1, "F8_E5M2": 1, "F8_E4M3": 1, "I16": 2, "U16": 2,
+                   "F16": 2, "BF16": 2, "I32": 4, "U32": 4, "F32": 4, "I64": 8, "U64": 8, "F64": 8}
+
+# JSON kinds an annotation admits; "any" = any plain JSON value
+_JSON_KINDS = ("null", "bool", "int", "float", "str", "list", "dict")
+
+
+class BundleError(ValueError):
+    """A bundle (or a checkpoint given to export) that is refused; the message is one line."""
+
+    def __init__(self, message: str):
+        super().__init__(" ".join(str(message).split()))
+
+
+# ----------------------------------------------------------------------------- registry
+
+
+@dataclass(frozen=True)
+class NetworkSpec:
+    """What a bundle may build: the class, each allowed keyword's JSON kinds, the required ones."""
+
+    name: str
+    cls: type
+    kwarg_kinds: dict[str, frozenset[str]]
+    required: frozenset[str] = frozenset()
+
+    @property
+    def import_path(self) -> str:
+        return f"{self.cls.__module__}.{self.cls.__qualname__}"
+
+
+NETWORK_REGISTRY: dict[str, NetworkSpec] = {}
+
+# format_version 1 wrote the Hydra target; these exact strings (and only these) map to a class
+LEGACY_TARGETS: dict[str, str] = {
+    "amm_lightning.models.dymesh_vae.DyMeshVAEFlex": "DyMeshVAEFlex",
+}
+
+
+def _annotation_kinds(ann: Any) -> frozenset[str] | None:
+    """JSON kinds an annotation admits, or None when no JSON value fits it
+    (an nn.Module, a callable, ...: such a keyword cannot come from a bundle)."""
+    if ann is inspect.Parameter.empty or ann is Any:
+        return frozenset({"any"})
+    if ann is None or ann is type(None):
+        return frozenset({"null"})
+    origin = typing.get_origin(ann)
+    if origin is typing.Union or (hasattr(types, "UnionType") and origin is types.UnionType):
+        kinds: set[str] = set()
+        for arg in typing.get_args(ann):
+            sub = _annotation_kinds(arg)
+            if sub:
+                kinds |= sub
+        # `Module | None`: only null would fit, which configures nothing -> not a bundle keyword
+        return frozenset(kinds) if kinds - {"null"} else None
+    if origin is typing.Literal:
+        kinds = set()
+        for v in typing.get_args(ann):
+            kinds.add(_json_kind(v))
+        return frozenset(kinds)
+    base = origin or ann
+    table = {bool: "bool", int: "int", float: "float", str: "str",
+             list: "list", tuple: "list", dict: "dict"}
+    if base in table:
+        return frozenset({table[base]})
+    try:
+        import collections.abc as cabc
+
+        if base in (cabc.Sequence, cabc.MutableSequence):
+            return frozenset({"list"})
+        if base in (cabc.Mapping, cabc.MutableMapping):
+            return frozenset({"dict"})
+    except TypeError:
+        pass
+    return None
+
+
+def register_network(name: str, cls: type,
+                     kwarg_types: dict[str, Any] | None = None) -> NetworkSpec:
+    """Admit ``cls`` under the exact name ``name``. The allowed keywords are the constructor's
+    named parameters whose annotation a JSON value can satisfy (an ``nn.Module`` or callable
+    parameter is left out); ``kwarg_types`` ({name: annotation}) overrides an annotation."""
+    try:
+        hints = typing.get_type_hints(cls.__init__)
+    except Exception:  # an annotation that does not evaluate: fall back to the raw ones
+        hints = {}
+    sig = inspect.signature(cls.__init__)
+    kinds: dict[str, frozenset[str]] = {}
+    required = set()
+    for pname, p in list(sig.parameters.items())[1:]:  # skip self
+        if p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD, p.POSITIONAL_ONLY):
+            continue
+        ann = (kwarg_types or {}).get(pname, hints.get(pname, p.annotation))
+        k = _annotation_kinds(ann)
+        if k is None:
+            if p.default is p.empty:
+                raise TypeError(f"{cls.__name__}.{pname} is required but no JSON value fits {ann!r}")
+            continue
+        kinds[pname] = k
+        if p.default is p.empty:
+            required.add(pname)
+    for pname in kwarg_types or {}:
+        if pname not in kinds:
+            raise TypeError(f"register_network({name!r}): {pname!r} is not a JSON-typed parameter "
+                            f"of {cls.__name__}.__init__")
+    spec = NetworkSpec(name, cls, kinds, frozenset(required))
+    NETWORK_REGISTRY[name] = spec
+    return spec
+
+
+def _register_builtin_networks() -> None:
+    from amm_lightning.models.dymesh_vae import DyMeshVAEFlex
+
+    register_network("DyMeshVAEFlex", DyMeshVAEFlex)
+    # GEN-MODULE: register_network("SGTT", SGTT) here (import from amm_lightning.models.sgtt)
+
+
+_register_builtin_networks()
+
+
+def network_name_for_target(target: str, where: str = "config") -> str:
+    """A Hydra ``_target_`` string of one of our configs -> its registry name, by whole-string
+    comparison with the registered classes' import paths (export uses this; nothing is imported)."""
+    for name, spec in NETWORK_REGISTRY.items():
+        if target == spec.import_path:
+            return name
+    if target in LEGACY_TARGETS:
+        return LEGACY_TARGETS[target]
+    raise BundleError(f"{where}: network {target!r} is not a registered network "
+                      f"(known: {sorted(NETWORK_REGISTRY)})")
+
+
+# ----------------------------------------------------------------------------- JSON checks
+
+
+def _json_kind(value: Any) -> str:
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return "bool"
+    if isinstance(value, int):
+        return "int"
+    if isinstance(value, float):
+        return "float"
+    if isinstance(value, str):
+        return "str"
+    if isinstance(value, list):
+        return "list"
+    if isinstance(value, dict):
+        return "dict"
+    return type(value).__name__
+
+
+def _is_reserved_key(key: str) -> bool:
+    # Hydra's _target_/_args_/_partial_/_recursive_/_convert_ and anything shaped like them
+    return len(key) >= 2 and key.startswith("_") and key.endswith("_")
+
+
+def check_plain_json(value: Any, where: str, path: str = "", depth: int = 0,
+                     allow_top_target: bool = False) -> None:
+    """Refuse anything but plain JSON: non-JSON types, non-finite floats, deep nesting,
+    non-string keys and Hydra keys at any depth."""
+    if depth > MAX_JSON_DEPTH:
+        raise BundleError(f"{where}: nesting deeper than {MAX_JSON_DEPTH} at {path or '<root>'}")
+    kind = _json_kind(value)
+    if kind not in _JSON_KINDS:
+        raise BundleError(f"{where}: {path or '<root>'} is a {kind}, not a plain JSON value")
+    if kind == "float" and not math.isfinite(value):
+        raise BundleError(f"{where}: {path or '<root>'} is a non-finite number ({value})")
+    if kind == "list":
+        for i, v in enumerate(value):
+            check_plain_json(v, where, f"{path}[{i}]", depth + 1)
+    elif kind == "dict":
+        for k, v in value.items():
+            if not isinstance(k, str):
+                raise BundleError(f"{where}: non-string key {k!r} at {path or '<root>'}")
+            if _is_reserved_key(k) and not (allow_top_target and depth == 0 and k == "_target_"):
+                raise BundleError(f"{where}: key {k!r} at {path or '<root>'} is refused "
+                                  "(bundles name a registered class, they cannot instantiate objects)")
+            check_plain_json(v, where, f"{path}.{k}" if path else k, depth + 1)
+
+
+def _reject_constant(name: str):
+    raise ValueError(f"non-finite number {name}")
+
+
+def read_json(path: Path, what: str = "JSON") -> Any:
+    """Parse a small JSON file strictly (no NaN/Infinity, size and depth bounded)."""
+    path = Path(path)
+    if not path.is_file():
+        raise BundleError(f"{path}: {what} file not found")
+    size = path.stat().st_size
+    if size == 0:
+        raise BundleError(f"{path}: {what} file is empty")
+    if size > MAX_JSON_BYTES:
+        raise BundleError(f"{path}: {what} file is {size} bytes (more than {MAX_JSON_BYTES})")
+    try:
+        text = path.read_bytes().decode("utf-8")
+        return json.loads(text, parse_constant=_reject_constant)
+    except UnicodeDecodeError as e:
+        raise BundleError(f"{path}: {what} is not UTF-8 text ({e.reason} at byte {e.start})") from None
+    except json.JSONDecodeError as e:
+        raise BundleError(f"{path}: not valid JSON ({e.msg} at line {e.lineno} column {e.colno})") from None
+    except (ValueError, RecursionError) as e:
+        raise BundleError(f"{path}: not valid JSON ({type(e).__name__}: {e})") from None
+
+
+# ----------------------------------------------------------------------------- network specs
+
+
+def check_network_kwargs(name: str, kwargs: Any, where: str) -> dict:
+    """Every keyword a constructor parameter of the registered class, of an allowed JSON kind."""
+    spec = NETWORK_REGISTRY.get(name) if isinstance(name, str) else None
+    if spec is None:
+        raise BundleError(f"{where}: network class {name!r} is not registered "
+                          f"(known: {sorted(NETWORK_REGISTRY)})")
+    if not isinstance(kwargs, dict):
+        raise BundleError(f"{where}: net kwargs must be a JSON object, got {_json_kind(kwargs)}")
+    check_plain_json(kwargs, where, "net.kwargs")
+    for k, v in kwargs.items():
+        allowed = spec.kwarg_kinds.get(k)
+        if allowed is None:
+            raise BundleError(f"{where}: {name} has no keyword {k!r} "
+                              f"(allowed: {', '.join(sorted(spec.kwarg_kinds))})")
+        kind = _json_kind(v)
+        ok = "any" in allowed or kind in allowed or (kind == "int" and "float" in allowed)
+        if not ok:
+            raise BundleError(f"{where}: {name} keyword {k!r} must be {'/'.join(sorted(allowed))}, "
+                              f"got {kind} {v!r:.60}")
+    missing = spec.required - set(kwargs)
+    if missing:
+        raise BundleError(f"{where}: {name} needs keyword(s) {sorted(missing)}")
+    return dict(kwargs)
+
+
+def parse_network_spec(net: Any, where: str, format_version: int = BUNDLE_FORMAT_VERSION
+                       ) -> tuple[str, dict]:
+    """config.json's "net" entry -> (registered class name, checked kwargs)."""
+    if not isinstance(net, dict):
+        raise BundleError(f"{where}: 'net' must be a JSON object, got {_json_kind(net)}")
+    if format_version == 1 and "_target_" in net:
+        target = net["_target_"]
+        if not isinstance(target, str) or target not in LEGACY_TARGETS:
+            raise BundleError(f"{where}: net _target_ {target!r:.120} is not a network this package "
+                              f"wrote (format_version 1 admits exactly {sorted(LEGACY_TARGETS)})")
+        check_plain_json(net, where, "net", allow_top_target=True)
+        kwargs = {k: v for k, v in net.items() if k != "_target_"}
+        return LEGACY_TARGETS[target], check_network_kwargs(LEGACY_TARGETS[target], kwargs, where)
+    check_plain_json(net, where, "net")
+    extra = set(net) - {"class", "kwargs"}
+    if "class" not in net or extra:
+        raise BundleError(f"{where}: 'net' must be {{\"class\": NAME, \"kwargs\": {{...}}}}"
+                          + (f", unexpected keys {sorted(extra)}" if extra else ", 'class' missing"))
+    return net["class"], check_network_kwargs(net["class"], net.get("kwargs", {}), where)
+
+
+def build_network(name: str, kwargs: dict, where: str) -> torch.nn.Module:
+    """Construct a registered network from checked kwargs; its own errors become one line."""
+    kwargs = check_network_kwargs(name, kwargs, where)
+    try:
+        return NETWORK_REGISTRY[name].cls(**kwargs)
+    except Exception as e:  # a value the constructor rejects (e.g. width % heads != 0)
+        raise BundleError(f"{where}: cannot build {name}: {type(e).__name__}: {e}") from None
+
+
+# ----------------------------------------------------------------------------- safetensors
+
+
+def check_safetensors_file(path: Path) -> dict[str, dict]:
+    """Validate a safetensors file's framing without trusting it: 8-byte little-endian header
+    length within the file, a JSON object header, every tensor's byte range inside the data
+    and consistent with its dtype and shape. -> the header's tensor entries."""
+    path = Path(path)
+    if not path.is_file():
+        raise BundleError(f"{path}: weights file not found")
+    size = path.stat().st_size
+    if size < 8:
+        raise BundleError(f"{path}: not a safetensors file ({size} bytes, truncated or empty)")
+    with open(path, "rb") as f:
+        n = int.from_bytes(f.read(8), "little")
+        if n < 2 or n > size - 8 or n > MAX_SAFETENSORS_HEADER:
+            raise BundleError(f"{path}: not a safetensors file (header claims {n} bytes, file has "
+                              f"{size}; a pickle or zip checkpoint is refused, export it with amm-export)")
+        raw = f.read(n)
+    try:
+        header = json.loads(raw.decode("utf-8"), parse_constant=_reject_constant)
+    except (UnicodeDecodeError, ValueError, RecursionError):
+        raise BundleError(f"{path}: not a safetensors file (header is not JSON)") from None
+    if not isinstance(header, dict):
+        raise BundleError(f"{path}: not a safetensors file (header is not a JSON object)")
+    data_len = size - 8 - n
+    entries = {}
+    for name, info in header.items():
+        if name == "__metadata__":
+            continue
+        if not (isinstance(info, dict) and isinstance(info.get("dtype"), str)
+                and isinstance(info.get("shape"), list) and isinstance(info.get("data_offsets"), list)):
+            raise BundleError(f"{path}: malformed safetensors entry {name!r:.80}")
+        shape, offs = info["shape"], info["data_offsets"]
+        if info["dtype"] not in _ST_DTYPE_BYTES:
+            raise BundleError(f"{path}: tensor {name!r:.80} has unknown dtype {info['dtype']!r:.20}")
+        if not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape) \
+                or len(offs) != 2 or not all(isinstance(o, int) and not isinstance(o, bool) for o in offs):
+            raise BundleError(f"{path}: tensor {name!r:.80} has a malformed shape or offsets")
+        begin, end = offs
+        nbytes = math.prod(shape) * _ST_DTYPE_BYTES[info["dtype"]]
+        if not (0 <= begin <= end <= data_len) or end - begin != nbytes:
+            raise BundleError(f"{path}: tensor {name!r:.80} claims bytes [{begin}, {end}) for "
+                              f"{nbytes} bytes of data but the file holds {data_len} (truncated?)")
+        entries[name] = info
+    return entries
+
+
+def read_safetensors(path: Path, device: str = "cpu") -> dict[str, torch.Tensor]:
+    """Checked safetensors read; never falls back to torch.load."""
+    from safetensors.torch import load_file
+
+    check_safetensors_file(path)
+    try:
+        return load_file(str(path), device=device)
+    except Exception as e:
+        raise BundleError(f"{path}: cannot read safetensors ({type(e).__name__}: {e})") from None
+
+
+def load_weights_into(net: torch.nn.Module, path: Path, device: str = "cpu") -> None:
+    """Names and shapes must match the built network exactly."""
+    tensors = read_safetensors(path, device)
+    own = net.state_dict()
+    missing = sorted(set(own) - set(tensors))
+    unexpected = sorted(set(tensors) - set(own))
+    if missing or unexpected:
+        raise BundleError(f"{path}: weights do not match {type(net).__name__} "
+                          f"({len(missing)} missing e.g. {missing[:3]}, "
+                          f"{len(unexpected)} unexpected e.g. {unexpected[:3]})")
+    for k, t in tensors.items():
+        if tuple(t.shape) != tuple(own[k].shape):
+            raise BundleError(f"{path}: tensor {k!r} has shape {tuple(t.shape)}, "
+                              f"{type(net).__name__} expects {tuple(own[k].shape)}")
+        if t.is_floating_point() != own[k].is_floating_point():
+            raise BundleError(f"{path}: tensor {k!r} is {t.dtype}, expected {own[k].dtype}")
+    net.load_state_dict(tensors, strict=True)
+
+
+# ----------------------------------------------------------------------------- bundles
+
+
+@dataclass
+class Bundle:
+    path: Path
+    config: dict                      # config.json as read (checked)
+    net: torch.nn.Module              # built from the registry, weights loaded, eval mode
+    net_class: str
+    net_kwargs: dict
+    latent_stats: dict | None = None  # latent_stats.json (checked), when present
+    latent_stats_tensors: dict[str, torch.Tensor] = field(default_factory=dict)
+
+    @property
+    def format_version(self) -> int:
+        return int(self.config["format_version"])
+
+
+_META_TYPES = {"ema": (bool,), "global_step": (int,), "source_checkpoint": (str,)}
+
+
+def read_bundle_config(bundle_dir: str | Path) -> tuple[dict, str, dict]:
+    """Read and check config.json -> (config, class name, kwargs); builds nothing."""
+    cfg_file = Path(bundle_dir) / CONFIG_NAME
+    meta = read_json(cfg_file, "bundle config")
+    if not isinstance(meta, dict):
+        raise BundleError(f"{cfg_file}: must be a JSON object, got {_json_kind(meta)}")
+    version = meta.get("format_version", 1)
+    if isinstance(version, bool) or version not in (1, BUNDLE_FORMAT_VERSION):
+        raise BundleError(f"{cfg_file}: format_version {version!r:.40} is not 1 or "
+                          f"{BUNDLE_FORMAT_VERSION} (a newer amm_lightning wrote it?)")
+    if "net" not in meta:
+        raise BundleError(f"{cfg_file}: missing key 'net'")
+    name, kwargs = parse_network_spec(meta["net"], str(cfg_file), version)
+    rest = {k: v for k, v in meta.items() if k != "net"}
+    check_plain_json(rest, str(cfg_file))
+    for key, kinds in _META_TYPES.items():
+        if key in meta and (not isinstance(meta[key], kinds) or
+                            (kinds == (int,) and isinstance(meta[key], bool))):
+            raise BundleError(f"{cfg_file}: {key!r} must be {kinds[0].__name__}, "
+                              f"got {_json_kind(meta[key])}")
+    meta = dict(meta, format_version=version)
+    return meta, name, kwargs
+
+
+def load_bundle(bundle_dir: str | Path, map_location: str = "cpu") -> Bundle:
+    """Folder -> Bundle (network in eval mode). Raises BundleError for anything refused."""
+    bundle = Path(bundle_dir)
+    if not bundle.is_dir():
+        raise BundleError(f"{bundle}: bundle folder not found")
+    meta, name, kwargs = read_bundle_config(bundle)
+    weights = bundle / WEIGHTS_NAME
+    check_safetensors_file(weights)  # before building: a refused file costs no construction
+    net = build_network(name, kwargs, str(bundle / CONFIG_NAME))
+    load_weights_into(net, weights, map_location)
+    stats, stats_tensors = None, {}
+    if (bundle / LATENT_STATS_NAME).is_file():
+        stats = read_json(bundle / LATENT_STATS_NAME, "latent stats")
+        if not isinstance(stats, dict):
+            raise BundleError(f"{bundle / LATENT_STATS_NAME}: must be a JSON object")
+        check_plain_json(stats, str(bundle / LATENT_STATS_NAME))
+    if (bundle / LATENT_STATS_WEIGHTS_NAME).is_file():
+        stats_tensors = read_safetensors(bundle / LATENT_STATS_WEIGHTS_NAME, map_location)
+    if stats is not None:
+        meta["latent_stats"] = stats
+    return Bundle(bundle, meta, net.eval(), name, kwargs, stats, stats_tensors)
+
+
+def write_bundle_config(out_dir: Path, name: str, kwargs: dict, **meta: Any) -> Path:
+    """config.json in the current format (checked the way loading checks it), written atomically."""
+    check_network_kwargs(name, kwargs, f"{out_dir / CONFIG_NAME}")
+    doc = {"format_version": BUNDLE_FORMAT_VERSION, "net": {"class": name, "kwargs": kwargs}, **meta}
+    check_plain_json(doc, str(out_dir / CONFIG_NAME))
+    path = out_dir / CONFIG_NAME
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(json.dumps(doc, indent=2, allow_nan=False))
+    os.replace(tmp, path)
+    return path
+
+
+# ----------------------------------------------------------------------------- CLI helper
+
+
+@contextlib.contextmanager
+def cli_errors(prog: str, debug: bool = False) -> Iterator[None]:
+    """Inside a CLI's main: a BundleError becomes `prog: error: <one line>` on stderr and exit
+    status 2; with debug=True the traceback is shown instead."""
+    try:
+        yield
+    except BundleError as e:
+        if debug:
+            raise
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
