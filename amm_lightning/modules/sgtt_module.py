@@ -1,0 +1,341 @@
+"""LightningModule for the SGTT rectified-flow generator (paper Sec. "Shape-Guided
+Text-to-Trajectory Model", "Diffusion Pipeline", "Implementation Details").
+
+Per training step (flow convention of amm_lightning/flow: Z_t = (1 - t) Z + t eps, t = 1 noise):
+
+    latents   cached latent batch (data.source=latents) or the frozen VAE's encoding of a mesh
+              batch (data.source=raw), both through encode_latents.encode_mesh_batch
+    Z         = mu + sigma * eps_z  (latent_sample="posterior", default: the VAE's latent
+              statistics are those of posterior samples, and sampling must produce what the
+              decoder saw in training) or mu ("mean")
+    normalise Z with the bundle's "traj" statistics, V0^n with its "vertex" statistics
+    t         ~ logit-tan (timestep_schedule), eps ~ N(0, I)
+    text      frozen encoder states (cached in the shards or computed here), replaced by the
+              null condition with probability cfg_dropout (0.1)
+    loss      || SGTT(Z_t, t, V0^n, text) - (Z - eps) ||^2 over real (chunk, token) rows only
+
+The VAE and the text encoder are frozen, kept outside the module's registered children (so
+they are neither trained, nor wrapped by DDP, nor saved in checkpoints): checkpoints record the
+VAE bundle hash and the text encoder's name + weights hash, and loading checks both.
+
+Validation (deterministic, comparable between runs): the flow loss at fixed t in
+``val_timesteps`` with Z = mu and noise seeded from the batch's sample keys, no CFG dropout.
+Every ``sample_every_n_val``-th validation also animates the first ``sample_num`` samples of
+the first batches with animate() and logs their AMD next to the AMD of the VAE decoding of the
+data latents (``val/sample_amd``, ``val/sample_amd_ref``).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import shutil
+import zlib
+from pathlib import Path
+from typing import Any, Sequence
+
+import torch
+from lightning.pytorch.utilities import rank_zero_info
+from torch import nn
+
+from amm_lightning.encode_latents import FrozenVAE, encode_mesh_batch, load_frozen_vae
+from amm_lightning.flow import (cfg_dropout, flow_loss, interpolate, latent_mask, sample_timesteps,
+                                velocity_target)
+from amm_lightning.modules.base import HPARAMS_IGNORE, BaseLitModule
+
+CONDITIONING_CHECKPOINT_KEY = "sgtt_conditioning"
+DEFAULT_VAL_TIMESTEPS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
+
+
+class ConditioningMismatchError(ValueError):
+    """A checkpoint or bundle trained with another VAE bundle or text encoder."""
+
+
+def _randn(shape, generator: torch.Generator | None, device) -> torch.Tensor:
+    """Normal noise drawn on the generator's device (CPU generator: same numbers anywhere)."""
+    gen_device = generator.device if generator is not None else device
+    return torch.randn(tuple(shape), generator=generator, device=gen_device).to(device)
+
+
+def build_text_encoder_from_config(cfg: Any):
+    """``model.text_encoder``: a name ("minilm") or {name: ..., **kwargs}; None = no encoder."""
+    if cfg is None:
+        return None
+    from amm_lightning.models.text_encoder import build_text_encoder
+
+    if isinstance(cfg, str):
+        return build_text_encoder(cfg)
+    cfg = dict(cfg)
+    return build_text_encoder(cfg.pop("name"), **cfg)
+
+
+def text_encoder_id(encoder) -> dict | None:
+    return None if encoder is None else {"name": str(encoder.name), "weights_hash": str(encoder.weights_hash())}
+
+
+class SGTTLitModule(BaseLitModule):
+    """Trains an SGTT (models/sgtt.py) on the latents of a frozen DyMeshVAE-Flex bundle.
+
+    Args (besides BaseLitModule's net / optimizer / scheduler / ema_* / no_decay_1d / compile):
+        vae_bundle: folder of the exported VAE bundle (config.json, model.safetensors,
+            latent_stats.json). Its hash is recorded in hparams and checkpoints.
+        text_encoder: name or {name, **kwargs} for models.text_encoder.build_text_encoder.
+        cfg_dropout: probability of the null text condition in training (paper 0.1).
+        timestep_schedule: "logit_tan" (paper) | "uniform" | "logit_normal".
+        latent_sample: "posterior" (Z = mu + sigma eps) or "mean" (Z = mu) in training.
+        val_timesteps / val_seed: the fixed validation timesteps and noise seed.
+        sample_every_n_val: animate every n-th validation (0: never); sample_num samples per
+            rank, sample_steps ODE steps, sample_guidance CFG scale, sample_sampler.
+    """
+
+    def __init__(
+        self,
+        net: nn.Module,
+        optimizer: functools.partial,
+        scheduler: functools.partial | None = None,
+        vae_bundle: str = "exports/vae_tiny",
+        text_encoder: Any = "minilm",
+        cfg_dropout: float = 0.1,
+        timestep_schedule: str = "logit_tan",
+        latent_sample: str = "posterior",
+        val_timesteps: Sequence[float] = DEFAULT_VAL_TIMESTEPS,
+        val_seed: int = 1234,
+        sample_every_n_val: int = 1,
+        sample_num: int = 2,
+        sample_steps: int = 16,
+        sample_guidance: float = 3.0,
+        sample_sampler: str = "euler",
+        ema_decay: float | None = 0.999,
+        ema_start_step: int = 0,
+        ema_eval: bool = True,
+        no_decay_1d: bool = True,
+        compile: bool = False,
+    ):
+        super().__init__(net, optimizer, scheduler, ema_decay, ema_start_step, ema_eval, no_decay_1d, compile)
+        self.save_hyperparameters(logger=False, ignore=HPARAMS_IGNORE)
+        if latent_sample not in ("posterior", "mean"):
+            raise ValueError(f"model.latent_sample must be 'posterior' or 'mean', got {latent_sample!r}")
+        if not 0.0 <= cfg_dropout < 1.0:
+            raise ValueError(f"model.cfg_dropout must be in [0, 1), got {cfg_dropout}")
+        self.cfg_dropout_p = float(cfg_dropout)
+        self.timestep_schedule = str(timestep_schedule)
+        self.latent_sample = latent_sample
+        self.val_timesteps = tuple(float(t) for t in val_timesteps)
+        self.val_seed = int(val_seed)
+        self.sample_every_n_val = int(sample_every_n_val)
+        self.sample_num = int(sample_num)
+        self.sample_steps = int(sample_steps)
+        self.sample_guidance = float(sample_guidance)
+        self.sample_sampler = str(sample_sampler)
+        # frozen parts live in a plain dict: not children, so not in state_dict, not under DDP
+        vae = load_frozen_vae(vae_bundle)
+        encoder = build_text_encoder_from_config(text_encoder)
+        self._frozen: dict[str, Any] = {"vae": vae, "text": encoder, "device": torch.device("cpu")}
+        text_dim = getattr(net, "text_dim", None)
+        if encoder is not None and text_dim is not None and int(encoder.dim) != int(text_dim):
+            raise ValueError(f"model.net.text_dim={text_dim} but text encoder {encoder.name!r} gives {encoder.dim}")
+        self.conditioning = {"vae_bundle": str(vae_bundle), "vae_bundle_hash": vae.hash,
+                             "text_encoder": text_encoder_id(encoder)}
+        self.hparams["conditioning"] = self.conditioning
+        self._val_count = 0
+        self._samples_left = 0
+
+    # ------------------------------------------------------------ frozen parts
+    def _frozen_on_device(self) -> None:
+        if self._frozen["device"] != self.device:
+            self._frozen["vae"].net.to(self.device)
+            if self._frozen["text"] is not None and hasattr(self._frozen["text"], "to"):
+                self._frozen["text"].to(self.device)
+            self._frozen["device"] = self.device
+
+    @property
+    def vae(self) -> FrozenVAE:
+        self._frozen_on_device()
+        return self._frozen["vae"]
+
+    @property
+    def text_encoder(self):
+        self._frozen_on_device()
+        return self._frozen["text"]
+
+    def _stats(self, name: str) -> tuple[torch.Tensor, torch.Tensor]:
+        s = self._frozen["vae"].latent_stats[name]
+        return s["mean"].to(self.device), s["std"].to(self.device)
+
+    # ----------------------------------------------------------------- latents
+    def latents_of(self, batch: dict, generator: torch.Generator | None = None,
+                   sample: bool | None = None) -> dict[str, torch.Tensor]:
+        """Normalised training latents of a latent or mesh batch:
+        z (B, C, n, D), shape (B, n, D), token_mask (B, n), chunk_mask (B, C), mu (raw)."""
+        if "mu" in batch:
+            lat = {k: batch[k] for k in ("shape_latent", "mu", "logvar", "token_mask", "chunk_mask")}
+        elif "vertices" in batch:
+            lat = encode_mesh_batch(self.vae.net, batch)
+        else:
+            raise KeyError(f"batch has neither latents ('mu') nor meshes ('vertices'): keys {sorted(batch)}")
+        mu, logvar = lat["mu"].float(), lat["logvar"].float()
+        if sample if sample is not None else self.latent_sample == "posterior":
+            z = mu + torch.exp(0.5 * logvar) * _randn(mu.shape, generator, mu.device)
+        else:
+            z = mu
+        tm, cm = lat["token_mask"].bool(), lat["chunk_mask"].bool()
+        m_traj, s_traj = self._stats("traj")
+        m_v, s_v = self._stats("vertex")
+        real = (cm[:, :, None] & tm[:, None, :])[..., None]  # (B, C, n, 1)
+        z = torch.where(real, (z - m_traj) / s_traj, torch.zeros((), device=z.device))
+        shape = torch.where(tm[..., None], (lat["shape_latent"].float() - m_v) / s_v, torch.zeros((), device=z.device))
+        return {"z": z, "shape": shape, "token_mask": tm, "chunk_mask": cm, "mu": mu}
+
+    def text_of(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """(tokens (B, L, D), mask (B, L)) of the captions: cached in the batch or encoded now."""
+        if "text" in batch:
+            return batch["text"].float(), batch["text_mask"].bool()
+        enc = self.text_encoder
+        if enc is None:
+            raise ValueError("the batch has no cached text states and model.text_encoder is null")
+        with torch.no_grad():
+            states = enc(list(batch["captions"]))
+        return states.tokens.float().to(self.device), states.mask.bool().to(self.device)
+
+    def null_text(self, batch_size: int) -> tuple[torch.Tensor, torch.Tensor]:
+        enc = self.text_encoder
+        if enc is None:
+            raise ValueError("CFG needs the null condition: set model.text_encoder")
+        states = enc.null(batch_size)
+        return states.tokens.float().to(self.device), states.mask.bool().to(self.device)
+
+    # -------------------------------------------------------------------- loss
+    def flow_losses(self, batch: dict, generator: torch.Generator | None = None,
+                    t: torch.Tensor | None = None, dropout: float | None = None,
+                    sample: bool | None = None, reduction: str = "mean") -> dict[str, torch.Tensor]:
+        """The rectified-flow loss of one batch. Random draws, in this order, from
+        ``generator`` (None: the global RNG): posterior noise, t, eps, CFG dropout."""
+        lat = self.latents_of(batch, generator, sample)
+        z = lat["z"]
+        B = z.shape[0]
+        if t is None:
+            t = sample_timesteps(B, self.timestep_schedule, generator=generator, device=z.device)
+        t = torch.as_tensor(t, dtype=torch.float32, device=z.device).expand(B)
+        eps = _randn(z.shape, generator, z.device)
+        z_t = interpolate(z, eps, t)
+        target = velocity_target(z, eps)
+        text, text_mask = self.text_of(batch)
+        null, null_mask = self.null_text(1)
+        p = self.cfg_dropout_p if dropout is None else float(dropout)
+        text, text_mask, dropped = cfg_dropout(text, text_mask, null, null_mask, p, generator)
+        v = self.net(z_t, t, lat["shape"], text, token_mask=lat["token_mask"], chunk_mask=lat["chunk_mask"],
+                     text_mask=text_mask)
+        mask = latent_mask(lat["token_mask"], lat["chunk_mask"])
+        loss = flow_loss(v, target, mask, reduction=reduction)
+        return {"loss": loss, "dropped": dropped.float().mean(), "t": t}
+
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        out = self.flow_losses(batch)
+        loss, finite = self.guard_loss(out["loss"])
+        if finite:
+            bs = int(out["t"].shape[0])
+            self.log("train/loss", loss, prog_bar=True, batch_size=bs)
+            self.log("train/cfg_dropped", out["dropped"], batch_size=bs)
+        self.log_nonfinite_steps()
+        if "skipped" in batch:
+            self.log("data/skipped", batch["skipped"].float(), reduce_fx="sum", on_step=False, on_epoch=True,
+                     batch_size=1)
+        return loss
+
+    # -------------------------------------------------------------- evaluation
+    def eval_keys(self) -> list[str]:
+        return ["loss", *[f"loss_t{t:g}" for t in self.val_timesteps], "sample_amd", "sample_amd_ref"]
+
+    def _batch_seed(self, batch: dict) -> int:
+        # from the sample keys: the same samples get the same noise whatever the batch order,
+        # worker count or rank layout
+        return (zlib.crc32("|".join(map(str, batch.get("keys", []))).encode()) ^ self.val_seed) & 0x7FFFFFFF
+
+    def on_validation_epoch_start(self) -> None:
+        super().on_validation_epoch_start()
+        sampling = (self.sample_every_n_val > 0 and not self.trainer.sanity_checking
+                    and self._val_count % self.sample_every_n_val == 0)
+        self._samples_left = self.sample_num if sampling else 0
+        self._val_count += 1
+
+    def latent_batch(self, batch: dict) -> dict:
+        """A mesh batch encoded once by the frozen VAE (a latent batch passes through), with
+        its text states, so repeated losses on it (validation) encode nothing again."""
+        if "mu" in batch:
+            out = dict(batch)
+        else:
+            out = {k: batch[k] for k in ("captions", "keys", "num_chunks") if k in batch}
+            out.update(encode_mesh_batch(self.vae.net, batch))
+        if "text" not in out:
+            out["text"], out["text_mask"] = self.text_of(batch)
+        return out
+
+    @torch.no_grad()
+    def eval_step(self, batch: dict, stage: str) -> None:
+        lat = self.latent_batch(batch)
+        g = torch.Generator().manual_seed(self._batch_seed(batch))
+        per_t = []
+        for t in self.val_timesteps:
+            out = self.flow_losses(lat, generator=g, t=torch.tensor(t), dropout=0.0, sample=False,
+                                   reduction="per_sample")
+            self.eval_accumulate(f"loss_t{t:g}", out["loss"])
+            per_t.append(out["loss"])
+        self.eval_accumulate("loss", torch.stack(per_t).mean(0))
+        if stage == "val" and self._samples_left > 0:
+            self._sampling_run(batch, lat)
+
+    @torch.no_grad()
+    def _sampling_run(self, batch: dict, lat: dict) -> None:
+        """Animate up to ``_samples_left`` rest poses of this batch from their captions; log
+        their AMD and, as the reference, the AMD of the VAE decoding of their data latents."""
+        from amm_lightning.animate import animate, mesh_latents
+        from amm_lightning.modules import metrics
+
+        vae = self.vae
+        count = min(len(batch["captions"]), self._samples_left)
+        for b in range(count):
+            if "rest_vertices" in batch:
+                rest, faces = batch["rest_vertices"][b], batch["rest_faces"][b]
+                frames = int(batch["num_frames"][b])
+            else:
+                nv = int(batch["num_vertices"][b])
+                rest, faces = batch["vertices"][b, 0, :nv], batch["faces"][b]
+                faces = faces[(faces >= 0).all(-1)]
+                frames = int(batch["frame_mask"][b].sum())
+            gen = animate(vae.net, self.net, self.text_encoder, rest, faces, [batch["captions"][b]], frames,
+                          latent_stats=vae.latent_stats, steps=self.sample_steps, guidance=self.sample_guidance,
+                          sampler=self.sample_sampler, seed=self._batch_seed(batch) + b, device=self.device)
+            # FPS depends on the rest pose only, so its encoding (in the shard's coordinates, as
+            # in training) has this sample's tokens
+            shape, _ = mesh_latents(vae.net, rest, faces, self.device)
+            k, C = int(lat["token_mask"][b].sum()), int(lat["chunk_mask"][b].sum())
+            ref = vae.net.decode(shape, lat["mu"][b:b + 1, :C, :k].float(), frames)  # (1, T, N, 3)
+            self.eval_accumulate("sample_amd", metrics.amd(gen, torch.ones(1, gen.shape[2], dtype=torch.bool)))
+            self.eval_accumulate("sample_amd_ref", metrics.amd(ref.float().cpu(),
+                                                               torch.ones(1, ref.shape[2], dtype=torch.bool)))
+        self._samples_left -= count
+
+    # -------------------------------------------------------------- checkpoint
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        super().on_save_checkpoint(checkpoint)
+        checkpoint[CONDITIONING_CHECKPOINT_KEY] = dict(self.conditioning)
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        super().on_load_checkpoint(checkpoint)
+        check_conditioning(checkpoint.get(CONDITIONING_CHECKPOINT_KEY), self.conditioning, "checkpoint")
+
+
+def check_conditioning(saved: dict | None, current: dict, where: str) -> None:
+    """Refuse weights trained with another VAE bundle or text encoder (ConditioningMismatchError)."""
+    if not saved:
+        return
+    if saved.get("vae_bundle_hash") != current.get("vae_bundle_hash"):
+        raise ConditioningMismatchError(
+            f"{where} was trained on VAE bundle {saved.get('vae_bundle')!r} (hash "
+            f"{str(saved.get('vae_bundle_hash'))[:12]}...) but model.vae_bundle={current.get('vae_bundle')!r} has hash "
+            f"{str(current.get('vae_bundle_hash'))[:12]}...; use the VAE it was trained with")
+    a, b = saved.get("text_encoder") or {}, current.get("text_encoder") or {}
+    if a and b and (a.get("name"), a.get("weights_hash")) != (b.get("name"), b.get("weights_hash")):
+        raise ConditioningMismatchError(
+            f"{where} was trained with text encoder {a.get('name')!r} (weights {str(a.get('weights_hash'))[:12]}...), "
+            f"the configured one is {b.get('name')!r} (weights {str(b.get('weights_hash'))[:12]}...)")

@@ -1,0 +1,11 @@
+# SGTT on cached latents of one subset: DM_8192v_64f (50,000 steps, batch 8); see
+# latents_curriculum.yaml for making them.
+defaults:
+  - stages_64f
+  - _self_
+_target_: amm_lightning.data.latent_datamodule.SGTTDataModule
+source: latents
+data_dir: ${paths.data_dir}/latents
+vae_bundle: ${model.vae_bundle}
+steps_per_stage: 50000
+batch_size: 8

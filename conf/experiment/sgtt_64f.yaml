@@ -1,0 +1,17 @@
+# @package _global_
+# SGTT at paper size on one subset: cached latents of DM_8192v_64f (50,000 steps, batch 8,
+# lr 2e-4), encoded with the VAE bundle model.vae_bundle (see conf/data/latents_curriculum.yaml).
+defaults:
+  - override /data: latents_64f
+  - override /model: sgtt
+  - override /trainer: gpu
+  - override /logger: many
+
+task_name: sgtt_64f
+tags: [sgtt, 64f]
+trainer:
+  max_steps: 50000
+callbacks:
+  latent_stats: null
+  model_checkpoint:
+    every_n_train_steps: 2000

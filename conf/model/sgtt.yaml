@@ -1,0 +1,56 @@
+# SGTT rectified-flow generator at paper size (Sec. "Shape-Guided Text-to-Trajectory Model",
+# "Implementation Details"): 12 blocks, width 512, 8 heads; text from the frozen MiniLM
+# encoder (77 x 384); logit-tan timesteps, CFG dropout 0.1; AdamW lr 2e-4, warmup + cosine.
+# Trains on the latents of a frozen DyMeshVAE-Flex bundle (model.vae_bundle), normalised with
+# the bundle's latent statistics. Gradient clipping: trainer.gradient_clip_val (1.0).
+_target_: amm_lightning.modules.sgtt_module.SGTTLitModule
+
+net:
+  _target_: amm_lightning.models.sgtt.SGTT
+  latent_dim: 32
+  width: 512
+  depth: 12
+  heads: 8
+  text_dim: 384            # = the text encoder's width (minilm 384, CLIP ViT-L 768)
+  mlp_ratio: 4.0
+  shape_guidance: both     # V0^n at the input and in every block's modulation
+  grad_checkpoint: false
+
+# exported VAE bundle (python -m amm_lightning.export ...); its hash is recorded and checked
+vae_bundle: ${paths.export_dir}/vae_curriculum
+text_encoder:
+  name: minilm             # minilm | clip_local (+ path: folder) | precomputed
+cfg_dropout: 0.1
+timestep_schedule: logit_tan
+latent_sample: posterior   # Z = mu + sigma * eps (what the latent statistics describe); "mean": Z = mu
+
+optimizer:
+  _target_: torch.optim.AdamW
+  _partial_: true
+  lr: 2.0e-4
+  betas: [0.9, 0.999]
+  weight_decay: 0.01
+
+scheduler:
+  _target_: amm_lightning.modules.optim.warmup_cosine
+  _partial_: true
+  warmup_steps: 1000
+  total_steps: null        # null: trainer.max_steps
+  min_lr_ratio: 0.1
+  cycle_steps: null
+
+ema_decay: 0.999
+ema_start_step: 1000
+ema_eval: true
+no_decay_1d: true
+compile: false
+
+# validation: flow loss at these fixed t (Z = mu, noise seeded from the sample keys)
+val_timesteps: [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9]
+val_seed: 1234
+# periodic sampling run: AMD of animate() results vs the VAE decoding of the data latents
+sample_every_n_val: 1
+sample_num: 2
+sample_steps: 16
+sample_guidance: 3.0
+sample_sampler: euler
