@@ -302,6 +302,9 @@ class SGTT(nn.Module):
         chunk_mask = torch.ones(B, C, dtype=torch.bool, device=dev) if chunk_mask is None else chunk_mask.bool()
         text_mask = (torch.ones(B, text.shape[1], dtype=torch.bool, device=dev) if text_mask is None
                      else text_mask.bool())
+        L_used = int(text_mask.any(0).nonzero().max()) + 1 if bool(text_mask.any()) else 1
+        if L_used < text.shape[1]:  # drop trailing columns that are padding in every sample (same result)
+            text, text_mask = text[:, :L_used], text_mask[:, :L_used]
         real = chunk_mask[:, :, None, None] & token_mask[:, None, :, None]  # (B, C, n, 1)
         zero = torch.zeros((), dtype=z_t.dtype, device=dev)
         z_t = torch.where(real, z_t, zero)  # padding may hold anything (even NaN) on input

@@ -40,6 +40,7 @@ def test_padded_batch_equals_each_sample_alone(guidance):
     sizes = [(2, 7, 5), (1, 4, 3), (3, 5, 6)]  # (chunks, tokens, text length) per sample
     samples = [_sample(*s, seed=i) for i, s in enumerate(sizes)]
     Cm, nm, Lm = (max(s[i] for s in sizes) for i in range(3))
+    Lm += 3  # trailing text columns that are padding in every sample (the network trims them)
     B = len(sizes)
     z = torch.full((B, Cm, nm, 32), float("nan"))  # padding holds garbage, even NaN
     shape = torch.full((B, nm, 32), 7.0)
