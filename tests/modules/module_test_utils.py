@@ -1,6 +1,7 @@
-"""Shared pieces of the module tests: batches in the docs/CONTRACTS.md format built from
-small meshes, a list-backed datamodule, and a tiny stand-in net with the DyMeshVAEFlex
-interface (used where a test is about the LightningModule, not the network)."""
+"""Shared pieces of the module tests: batches built from small meshes by the loader's own
+collate function (docs/CONTRACTS.md format), a list-backed datamodule, and a tiny
+stand-in net with the DyMeshVAEFlex interface (used where a test is about the
+LightningModule, not the network)."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from amm_lightning.data.collate import LoaderSample, collate_samples
 from amm_lightning.geometry import one_ring_edges, vertex_normals_np
 
 CHUNK = 16
@@ -32,39 +34,17 @@ def rigid_animation(v0: np.ndarray, frames: int, turn: float = 0.6, shift: float
 
 
 def collate(samples: list[tuple[np.ndarray, np.ndarray]], num_chunks: int | None = None) -> dict:
-    """samples: (vertices (t, n, 3), faces (m, 3)) -> padded batch dict per CONTRACTS."""
+    """samples: (vertices (t, n, 3), faces (m, 3)) -> the loader's batch dict, built by the
+    real collate function (amm_lightning.data.collate) from LoaderSamples with 1-ring edges
+    and frame-0 normals, as the loader workers make them."""
     chunks = num_chunks or max(math.ceil(v.shape[0] / CHUNK) for v, _ in samples)
-    B, T = len(samples), CHUNK * chunks
-    N = max(v.shape[1] for v, _ in samples)
-    M = max(f.shape[0] for _, f in samples)
-    vertices = np.zeros((B, T, N, 3), np.float32)
-    vmask = np.zeros((B, N), bool)
-    fmask = np.zeros((B, T), bool)
-    faces = np.full((B, M, 3), -1, np.int64)
-    normals = np.zeros((B, N, 3), np.float32)
-    edges = []
-    for b, (v, f) in enumerate(samples):
-        t, n = v.shape[:2]
-        vertices[b, :t, :n] = v
-        vmask[b, :n] = True
-        fmask[b, :t] = True
-        faces[b, : len(f)] = f
-        normals[b, :n] = vertex_normals_np(v[0], f)
-        edges.append(one_ring_edges(f, n) + b * N)
-    return {
-        "vertices": torch.from_numpy(vertices),
-        "vertex_mask": torch.from_numpy(vmask),
-        "frame_mask": torch.from_numpy(fmask),
-        "faces": torch.from_numpy(faces),
-        "edge_index": torch.from_numpy(np.concatenate(edges, axis=1)),
-        "normals": torch.from_numpy(normals),
-        "num_vertices": torch.tensor([v.shape[1] for v, _ in samples]),
-        "num_chunks": torch.full((B,), chunks, dtype=torch.int64),
-        "center": torch.zeros(B, 3),
-        "scale": torch.ones(B),
-        "captions": ["a shape turning"] * B,
-        "keys": [f"sample{b}" for b in range(B)],
-    }
+    loader_samples = [
+        LoaderSample(key=f"sample{b}", vertices=v, faces=f, edges=one_ring_edges(f, v.shape[1]),
+                     normals=vertex_normals_np(v[0], f), caption="a shape turning",
+                     center=np.zeros(3, np.float32), scale=1.0, num_chunks=chunks)
+        for b, (v, f) in enumerate(samples)
+    ]
+    return collate_samples(loader_samples)
 
 
 def small_meshes():
