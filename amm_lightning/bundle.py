@@ -173,7 +173,9 @@ def _register_builtin_networks() -> None:
     from amm_lightning.models.dymesh_vae import DyMeshVAEFlex
 
     register_network("DyMeshVAEFlex", DyMeshVAEFlex)
-    # GEN-MODULE: register_network("SGTT", SGTT) here (import from amm_lightning.models.sgtt)
+    from amm_lightning.models.sgtt import SGTT
+
+    register_network("SGTT", SGTT)  # GEN-MODULE: the SGTT generator (modules/sgtt_module.py)
 
 
 _register_builtin_networks()

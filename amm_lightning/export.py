@@ -122,6 +122,10 @@ def export_bundle(ckpt_path: str | Path, out_dir: str | Path, config_path: str |
                 if (folder / fname).is_file():
                     _replace_atomically(lambda p, f=fname: shutil.copyfile(folder / f, p), out / fname)
             break
+    if name == "SGTT":  # GEN-MODULE: record (and copy in) the VAE bundle the SGTT was trained on
+        from amm_lightning.modules.sgtt_module import complete_sgtt_bundle
+
+        complete_sgtt_bundle(out, checkpoint.get("sgtt_conditioning"))
     load_bundle(out)  # what we wrote must load under the user-side rules
     return out
 

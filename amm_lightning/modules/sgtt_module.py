@@ -28,7 +28,6 @@ data latents (``val/sample_amd``, ``val/sample_amd_ref``).
 from __future__ import annotations
 
 import functools
-import json
 import shutil
 import zlib
 from pathlib import Path
@@ -134,8 +133,10 @@ class SGTTLitModule(BaseLitModule):
         text_dim = getattr(net, "text_dim", None)
         if encoder is not None and text_dim is not None and int(encoder.dim) != int(text_dim):
             raise ValueError(f"model.net.text_dim={text_dim} but text encoder {encoder.name!r} gives {encoder.dim}")
-        self.conditioning = {"vae_bundle": str(vae_bundle), "vae_bundle_hash": vae.hash,
-                             "text_encoder": text_encoder_id(encoder)}
+        text_id = text_encoder_id(encoder)
+        if text_id is not None:  # how to build it again (bundles): the config, plain values only
+            text_id["config"] = text_encoder if isinstance(text_encoder, str) else dict(text_encoder)
+        self.conditioning = {"vae_bundle": str(vae_bundle), "vae_bundle_hash": vae.hash, "text_encoder": text_id}
         self.hparams["conditioning"] = self.conditioning
         self._val_count = 0
         self._samples_left = 0
@@ -320,6 +321,18 @@ class SGTTLitModule(BaseLitModule):
         super().on_save_checkpoint(checkpoint)
         checkpoint[CONDITIONING_CHECKPOINT_KEY] = dict(self.conditioning)
 
+    def on_fit_start(self) -> None:
+        super().on_fit_start()
+        # cached text states in latent shards must come from this model's encoder
+        ours = self.conditioning.get("text_encoder")
+        dm = getattr(self.trainer, "datamodule", None)
+        for m in getattr(dm, "manifests", None) or []:
+            cached = m.get("text_encoder")
+            if cached and ours and cached.get("weights_hash") != ours.get("weights_hash"):
+                raise ConditioningMismatchError(
+                    f"latent shards {m.get('subset')!r} cache text states of encoder {cached.get('name')!r}, "
+                    f"the model uses {ours.get('name')!r} with other weights; re-encode the latents")
+
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         super().on_load_checkpoint(checkpoint)
         check_conditioning(checkpoint.get(CONDITIONING_CHECKPOINT_KEY), self.conditioning, "checkpoint")
@@ -339,3 +352,87 @@ def check_conditioning(saved: dict | None, current: dict, where: str) -> None:
         raise ConditioningMismatchError(
             f"{where} was trained with text encoder {a.get('name')!r} (weights {str(a.get('weights_hash'))[:12]}...), "
             f"the configured one is {b.get('name')!r} (weights {str(b.get('weights_hash'))[:12]}...)")
+
+
+# ------------------------------------------------------------------------ SGTT bundles
+# An SGTT bundle is a bundle (amm_lightning/bundle.py) whose config.json also holds
+#   "vae_bundle":   {"path": "vae" (a copy inside the bundle) or an absolute folder, "hash": ...}
+#   "text_encoder": {"name", "weights_hash", "config"} (the frozen encoder; never stored)
+# Loading checks the VAE folder's hash against the recorded one.
+
+SGTT_VAE_FOLDER = "vae"
+_VAE_FILES = ("model.safetensors", "config.json", "latent_stats.json", "latent_stats.safetensors")
+
+
+def complete_sgtt_bundle(bundle_dir: str | Path, conditioning: dict | None, copy_vae: bool = True) -> Path:
+    """Add the VAE reference and text encoder id to an exported SGTT bundle (export.py calls
+    this). ``copy_vae``: copy the VAE bundle into ``<bundle>/vae`` so the bundle is whole."""
+    from amm_lightning.bundle import BundleError, read_bundle_config, write_bundle_config
+    from amm_lightning.data.latent_shards import bundle_hash
+
+    out = Path(bundle_dir)
+    if not conditioning or not conditioning.get("vae_bundle_hash"):
+        raise BundleError(f"{out}: the checkpoint records no VAE bundle (not an SGTTLitModule checkpoint?)")
+    src = Path(conditioning["vae_bundle"])
+    if not src.is_dir():
+        raise BundleError(f"{out}: the VAE bundle the SGTT was trained on, {src}, is gone; "
+                          "export needs it to make a usable bundle")
+    if bundle_hash(src) != conditioning["vae_bundle_hash"]:
+        raise BundleError(f"{out}: VAE bundle {src} changed since the SGTT was trained on it (hash differs)")
+    if copy_vae:
+        dst = out / SGTT_VAE_FOLDER
+        dst.mkdir(parents=True, exist_ok=True)
+        for name in _VAE_FILES:
+            if (src / name).is_file():
+                shutil.copyfile(src / name, dst / name)
+        ref = SGTT_VAE_FOLDER
+    else:
+        ref = str(src.resolve())
+    meta, name, kwargs = read_bundle_config(out)
+    if name != "SGTT":
+        raise BundleError(f"{out}: holds a {name}, not an SGTT")
+    rest = {k: v for k, v in meta.items() if k not in ("format_version", "net", "vae_bundle", "text_encoder")}
+    write_bundle_config(out, name, kwargs, **rest,
+                        vae_bundle={"path": ref, "hash": conditioning["vae_bundle_hash"]},
+                        text_encoder=conditioning.get("text_encoder"))
+    return out
+
+
+class SGTTBundle:
+    """A loaded SGTT bundle: ``sgtt`` (eval), ``vae`` (FrozenVAE, hash-checked), the text
+    encoder id, and ``text_encoder()`` to build that encoder (weights hash checked)."""
+
+    def __init__(self, path: Path, sgtt: nn.Module, vae: FrozenVAE, text_id: dict | None, config: dict):
+        self.path, self.sgtt, self.vae, self.text_id, self.config = path, sgtt, vae, text_id, config
+
+    def text_encoder(self, device: str | torch.device = "cpu"):
+        from amm_lightning.bundle import BundleError
+
+        if not self.text_id:
+            raise BundleError(f"{self.path}: the bundle names no text encoder")
+        enc = build_text_encoder_from_config(self.text_id.get("config") or self.text_id["name"])
+        if enc.weights_hash() != self.text_id.get("weights_hash"):
+            raise BundleError(f"{self.path}: text encoder {enc.name!r} on this machine has other weights than "
+                              "the ones the SGTT was trained with (weights hash differs)")
+        return enc.to(device) if hasattr(enc, "to") else enc
+
+
+def load_sgtt_bundle(bundle_dir: str | Path, device: str | torch.device = "cpu") -> SGTTBundle:
+    """SGTT bundle folder -> SGTTBundle. BundleError (one line) for a missing or mismatched VAE."""
+    from amm_lightning.bundle import BundleError, load_bundle
+    from amm_lightning.data.latent_shards import bundle_hash
+
+    path = Path(bundle_dir)
+    b = load_bundle(path)
+    if b.net_class != "SGTT":
+        raise BundleError(f"{path}: holds a {b.net_class}, not an SGTT bundle")
+    ref = b.config.get("vae_bundle")
+    if not (isinstance(ref, dict) and isinstance(ref.get("path"), str) and isinstance(ref.get("hash"), str)):
+        raise BundleError(f"{path}/config.json: no 'vae_bundle' {{path, hash}} entry")
+    vae_dir = Path(ref["path"]) if Path(ref["path"]).is_absolute() else path / ref["path"]
+    if not vae_dir.is_dir():
+        raise BundleError(f"{path}: its VAE bundle {vae_dir} is missing")
+    if bundle_hash(vae_dir) != ref["hash"]:
+        raise BundleError(f"{path}: VAE bundle {vae_dir} is not the one this SGTT was trained with (hash differs)")
+    vae = load_frozen_vae(vae_dir, device)
+    return SGTTBundle(path, b.net.to(device).eval(), vae, b.config.get("text_encoder"), b.config)
