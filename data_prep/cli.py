@@ -1,7 +1,8 @@
 """`python -m data_prep <inputs...> --out DIR` (console script `amm-prep`).
 
 Exit status: 0 when at least one sample was written (rejected inputs are listed, not
-fatal), 1 when nothing at all was accepted, 2 on usage errors. An array-job slice
+fatal), 1 when nothing at all was accepted, 2 on usage errors, 3 when another run
+holds the output folder for longer than --lock-timeout. An array-job slice
 (--task-index) exits 0 whatever it staged: the assembling run decides."""
 
 from __future__ import annotations
@@ -10,7 +11,12 @@ import argparse
 import json
 import sys
 
+from data_prep.lock import OutputBusy
 from data_prep.process import DISPLACEMENT_MODES, PrepConfig
+
+
+def _log(line: str) -> None:
+    print(f"amm-prep: {line}", file=sys.stderr, flush=True)
 
 
 def _ints(text: str) -> tuple[int, ...]:
@@ -101,6 +107,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="array job: stage only sources i, i+K, ... (no shards written)")
     p.add_argument("--num-tasks", type=int, default=None)
     p.add_argument("--force", action="store_true", help="re-stage finished sources")
+    p.add_argument("--lock-timeout", type=float, default=None, metavar="SECONDS",
+                   help="when another run uses --out, wait at most this long, then exit 3 "
+                        "(0: do not wait; default: wait until it is done)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar / summary table")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     return p
@@ -141,12 +150,16 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"amm-prep: error: {e}", file=sys.stderr)
         return 2
-    summary = prepare(
-        args.inputs, args.out, jobs=args.jobs, captions=args.captions,
-        progress=not args.quiet and sys.stderr.isatty(), task_index=args.task_index,
-        num_tasks=args.num_tasks, force=args.force,
-        sources=synthetic_sources(args.synthetic, args.synthetic_seed) if args.synthetic else None,
-        **options)
+    try:
+        summary = prepare(
+            args.inputs, args.out, jobs=args.jobs, captions=args.captions,
+            progress=not args.quiet and sys.stderr.isatty(), task_index=args.task_index,
+            num_tasks=args.num_tasks, force=args.force,
+            sources=synthetic_sources(args.synthetic, args.synthetic_seed) if args.synthetic else None,
+            lock_timeout=args.lock_timeout, log=_log, **options)
+    except OutputBusy as e:
+        print(f"amm-prep: error: {e}", file=sys.stderr)
+        return 3
     if args.json:
         print(json.dumps(summary, indent=1))
     elif not args.quiet:

@@ -33,7 +33,8 @@ from data_prep.captions import CAPTIONS_FILE, CaptionIndex
 from data_prep.process import PrepConfig, Rejected, clean_clip, iter_windows, subsets_for
 from data_prep.readers import INPUT_SUFFIXES, ReadError, is_frame_folder, read_any
 from data_prep.types import AnimatedMesh
-from data_prep.writer import SubsetWriter, write_json_atomic
+from data_prep.lock import output_lock
+from data_prep.writer import SubsetWriter, clean_stale_folders, write_json_atomic
 
 CACHE_DIR = "_work"
 SUMMARY_NAME = "prep_summary.json"
@@ -307,7 +308,7 @@ def stage_source(spec: SourceSpec, cfg: PrepConfig, cache_dir: Path) -> dict:
     cache_dir.mkdir(parents=True, exist_ok=True)
     blob_path = cache_dir / f"{spec.cache_name}.blob"
     if blob:
-        tmp = blob_path.with_name(blob_path.name + ".tmp")
+        tmp = blob_path.with_name(f"{blob_path.name}.{os.getpid()}.tmp")
         tmp.write_bytes(bytes(blob))
         os.replace(tmp, blob_path)
     write_json_atomic(cache_dir / f"{spec.cache_name}.json", rec)
@@ -393,8 +394,11 @@ def assemble(out_dir: Path, records: list[dict], cfg: PrepConfig, captions: Capt
 
     Pass 1 decides, in sorted source order, which sample goes to which subset (and
     drops duplicate keys); pass 2 writes each subset in its shuffle_order, reading
-    each sample's arrays from the staging blobs."""
+    each sample's arrays from the staging blobs, into a working folder; when every
+    subset is complete they are all published (renamed into place), then splits.json.
+    Call under the exclusive output lock."""
     cache_dir = out_dir / CACHE_DIR
+    clean_stale_folders(out_dir)
     records = sorted(records, key=lambda r: r["source"])
     stems = {r["source"]: SourceSpec(r["source"]).stem for r in records}
     identities = {r["source"]: identity_of(stems[r["source"]], cfg) for r in records}
@@ -429,7 +433,7 @@ def assemble(out_dir: Path, records: list[dict], cfg: PrepConfig, captions: Capt
                 keys_seen[t].add(s["key"])
                 members[t].append((ri, si))
 
-    manifests = {}
+    manifests, writers = {}, []
     for name in subsets:
         writer = SubsetWriter(out_dir, name, cfg.shard_max_samples, cfg.shard_max_bytes)
         refs = members[name]
@@ -458,6 +462,9 @@ def assemble(out_dir: Path, records: list[dict], cfg: PrepConfig, captions: Capt
                                           {**meta, "subset": name}, cfg.vertex_dtype)
             writer.write(sample, meta)
         manifests[name] = writer.close(prep_config, rejected, {"captions": captions.to_json()})
+        writers.append(writer)
+    for writer in writers:  # only now, so a failed run replaces no subset at all
+        writer.publish()
     split_table = {i: split_of[i] for i in sorted(split_of)}
     write_json_atomic(out_dir / SPLITS_NAME, split_table)
     filtered: dict[str, int] = {}
@@ -479,12 +486,17 @@ def prepare(inputs: Iterable[str | Path] = (), out_dir: str | Path = "data/shard
             jobs: int = 1, captions: Iterable[str | Path] = (), progress: bool = False,
             task_index: int | None = None, num_tasks: int | None = None,
             sources: list[SourceSpec] | None = None, force: bool = False,
-            on_record: Callable[[dict], None] | None = None, **options) -> dict:
+            on_record: Callable[[dict], None] | None = None,
+            lock_timeout: float | None = None, log: Callable[[str], None] | None = None,
+            **options) -> dict:
     """Prepare shards from raw inputs (files, folders, globs) into out_dir.
 
     Options are PrepConfig fields. With task_index/num_tasks only that slice of the
     sources is staged and no shards are written (for array jobs; a final run
     without them assembles). `sources` adds pre-built SourceSpecs (synthetic clips).
+    The run holds out_dir's lock (data_prep.lock; exclusive, shared for a slice) and
+    waits for another run that holds it, at most lock_timeout seconds (None: as long
+    as it takes), then raises OutputBusy. `log` receives status lines (the lock).
     Returns the summary dict (also written to out_dir/prep_summary.json).
     """
     t_start = time.perf_counter()
@@ -494,6 +506,14 @@ def prepare(inputs: Iterable[str | Path] = (), out_dir: str | Path = "data/shard
         raise TypeError(f"unknown prep options: {unknown}")
     cfg = PrepConfig(**options)
     out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with output_lock(out_dir, exclusive=task_index is None, timeout=lock_timeout, log=log):
+        return _prepare_locked(inputs, out_dir, cfg, jobs, captions, progress, task_index,
+                               num_tasks, sources, force, on_record, t_start)
+
+
+def _prepare_locked(inputs, out_dir: Path, cfg: PrepConfig, jobs, captions, progress,
+                    task_index, num_tasks, sources, force, on_record, t_start) -> dict:
     cache_dir = out_dir / CACHE_DIR
     cache_dir.mkdir(parents=True, exist_ok=True)
 

@@ -1,13 +1,17 @@
 """WebDataset shard writing per subset, and the subset manifest.
 
 Tars are written with a fixed mtime, user and mode so the same input gives
-byte-identical shards.
+byte-identical shards. A subset is written into a hidden folder next to its target
+(OUT/.DM_..._train.partial-<pid>), manifest last, and published by renaming that
+folder into place: a reader (which finds subsets by name) never sees shards without
+their manifest, whether the run finishes, fails or is killed.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -18,20 +22,25 @@ import webdataset as wds
 from data_prep import schema
 
 VERTEX_HISTOGRAM_EDGES = (0, 256, 512, 1024, 2048, 4096, 8192, 16384, 32768, 50000)
+# hidden working folders of a run next to the subset folders (never a subset name)
+PARTIAL_TAG = ".partial-"
+OLD_TAG = ".old-"
 
 
 class SubsetWriter:
-    """Writes one subset folder: rotating shards of at most max_samples samples or
-    max_bytes bytes, then manifest.json. Stale shards of the subset are removed first."""
+    """Writes one subset: rotating shards of at most max_samples samples or max_bytes
+    bytes, then manifest.json (close), into a working folder; publish() then replaces
+    OUT/<subset> with it."""
 
     def __init__(self, out_dir: str | Path, subset: str, max_samples: int = 1000,
                  max_bytes: int = 1 << 30):
         schema.parse_subset_name(subset)
         self.subset = subset
-        self.dir = Path(out_dir) / subset
-        self.dir.mkdir(parents=True, exist_ok=True)
-        for old in self.dir.glob(f"{subset}-*.tar"):
-            old.unlink()
+        self.target = Path(out_dir) / subset
+        self.dir = Path(out_dir) / f".{subset}{PARTIAL_TAG}{os.getpid()}"
+        if self.dir.exists():
+            shutil.rmtree(self.dir)
+        self.dir.mkdir(parents=True)
         self.max_samples, self.max_bytes = int(max_samples), int(max_bytes)
         self.shards: list[str] = []
         self.shard_samples: list[int] = []
@@ -96,10 +105,49 @@ class SubsetWriter:
         write_json_atomic(self.dir / schema.MANIFEST_NAME, manifest)
         return manifest
 
+    def publish(self) -> None:
+        """Move the closed subset into place (call after close)."""
+        replace_folder(self.dir, self.target)
+
+
+def replace_folder(new: Path, target: Path) -> None:
+    """Put the finished folder `new` at `target` by two renames: the old version is
+    moved aside first and deleted after, so a reader finds one complete version (or,
+    for the instant between the renames, none: a clear "no manifest" error)."""
+    old = target.with_name(f".{target.name}{OLD_TAG}{os.getpid()}")
+    if old.exists():
+        shutil.rmtree(old)
+    if target.exists() or target.is_symlink():
+        os.rename(target, old)
+    os.rename(new, target)
+    if old.exists():
+        shutil.rmtree(old)
+
+
+def clean_stale_folders(out_dir: str | Path) -> list[str]:
+    """Remove what killed runs left next to the subsets (call under the exclusive
+    output lock): working folders are deleted; a moved-aside old version whose target
+    is missing (killed between the two renames) is put back. Returns what it did."""
+    done = []
+    for p in sorted(Path(out_dir).glob(".DM_*")):
+        name = p.name[1:]
+        if PARTIAL_TAG in name:
+            shutil.rmtree(p, ignore_errors=True)
+            done.append(f"removed unfinished {p.name}")
+        elif OLD_TAG in name:
+            target = p.with_name(name.split(OLD_TAG)[0])
+            if target.exists():
+                shutil.rmtree(p, ignore_errors=True)
+                done.append(f"removed old {p.name}")
+            else:
+                os.rename(p, target)
+                done.append(f"restored {target.name} from {p.name}")
+    return done
+
 
 def write_json_atomic(path: str | Path, obj: Any) -> None:
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")  # per process: runs may overlap
     tmp.write_text(json.dumps(obj, indent=1, sort_keys=True) + "\n", encoding="utf-8")
     os.replace(tmp, path)
 

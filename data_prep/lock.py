@@ -1,0 +1,89 @@
+"""An advisory lock on a prep output folder, so that two runs into one `--out` never
+interleave.
+
+A run that writes shards (assembles) holds the lock exclusively for its whole run;
+array-job slices (--task-index, staging only) hold it shared, so the slices of one
+array run side by side but never next to an assembling run. The lock is flock(2) on
+OUT/.prep.lock: the kernel drops it when the process dies (kill -9 included), so a
+crashed run never leaves a stale lock behind. Linux emulates flock on NFS with POSIX
+byte-range locks; a filesystem without locking support (some Lustre mounts) gets a
+warning and an unprotected run.
+"""
+
+from __future__ import annotations
+
+import errno
+import fcntl
+import os
+import socket
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Callable, Iterator
+
+LOCK_NAME = ".prep.lock"
+POLL_SECONDS = 0.2
+_BUSY = (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK)
+
+
+class OutputBusy(RuntimeError):
+    """Another prep run holds the output folder and the wait timed out."""
+
+
+@contextmanager
+def output_lock(out_dir: str | Path, exclusive: bool = True, timeout: float | None = None,
+                log: Callable[[str], None] | None = None) -> Iterator[None]:
+    """Hold OUT/.prep.lock for the block. Waits for another holder (forever when
+    timeout is None, else up to timeout seconds, 0 = do not wait) and then raises
+    OutputBusy naming the holder."""
+    path = Path(out_dir) / LOCK_NAME
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+    named = False
+    try:
+        if _acquire(fd, path, exclusive, timeout, log) and exclusive:
+            # who holds it, for the message another run prints while it waits
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()} since "
+                          f"{time.strftime('%Y-%m-%d %H:%M:%S')}\n".encode(), 0)
+            named = True
+        yield
+    finally:
+        if named:
+            os.ftruncate(fd, 0)
+        os.close(fd)  # releases the lock
+
+
+def _acquire(fd: int, path: Path, exclusive: bool, timeout: float | None,
+             log: Callable[[str], None] | None) -> bool:
+    """True when locked, False when the filesystem cannot lock (warned)."""
+    mode = fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH
+    deadline = None if timeout is None else time.monotonic() + max(0.0, float(timeout))
+    waiting = False
+    while True:
+        try:
+            fcntl.flock(fd, mode | fcntl.LOCK_NB)
+            if waiting and log:
+                log(f"got the lock on {path}")
+            return True
+        except OSError as e:
+            if e.errno not in _BUSY:
+                if log:
+                    log(f"warning: cannot lock {path} ({e.strerror}): this run is not "
+                        f"protected against another run into the same folder")
+                return False
+        holder = _holder(path)
+        if deadline is not None and time.monotonic() >= deadline:
+            raise OutputBusy(f"{path.parent}: another data_prep run is using this output folder "
+                             f"({holder}); wait for it to finish or choose another --out")
+        if not waiting and log:
+            log(f"waiting for another data_prep run to finish with {path.parent} ({holder})")
+        waiting = True
+        time.sleep(POLL_SECONDS)
+
+
+def _holder(path: Path) -> str:
+    try:
+        text = path.read_text(encoding="utf-8", errors="replace").strip()
+    except OSError:
+        text = ""
+    return f"held by {text}" if text else "held by array-job slices"
