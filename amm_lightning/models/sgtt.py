@@ -57,7 +57,8 @@ SHAPE_GUIDANCE = ("input", "every_block", "both")
 
 
 def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
-    return x * (1 + scale) + shift
+    """AdaLN: x (1 + scale) + shift (fused multiply-add: these elementwise passes dominate on CPU)."""
+    return torch.addcmul(shift, x, 1 + scale)
 
 
 def timestep_embedding(t: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
@@ -181,12 +182,12 @@ class SGTTBlock(nn.Module):
         h = modulate(self.norm_t(x), sh_t, sc_t).transpose(1, 2).reshape(B * n, C, W)  # (B n, C, W)
         km = chunk_mask[:, None, :].expand(B, n, C).reshape(B * n, C)
         h = self.attn_t(h, km, rope).view(B, n, C, W).transpose(1, 2)  # (B, C, n, W)
-        x = x + g_t * h
+        x = torch.addcmul(x, g_t, h)
 
         # (2) spatial: the n tokens of each chunk
         h = modulate(self.norm_s(x), sh_s, sc_s).reshape(B * C, n, W)  # (B C, n, W)
         km = token_mask[:, None, :].expand(B, C, n).reshape(B * C, n)
-        x = x + g_s * self.attn_s(h, km).view(B, C, n, W)
+        x = torch.addcmul(x, g_s, self.attn_s(h, km).view(B, C, n, W))
 
         # (3) joint: [latent tokens ; text tokens], one softmax, separate weights per stream
         hx = modulate(self.norm_jx(x), sh_j, sc_j).reshape(B, C * n, W)  # (B, C n, W)
@@ -197,15 +198,15 @@ class SGTTBlock(nn.Module):
         if self.text_out:
             o = merge(attend(torch.cat([qx, qc], 2), torch.cat([kx, kc], 2), torch.cat([vx, vc], 2), km))
             ox, oc = o[:, :C * n], o[:, C * n:]  # (B, C n, W), (B, L, W)
-            ctx = ctx + mc[2] * self.proj_c(oc)
+            ctx = torch.addcmul(ctx, mc[2], self.proj_c(oc))
         else:  # last block: text only provides keys/values
             ox = merge(attend(qx, torch.cat([kx, kc], 2), torch.cat([vx, vc], 2), km))
-        x = x + g_j * self.proj_x(ox).view(B, C, n, W)
+        x = torch.addcmul(x, g_j, self.proj_x(ox).view(B, C, n, W))
 
         # (4) FFN per stream
-        x = x + g_f * self.mlp(modulate(self.norm_f(x), sh_f, sc_f))
+        x = torch.addcmul(x, g_f, self.mlp(modulate(self.norm_f(x), sh_f, sc_f)))
         if self.text_out:
-            ctx = ctx + mc[5] * self.mlp_c(modulate(self.norm_fc(ctx), mc[3], mc[4]))
+            ctx = torch.addcmul(ctx, mc[5], self.mlp_c(modulate(self.norm_fc(ctx), mc[3], mc[4])))
 
         # keep padding at exactly 0 (finite, and no garbage carried into the next block)
         real = chunk_mask[:, :, None, None] & token_mask[:, None, :, None]  # (B, C, n, 1)
