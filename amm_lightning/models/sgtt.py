@@ -241,7 +241,7 @@ class SGTT(nn.Module):
         if width % heads or (width // heads) % 2:
             raise ValueError(f"SGTT: width {width} must split into {heads} heads of even size (RoPE)")
         self.latent_dim, self.width, self.depth, self.heads = latent_dim, width, depth, heads
-        self.text_dim, self.shape_dim = text_dim, shape_dim or latent_dim
+        self.text_dim, self.shape_dim, self.mlp_ratio = text_dim, shape_dim or latent_dim, float(mlp_ratio)
         self.shape_guidance, self.rope_base, self.grad_checkpoint = shape_guidance, rope_base, grad_checkpoint
         self.shape_at_input = shape_guidance in ("input", "both")
         self.shape_in_blocks = shape_guidance in ("every_block", "both")
@@ -261,6 +261,13 @@ class SGTT(nn.Module):
         if name not in SGTT_PRESETS:
             raise ValueError(f"unknown SGTT preset {name!r}; expected one of {sorted(SGTT_PRESETS)}")
         return cls(**{**SGTT_PRESETS[name], **overrides})
+
+    def config(self) -> dict:
+        """The constructor keywords (JSON values): ``SGTT(**net.config())`` rebuilds the architecture."""
+        return dict(latent_dim=self.latent_dim, width=self.width, depth=self.depth, heads=self.heads,
+                    text_dim=self.text_dim, mlp_ratio=self.mlp_ratio, shape_dim=self.shape_dim,
+                    shape_guidance=self.shape_guidance, rope_base=self.rope_base,
+                    grad_checkpoint=self.grad_checkpoint)
 
     def initialize_weights(self) -> None:
         """DiT init: Xavier linears, N(0, 0.02) timestep MLP, and every AdaLN modulation and the

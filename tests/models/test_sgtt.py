@@ -131,6 +131,14 @@ def test_fresh_model_trains_output_head():
     assert net.final.linear.weight.grad.abs().sum() > 0
 
 
+def test_config_rebuilds_same_architecture():
+    net = SGTT.from_preset("tiny", text_dim=D_TEXT, shape_guidance="input")
+    import json
+    again = SGTT(**json.loads(json.dumps(net.config())))
+    assert again.load_state_dict(net.state_dict(), strict=True) is not None
+    assert again.config() == net.config()
+
+
 def test_presets_and_bad_inputs():
     assert SGTT_PRESETS["base"]["depth"] == 12 and SGTT_PRESETS["base"]["width"] == 512
     with pytest.raises(ValueError, match="preset"):
