@@ -26,29 +26,14 @@ import torch.nn as nn
 from torch.utils.checkpoint import checkpoint
 
 from ..geometry import vertex_normals
-from .attention import MLP, norm_linear
+from .attention import norm_linear
 from .chunking import blend_holistic, num_chunks_for, split_chunks, split_holistic, tdgw_blend
 from .embedding import PointEmbed, VertexEmbed
 from .fps import farthest_point_sampling
-from ..utils.lru import LRUCache
-from .hop_bands import HopBands, edge_digest, hop_bands, split_batch_edges
-from .plta import PLTABlock, SamplePlan, build_plan, build_sample_plan, concat_hops, select_plan
+from .hop_bands import HopBands, hop_bands
+from .plta import PLTABlock
 from .sync_attention import SyncCrossAttention, SyncDecodeCross, SyncSelfBlock
-
-# Topology -> (hop bands, sparse PLTA layout) of single samples, shared by every model
-# instance in the process (it depends on the mesh only, not on weights; a module-level
-# cache also keeps it out of deepcopies such as EMA). Bounded by bytes.
-TOPOLOGY_CACHE = LRUCache(1 << 30, cost=lambda entry: entry.nbytes)
-
-
-@dataclass
-class _TopoEntry:
-    hop: HopBands | None  # kept only while a dense plan could still use it
-    splan: SamplePlan
-
-    @property
-    def nbytes(self) -> int:
-        return (self.hop.nbytes if self.hop is not None else 0) + self.splan.nbytes
+from .topology import TopologyPlan, build_plan, plan_topology
 
 
 PRESETS: dict[str, dict] = {
@@ -226,46 +211,27 @@ class DyMeshVAEFlex(nn.Module):
 
     # ---------------------------------------------------------------- encoder
     def compute_hop_bands(self, edge_index: torch.Tensor, num_slots: int) -> HopBands:
-        """Bands on the flattened batch graph; a data loader may precompute this and pass
-        it as ``hop=`` (it only depends on the mesh and the padded layout)."""
+        """Bands on the flattened batch graph (the ``hop=`` input; ``plan=`` supersedes it)."""
         return hop_bands(edge_index, num_slots, self.l_hop)
 
-    def plta_plan(self, vertex_mask: torch.Tensor, edge_index: torch.Tensor, hop: HopBands | None = None):
-        """PLTA plan of a batch. Without ``hop`` the per-sample bands and sparse layouts come
-        from TOPOLOGY_CACHE (keyed by a digest of each sample's edge list), so a topology
-        is analysed once per process, whatever batch it lands in."""
+    def plan_options(self) -> dict:
+        """Keyword arguments of ``topology.plan_topology`` matching this network: a data
+        loader builds plans with ``plan_topology(edge_index, B * N, vertex_mask=vm, **opts)``."""
+        return dict(l_hop=self.l_hop, mode=self.plta_impl, block_size=self.plta_block,
+                    skip_far=self.plta_skip_far, dense_max_elems=self.plta_dense_max_elems)
+
+    def plta_plan(self, vertex_mask: torch.Tensor, edge_index: torch.Tensor,
+                  hop: HopBands | None = None) -> TopologyPlan:
+        """The batch's TopologyPlan: from precomputed bands ``hop`` (uncached), else through
+        plan_topology (per-sample analysis cached in topology.TOPOLOGY_CACHE)."""
         B, N = vertex_mask.shape
-        impl, blk, skip, dmax = self.plta_impl, self.plta_block, self.plta_skip_far, self.plta_dense_max_elems
-        nv = vertex_mask.sum(1)
-        prefix = bool((vertex_mask == (torch.arange(N, device=nv.device)[None] < nv[:, None])).all())
-        if hop is not None or not prefix or not TOPOLOGY_CACHE.enabled:
-            if hop is None:
-                hop = self.compute_hop_bands(edge_index, B * N)
-            return build_plan(hop, vertex_mask, impl, blk, skip, dmax)
-        nv = nv.tolist()
-        edges = split_batch_edges(edge_index, nv, N)
-        entries = []
-        for b, e in enumerate(edges):
-            key = (edge_digest(e, nv[b]), self.l_hop, blk, skip)
-            ent = TOPOLOGY_CACHE.get(key)
-            if ent is None:
-                h = hop_bands(e, nv[b], self.l_hop)
-                spl = build_sample_plan(h, None, blk, skip)
-                # the bands are only needed again by a dense plan: keep them for small meshes
-                # whose sparse layout is not much cheaper than dense
-                keep = nv[b] ** 2 <= dmax and spl.work > 0.3 * nv[b] ** 2
-                ent = _TopoEntry(h if keep else None, spl)
-                TOPOLOGY_CACHE.put(key, ent)
-            entries.append(ent)
-        def batch_hop():  # bands dropped from the cache are recomputed (an explicit "dense" only)
-            hops = [e.hop if e.hop is not None else hop_bands(edges[b], nv[b], self.l_hop)
-                    for b, e in enumerate(entries)]
-            return concat_hops(hops, N).to(vertex_mask.device)
+        opts = self.plan_options()
+        if hop is not None:
+            return build_plan(hop, vertex_mask, opts["mode"], opts["block_size"], opts["skip_far"],
+                              opts["dense_max_elems"])
+        return plan_topology(edge_index, B * N, vertex_mask=vertex_mask, **opts)
 
-        return select_plan(vertex_mask, self.l_hop, impl, skip, dmax, lambda: [e.splan for e in entries],
-                           batch_hop, dense_cheap=all(e.hop is not None for e in entries))
-
-    def _shape_features(self, v0, vertex_mask, edge_index, normals, faces, hop):
+    def _shape_features(self, v0, vertex_mask, edge_index, normals, faces, hop, plan):
         B, N, _ = v0.shape
         if self.vertex_embed.needs_normals and normals is None:
             if faces is None:
@@ -273,7 +239,11 @@ class DyMeshVAEFlex(nn.Module):
             normals = vertex_normals(v0.float(), faces).to(v0.dtype)
         feat = self.vertex_embed(v0, normals)  # (B, N, C)
         if len(self.plta):
-            plan = self.plta_plan(vertex_mask, edge_index, hop)
+            if plan is None:
+                plan = self.plta_plan(vertex_mask, edge_index, hop)
+            else:
+                plan.check(vertex_mask, self.l_hop)
+                plan = plan.to(vertex_mask.device)
             for blk in self.plta:
                 feat = self._ckpt(blk, feat, plan)
         feat = self.vertex_embed.fuse_after(feat, normals)
@@ -295,15 +265,18 @@ class DyMeshVAEFlex(nn.Module):
                              shape.token_idx[:, None, :]]  # (B, K, n, C)
         return self._ckpt(self.sync_enc, tok, shape.v0_feat, tok_traj, traj_feat, shape.vertex_mask)
 
-    def encode_shape(self, v0, vertex_mask, edge_index, normals=None, faces=None, hop=None) -> ShapeEncoding:
+    def encode_shape(self, v0, vertex_mask, edge_index, normals=None, faces=None, hop=None,
+                     plan: TopologyPlan | None = None) -> ShapeEncoding:
         """Rest pose only (B, N, 3) -> ShapeEncoding with v0_latent (for SGTT)."""
-        shape = self._shape_features(v0, vertex_mask, edge_index, normals, faces, hop)
+        shape = self._shape_features(v0, vertex_mask, edge_index, normals, faces, hop, plan)
         B, N, C = shape.v0_feat.shape
         tok, _ = self._sync(shape, shape.v0_feat.new_zeros(B, 0, N, C))
         return replace(shape, v0_latent=self.to_v0_latent(self.v0_norm(tok)))
 
     def encode(self, vertices, vertex_mask, edge_index, normals=None, frame_mask=None, faces=None,
-               hop=None) -> EncoderOutput:
+               hop=None, plan: TopologyPlan | None = None) -> EncoderOutput:
+        """``plan``: the batch's TopologyPlan (e.g. built by a loader worker); None builds one
+        (from ``hop``, precomputed bands, if given)."""
         B, T, N, _ = vertices.shape
         v0 = vertices[:, 0]  # (B, N, 3)
         traj = vertices - vertices[:, :1]  # (B, T, N, 3), frame 0 == 0
@@ -313,7 +286,7 @@ class DyMeshVAEFlex(nn.Module):
         chunks = self._chunk(traj)  # (B, K, L_C, N, 3)
         K = chunks.shape[1]
         traj_feat = self.traj_embed(chunks.permute(0, 1, 3, 2, 4).reshape(B, K, N, self.L_C * 3))  # (B, K, N, C)
-        shape = self._shape_features(v0, vertex_mask, edge_index, normals, faces, hop)
+        shape = self._shape_features(v0, vertex_mask, edge_index, normals, faces, hop, plan)
         tok, tok_traj = self._sync(shape, traj_feat)  # (B, n, C), (B, K, n, C)
         shape.v0_latent = self.to_v0_latent(self.v0_norm(tok))  # (B, n, latent)
         mu, logvar = self.to_moments(self.traj_norm(tok_traj)).chunk(2, dim=-1)  # (B, K, n, latent)
@@ -350,9 +323,9 @@ class DyMeshVAEFlex(nn.Module):
 
     # ---------------------------------------------------------------- full pass
     def forward(self, vertices, vertex_mask, edge_index, normals=None, frame_mask=None,
-                sample_posterior: bool = True, faces=None, hop=None) -> VAEOutput:
+                sample_posterior: bool = True, faces=None, hop=None, plan: TopologyPlan | None = None) -> VAEOutput:
         T = vertices.shape[1]
-        enc = self.encode(vertices, vertex_mask, edge_index, normals, frame_mask, faces, hop)
+        enc = self.encode(vertices, vertex_mask, edge_index, normals, frame_mask, faces, hop, plan)
         z = enc.mu
         if sample_posterior:
             z = enc.mu + torch.exp(0.5 * enc.logvar) * torch.randn_like(enc.mu)

@@ -11,15 +11,12 @@ graph at once, and a dense (S, M) int8 distance scratch (S * M <= 4M cells, cach
 friendly) marks what was reached. Work is O(pairs x degree), memory O(M x reach)
 (50K-vertex grid: ~4 s, vs ~70 s for the earlier sparse-matrix-product BFS).
 The graph is the FLATTENED batch graph (index b*N + i); padding slots have no edges,
-so their only band-0 neighbour is themselves.
-
-``sample_hop_bands`` caches the bands of one sample's graph by a digest of its edge
-list (windows of one clip and repeated epochs share a topology).
+so their only band-0 neighbour is themselves. Caching per topology and the attention
+layout built from the bands live in topology.py.
 """
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -136,30 +133,3 @@ def hop_bands(edge_index, num_nodes: int, l_hop: int = 4) -> HopBands:
     band = band_of_distance(np.arange(max_d + 1)).astype(np.uint8)[dist]
     t = lambda a: torch.from_numpy(a).to(device)  # noqa: E731
     return HopBands(t(ptr), t(cols), t(band), M, int(l_hop), t(dist))
-
-
-def one_ring_bands(edge_index, num_nodes: int) -> HopBands:
-    """1-ring + self as a single band (conference DyMeshVAE's hard adjacency mask)."""
-    return hop_bands(edge_index, num_nodes, l_hop=0)
-
-
-def edge_digest(edges: np.ndarray, num_nodes: int) -> str:
-    """Cheap topology key of one sample's (local) edge list."""
-    e = np.ascontiguousarray(edges, dtype=np.int64)
-    return hashlib.blake2b(e.tobytes(), digest_size=16).hexdigest() + f":{int(num_nodes)}:{e.shape[-1]}"
-
-
-def split_batch_edges(edge_index: torch.Tensor, num_valid: list[int], N: int) -> list[np.ndarray]:
-    """Flattened batch edge list (sorted by source, CONTRACTS) -> per-sample local (2, E_b) arrays."""
-    e = edge_index.detach().cpu().numpy().astype(np.int64).reshape(2, -1)
-    if e.shape[1] > 1 and np.any(e[0, 1:] < e[0, :-1]):
-        e = e[:, np.argsort(e[0], kind="stable")]
-    bounds = np.searchsorted(e[0], np.arange(len(num_valid) + 1) * N)
-    out = [e[:, bounds[b]:bounds[b + 1]] - b * N for b in range(len(num_valid))]
-    for b, eb in enumerate(out):
-        if eb.size and (eb.min() < 0 or eb.max() >= num_valid[b]):
-            bad = int(eb.max()) if eb.max() >= num_valid[b] else int(eb.min())
-            raise ValueError(f"edge_index of sample {b} references vertex slot {bad}, outside its "
-                             f"{num_valid[b]} valid vertices (edges must stay within a sample's "
-                             f"real vertices; padding has none)")
-    return out

@@ -6,7 +6,8 @@ import torch
 
 from amm_lightning.models.embedding import VertexEmbed
 from amm_lightning.models.hop_bands import hop_bands
-from amm_lightning.models.plta import PLTAAttention, PLTABlock, build_plan
+from amm_lightning.models.plta import PLTAAttention, PLTABlock
+from amm_lightning.models.topology import build_plan
 
 from model_helpers import make_batch
 

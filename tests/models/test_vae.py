@@ -174,7 +174,7 @@ def test_zero_init_starts_at_rest_pose(mixed_batch):
 @pytest.mark.parametrize("impl", ["dense", "sparse"])
 def test_cached_plan_matches_explicit_hop(mixed_batch, impl):
     """The per-sample topology cache gives the same output as bands passed as hop=."""
-    from amm_lightning.models.dymesh_vae import TOPOLOGY_CACHE
+    from amm_lightning.models.topology import TOPOLOGY_CACHE
 
     torch.manual_seed(0)
     net = randomize_zero_init(DyMeshVAEFlex("tiny", plta_impl=impl, plta_block=64)).eval()
