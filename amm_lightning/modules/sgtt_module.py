@@ -126,41 +126,56 @@ class SGTTLitModule(BaseLitModule):
         self.sample_steps = int(sample_steps)
         self.sample_guidance = float(sample_guidance)
         self.sample_sampler = str(sample_sampler)
-        # frozen parts live in a plain dict: not children, so not in state_dict, not under DDP
-        vae = load_frozen_vae(vae_bundle)
-        encoder = build_text_encoder_from_config(text_encoder)
-        self._frozen: dict[str, Any] = {"vae": vae, "text": encoder, "device": torch.device("cpu")}
-        text_dim = getattr(net, "text_dim", None)
-        if encoder is not None and text_dim is not None and int(encoder.dim) != int(text_dim):
-            raise ValueError(f"model.net.text_dim={text_dim} but text encoder {encoder.name!r} gives {encoder.dim}")
-        text_id = text_encoder_id(encoder)
-        if text_id is not None:  # how to build it again (bundles): the config, plain values only
-            text_id["config"] = text_encoder if isinstance(text_encoder, str) else dict(text_encoder)
-        self.conditioning = {"vae_bundle": str(vae_bundle), "vae_bundle_hash": vae.hash, "text_encoder": text_id}
-        self.hparams["conditioning"] = self.conditioning
+        # frozen parts live in a plain dict: not children, so not in state_dict, not under
+        # DDP. Loaded on first use (setup at the latest), so composing a config costs nothing.
+        self.vae_bundle = str(vae_bundle)
+        self.text_encoder_config = text_encoder
+        self._frozen: dict[str, Any] | None = None
         self._val_count = 0
         self._samples_left = 0
 
     # ------------------------------------------------------------ frozen parts
-    def _frozen_on_device(self) -> None:
+    def _load_frozen(self) -> dict[str, Any]:
+        if self._frozen is None:
+            vae = load_frozen_vae(self.vae_bundle)
+            encoder = build_text_encoder_from_config(self.text_encoder_config)
+            text_dim = getattr(self.net, "text_dim", None)
+            if encoder is not None and text_dim is not None and int(encoder.dim) != int(text_dim):
+                raise ValueError(f"model.net.text_dim={text_dim} but text encoder {encoder.name!r} gives {encoder.dim}")
+            text_id = text_encoder_id(encoder)
+            if text_id is not None:  # how to build it again (bundles): the config, plain values only
+                cfg = self.text_encoder_config
+                text_id["config"] = cfg if isinstance(cfg, str) else dict(cfg)
+            self._frozen = {"vae": vae, "text": encoder, "device": torch.device("cpu"),
+                            "conditioning": {"vae_bundle": self.vae_bundle, "vae_bundle_hash": vae.hash,
+                                             "text_encoder": text_id}}
+            self.hparams["conditioning"] = self._frozen["conditioning"]
         if self._frozen["device"] != self.device:
             self._frozen["vae"].net.to(self.device)
-            if self._frozen["text"] is not None and hasattr(self._frozen["text"], "to"):
+            if self._frozen["text"] is not None:
                 self._frozen["text"].to(self.device)
             self._frozen["device"] = self.device
+        return self._frozen
+
+    @property
+    def conditioning(self) -> dict:
+        """{"vae_bundle", "vae_bundle_hash", "text_encoder": {name, weights_hash, config}}."""
+        return self._load_frozen()["conditioning"]
 
     @property
     def vae(self) -> FrozenVAE:
-        self._frozen_on_device()
-        return self._frozen["vae"]
+        return self._load_frozen()["vae"]
 
     @property
     def text_encoder(self):
-        self._frozen_on_device()
-        return self._frozen["text"]
+        return self._load_frozen()["text"]
+
+    def setup(self, stage: str) -> None:
+        super().setup(stage)
+        self._load_frozen()  # a missing bundle or encoder fails here, before any step
 
     def _stats(self, name: str) -> tuple[torch.Tensor, torch.Tensor]:
-        s = self._frozen["vae"].latent_stats[name]
+        s = self.vae.latent_stats[name]
         return s["mean"].to(self.device), s["std"].to(self.device)
 
     # ----------------------------------------------------------------- latents

@@ -6,6 +6,6 @@ defaults:
 _target_: amm_lightning.data.latent_datamodule.SGTTDataModule
 source: latents
 data_dir: ${paths.data_dir}/latents
-vae_bundle: ${model.vae_bundle}
+vae_bundle: ${oc.select:model.vae_bundle,null}
 steps_per_stage: 50000
 batch_size: 8

@@ -8,4 +8,4 @@ defaults:
 _target_: amm_lightning.data.latent_datamodule.SGTTDataModule
 source: latents
 data_dir: ${paths.data_dir}/latents/demo
-vae_bundle: ${model.vae_bundle}
+vae_bundle: ${oc.select:model.vae_bundle,null}
