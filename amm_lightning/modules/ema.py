@@ -1,12 +1,15 @@
 """Exponential moving average of a network's parameters.
 
 A float32 shadow copy of every floating-point parameter, updated after each optimizer
-step: shadow = decay * shadow + (1 - decay) * param. Kept outside the network (not a
+step: shadow = decay * shadow + (1 - decay) * param (one torch._foreach_lerp_ over all
+parameters). Kept outside the network (not a
 submodule) so DDP never sees it and checkpoints store it under its own key; the
 LightningModule saves ``state_dict()`` and restores it on resume. ``swap_into`` puts the
 averaged weights into the network for evaluation or export and back again.
 
-Assumes each rank holds full parameters (single device / DDP), not FSDP shards.
+Assumes each rank holds full parameters (single device / DDP), not FSDP shards:
+BaseLitModule refuses a sharding strategy while EMA is on. Gradient accumulation is fine
+(one update per optimizer step).
 """
 
 from __future__ import annotations
@@ -52,11 +55,14 @@ class EMA:
             self.init_from(net)
             return
         decay = self.decay if step >= self.start_step else 0.0
+        names, live = [], []
         for name, p in self._params(net):
-            s = self.shadow[name]
-            if s.device != p.device:  # first update after a resume on another device
-                s = self.shadow[name] = s.to(p.device)
-            s.lerp_(p.detach().float(), 1.0 - decay)
+            if self.shadow[name].device != p.device:  # first update after a resume on another device
+                self.shadow[name] = self.shadow[name].to(p.device)
+            names.append(name)
+            live.append(p.detach() if p.dtype == torch.float32 else p.detach().float())
+        # one fused multi-tensor kernel per device/dtype group instead of a launch per parameter
+        torch._foreach_lerp_([self.shadow[n] for n in names], live, 1.0 - decay)
         self.num_updates += 1
 
     @torch.no_grad()

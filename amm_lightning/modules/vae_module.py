@@ -16,26 +16,15 @@ from torch import nn
 from amm_lightning.models.vae_batch import run_vae
 from amm_lightning.modules.base import EMA_CHECKPOINT_KEY, HPARAMS_IGNORE, BaseLitModule
 from amm_lightning.modules.latent_stats import RunningStats, all_gather_merge
+from amm_lightning.modules.losses import KL_REDUCTIONS, REC_LOSSES, check_choice, gaussian_kl, reconstruction_loss
 from amm_lightning.modules.metrics import metric_names, reconstruction_metrics, rho_name
 from amm_lightning.utils.distributed import max_over_ranks
 
-__all__ = ["CHUNK_FRAMES", "EMA_CHECKPOINT_KEY", "VAELitModule", "masked_mse", "run_vae"]
+__all__ = ["CHUNK_FRAMES", "EMA_CHECKPOINT_KEY", "VAELitModule", "run_vae"]
 
 CHUNK_FRAMES = 16
 # metrics that also get one key per frame count (val/ave_16f, val/rho_abn_2_64f ...)
 PER_FRAME_COUNT = ("ave", "rho_abn")
-
-
-def masked_mse(pred: torch.Tensor, target: torch.Tensor, vertex_mask: torch.Tensor,
-               frame_mask: torch.Tensor | None) -> torch.Tensor:
-    """Mean squared error over the valid (frame, vertex) pairs of the whole batch (each
-    valid vertex-frame weighs the same) and the 3 coordinates. float32; 0 for an empty mask."""
-    valid = vertex_mask.bool()[:, None, :]
-    if frame_mask is not None:
-        valid = valid & frame_mask.bool()[:, :, None]
-    valid = valid.expand(pred.shape[:3]).to(torch.float32)
-    sq = (pred.float() - target.float()).square().sum(dim=-1)  # (B, T, N)
-    return (sq * valid).sum() / (3.0 * valid.sum()).clamp(min=1.0)
 
 
 class VAELitModule(BaseLitModule):
@@ -44,6 +33,12 @@ class VAELitModule(BaseLitModule):
     Args (besides BaseLitModule's net, optimizer, scheduler, ema_decay, ema_start_step,
     ema_eval, no_decay_1d, compile; ema_eval also covers the latent statistics pass):
         kl_weight: eta of the paper (1e-6).
+        rec_loss: "l2" (mean L2 distance per valid vertex-frame, the conference code) or
+            "mse" (mean squared error per coordinate, the paper's text); modules/losses.py.
+        kl_reduction: "mean" (KL averaged over latent channels and valid positions, the
+            conference code) or "sum" (summed over channels, averaged over positions).
+            Defaults: the conference convention, which learns better on held-out data
+            (bench/vae_learning_bench.py).
         rho_taus: thresholds of rho_abn.
         val_frame_counts: frame counts that get their own metric keys (val/ave_16f ...).
             The key set is fixed up front so that every DDP rank reduces the same keys.
@@ -55,6 +50,8 @@ class VAELitModule(BaseLitModule):
         optimizer: functools.partial,
         scheduler: functools.partial | None = None,
         kl_weight: float = 1e-6,
+        rec_loss: str = "l2",
+        kl_reduction: str = "mean",
         ema_decay: float | None = 0.999,
         ema_start_step: int = 0,
         ema_eval: bool = True,
@@ -67,6 +64,8 @@ class VAELitModule(BaseLitModule):
                          ema_eval=ema_eval, no_decay_1d=no_decay_1d, compile=compile)
         self.save_hyperparameters(logger=False, ignore=HPARAMS_IGNORE)
         self.kl_weight = float(kl_weight)
+        self.rec_loss = check_choice("rec_loss", rec_loss, REC_LOSSES)
+        self.kl_reduction = check_choice("kl_reduction", kl_reduction, KL_REDUCTIONS)
         self.rho_taus = tuple(float(t) for t in rho_taus)
         self.val_frame_counts = tuple(int(f) for f in val_frame_counts)
 
@@ -75,8 +74,13 @@ class VAELitModule(BaseLitModule):
         return run_vae(self.net, batch, sample_posterior=sample_posterior)
 
     def losses(self, batch: dict, out) -> dict[str, torch.Tensor]:
-        rec = masked_mse(out.vertices_rec, batch["vertices"], batch["vertex_mask"], batch["frame_mask"])
-        kl = self.net.kl_loss(out).float().mean()
+        """{"rec", "kl", "loss"} scalars under the configured conventions (rec_loss,
+        kl_reduction); the KL is per sample over its valid (chunk, token) positions, then
+        averaged over the batch."""
+        rec = reconstruction_loss(out.vertices_rec, batch["vertices"], batch["vertex_mask"], batch["frame_mask"],
+                                  self.rec_loss)
+        kl = gaussian_kl(out.mu, out.logvar, out.token_mask, getattr(out, "chunk_mask", None),
+                         self.kl_reduction).mean()
         return {"rec": rec, "kl": kl, "loss": rec + self.kl_weight * kl}
 
     # ----------------------------------------------------------------- training

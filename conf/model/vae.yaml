@@ -1,6 +1,10 @@
 # DyMeshVAE-Flex at paper size (Sec. "Implementation Details"): width 256, latent 32,
 # 2 PLTA layers (L_hop 4, gamma 0.5), FPS 1/8, 8 Sync Attention decoder blocks, TDGW,
 # normals "Enc2"; L = L_rec + 1e-6 * L_kl; AdamW lr 2e-4, linear warmup + cosine.
+# Where the paper and the conference code differ, the defaults are what learned best on
+# held-out data (issue 9, bench/vae_learning_bench.py): tokens n = min(N, max(512, N/8))
+# (the paper's 1/8 alone: min_tokens 0), L_rec = mean L2 distance per vertex and a KL
+# averaged over channels (the paper's text: rec_loss mse, kl_reduction sum).
 # Gradient clipping: trainer.gradient_clip_val (conf/trainer/default.yaml, 1.0).
 _target_: amm_lightning.modules.vae_module.VAELitModule
 
@@ -19,6 +23,7 @@ net:
   gamma: 0.5
   gamma_learnable: false
   fps_ratio: 0.125
+  min_tokens: 512          # token floor: n = min(N, max(min_tokens, round(fps_ratio * N)))
   grad_checkpoint: false
 
 optimizer:
@@ -37,6 +42,8 @@ scheduler:
   cycle_steps: null        # e.g. ${data.steps_per_stage}: warmup + cosine again every curriculum stage
 
 kl_weight: 1.0e-6
+rec_loss: l2               # l2: mean ||pred - gt|| per vertex-frame (conference code) | mse (paper text)
+kl_reduction: mean         # mean: over channels and positions (conference code) | sum: over channels
 ema_decay: 0.999           # null or 0 turns EMA off
 ema_start_step: 1000       # the EMA follows the weights until the warmup is over
 ema_eval: true             # validate/test (and the latent statistics pass) with EMA weights

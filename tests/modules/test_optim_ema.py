@@ -80,3 +80,19 @@ def test_ema_start_step_copies_weights_and_state_round_trip():
     assert torch.equal(other.shadow["bias"], ema.shadow["bias"]) and other.num_updates == ema.num_updates
     with pytest.raises(ValueError):
         EMA(decay=1.0)
+
+
+def test_ema_fused_update_matches_per_parameter_lerp_with_mixed_dtypes():
+    torch.manual_seed(0)
+    net = nn.Sequential(nn.Linear(4, 3), nn.LayerNorm(3), nn.Linear(3, 2)).to(torch.bfloat16)
+    ema = EMA(decay=0.75)
+    ema.init_from(net)
+    expected = {n: s.clone() for n, s in ema.shadow.items()}
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(torch.randn_like(p))
+    ema.update(net, step=3)
+    for name, p in net.named_parameters():
+        expected[name].lerp_(p.detach().float(), 0.25)
+        assert ema.shadow[name].dtype == torch.float32
+        torch.testing.assert_close(ema.shadow[name], expected[name], rtol=0, atol=0)

@@ -13,7 +13,7 @@ import torch
 
 from amm_lightning.modules.callbacks import LatentStatsCallback
 from amm_lightning.modules.optim import warmup_cosine
-from amm_lightning.modules.vae_module import EMA_CHECKPOINT_KEY, VAELitModule, masked_mse
+from amm_lightning.modules.vae_module import EMA_CHECKPOINT_KEY, VAELitModule
 from amm_lightning.models.dymesh_vae import DyMeshVAEFlex
 from module_test_utils import ListDataModule, StandInVAE, padded_batch
 
@@ -34,17 +34,6 @@ def make_trainer(tmp_path, **kw) -> pl.Trainer:
     return pl.Trainer(default_root_dir=tmp_path, accelerator="cpu", devices=1, logger=False,
                       enable_progress_bar=False, enable_model_summary=False, num_sanity_val_steps=0,
                       gradient_clip_val=1.0, **kw)
-
-
-def test_masked_mse_ignores_padding():
-    b = padded_batch()
-    pred = b["vertices"] + 0.1
-    ref = masked_mse(pred, b["vertices"], b["vertex_mask"], b["frame_mask"])
-    assert ref.item() == pytest.approx(0.01, rel=1e-5)  # 0.1^2 per coordinate on valid pairs
-    junk = pred.clone()
-    junk[~b["vertex_mask"][:, None, :].expand(junk.shape[:3])] = 1e3  # padded vertices
-    junk[~b["frame_mask"]] = -1e3  # padded frames
-    assert masked_mse(junk, b["vertices"], b["vertex_mask"], b["frame_mask"]).item() == pytest.approx(ref.item())
 
 
 def test_training_step_on_padded_batch_is_finite():
@@ -198,6 +187,8 @@ def test_model_configs_instantiate(option, tmp_path):
     assert isinstance(m, VAELitModule) and isinstance(m.net, DyMeshVAEFlex)
     assert m.kl_weight == 1e-6 and m.optimizer_factory.keywords["lr"] > 0
     assert m.scheduler_factory.keywords["total_steps"] is None
+    # issue 9 defaults: conference loss convention and the 512-token floor
+    assert (m.rec_loss, m.kl_reduction, m.net.min_tokens) == ("l2", "mean", 512)
     if option == "vae":
         assert (m.net.width, len(m.net.dec), m.net.latent_dim) == (256, 8, 32)
         assert m.optimizer_factory.keywords["lr"] == 2e-4 and m.ema.decay == 0.999
