@@ -22,12 +22,23 @@ import math
 
 import torch
 
+from data_prep.schema import CHUNK_FRAMES
 
-def num_chunks_for(num_frames: int, L_S: int = 16) -> int:
+CHUNK_STRIDE = 16  # L_S: frames a chunk adds (paper)
+CHUNK_SIZE = 24  # L_C: frames a chunk spans, L_O = L_C - L_S overlapping the previous one
+
+# The chunk contract, checked here once: a shard's chunk (its num_chunks, the loader's
+# T = CHUNK_FRAMES x num_chunks, the curriculum's chunk counts) is the model's chunk stride.
+if CHUNK_FRAMES != CHUNK_STRIDE:
+    raise ImportError(f"chunk contract broken: data_prep.schema.CHUNK_FRAMES={CHUNK_FRAMES} but "
+                      f"amm_lightning.models.chunking.CHUNK_STRIDE={CHUNK_STRIDE}; they must be equal")
+
+
+def num_chunks_for(num_frames: int, L_S: int = CHUNK_STRIDE) -> int:
     return max(1, math.ceil(num_frames / L_S))
 
 
-def split_chunks(traj: torch.Tensor, L_S: int = 16, L_C: int = 24) -> torch.Tensor:
+def split_chunks(traj: torch.Tensor, L_S: int = CHUNK_STRIDE, L_C: int = CHUNK_SIZE) -> torch.Tensor:
     """(B, T, N, D) -> (B, C, L_C, N, D), C = ceil(T / L_S). T is zero-padded at the end
     to C * L_S frames first (padded frames are masked out of the loss by the caller)."""
     B, T, N, D = traj.shape
@@ -41,14 +52,14 @@ def split_chunks(traj: torch.Tensor, L_S: int = 16, L_C: int = 24) -> torch.Tens
     return chunks.permute(0, 1, 4, 2, 3).contiguous()  # (B, C, L_C, N, D)
 
 
-def tdgw_weights(L_O: int = 8, device=None, dtype=torch.float32) -> torch.Tensor:
+def tdgw_weights(L_O: int = CHUNK_SIZE - CHUNK_STRIDE, device=None, dtype=torch.float32) -> torch.Tensor:
     """W(t) = (t + 1) / (L_O + 1), t = 0..L_O-1 (weight of the succeeding chunk)."""
     t = torch.arange(L_O, device=device, dtype=dtype)
     return (t + 1) / (L_O + 1)
 
 
 def tdgw_blend(chunks: torch.Tensor, num_frames: int | None = None, tdgw: bool = True,
-               L_S: int = 16) -> torch.Tensor:
+               L_S: int = CHUNK_STRIDE) -> torch.Tensor:
     """(B, C, L_C, N, D) -> (B, T, N, D). Exact inverse of ``split_chunks`` when the
     chunks agree on their overlaps (blend is computed as a + W (b - a))."""
     B, C, L_C, N, D = chunks.shape

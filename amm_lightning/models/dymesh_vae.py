@@ -27,7 +27,8 @@ from torch.utils.checkpoint import checkpoint
 
 from ..geometry import vertex_normals
 from .attention import norm_linear
-from .chunking import blend_holistic, num_chunks_for, split_chunks, split_holistic, tdgw_blend
+from .chunking import (CHUNK_SIZE, CHUNK_STRIDE, blend_holistic, num_chunks_for, split_chunks, split_holistic,
+                       tdgw_blend)
 from .embedding import PointEmbed, VertexEmbed
 from .fps import farthest_point_sampling
 from .hop_bands import HopBands, hop_bands
@@ -89,8 +90,8 @@ class DyMeshVAEFlex(nn.Module):
         v0_bands: int = 8,
         traj_bands: int = 10,
         chunking: str = "chunk",
-        chunk_size: int = 24,
-        chunk_stride: int = 16,
+        chunk_size: int = CHUNK_SIZE,
+        chunk_stride: int = CHUNK_STRIDE,
         holistic_frames: int = 64,
         tdgw: bool = True,
         normal_mode: str = "enc2",

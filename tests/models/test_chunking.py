@@ -60,3 +60,18 @@ def test_holistic_round_trip():
     ch = split_holistic(traj, 64)
     assert ch.shape == (2, 1, 64, 5, 3)
     assert torch.equal(blend_holistic(ch, 48), traj)
+
+
+def test_model_chunks_are_shard_chunks(real_meshes):
+    """The chunk contract: the loader's T = 16 x num_chunks is the model's chunk count."""
+    from data_prep.schema import CHUNK_FRAMES
+
+    from amm_lightning.models.chunking import CHUNK_STRIDE
+    from amm_lightning.models.dymesh_vae import DyMeshVAEFlex
+
+    from model_helpers import make_batch
+
+    net = DyMeshVAEFlex("tiny")
+    assert net.L_S == CHUNK_STRIDE == CHUNK_FRAMES
+    batch = make_batch([real_meshes["greenman"]], T=48)
+    assert net.num_chunks(batch["vertices"].shape[1]) == int(batch["num_chunks"][0]) == 3
