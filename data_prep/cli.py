@@ -10,6 +10,8 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
+from typing import Callable, TextIO
 
 from data_prep.lock import OutputBusy
 from data_prep.process import DISPLACEMENT_MODES, PrepConfig
@@ -110,7 +112,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lock-timeout", type=float, default=None, metavar="SECONDS",
                    help="when another run uses --out, wait at most this long, then exit 3 "
                         "(0: do not wait; default: wait until it is done)")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar / summary table")
+    p.add_argument("--progress-every", type=int, default=50, metavar="N",
+                   help="when stdout is not a terminal (a log file), print a progress line "
+                        "every N staged sources (default %(default)s) ...")
+    p.add_argument("--progress-seconds", type=float, default=30.0, metavar="S",
+                   help="... or every S seconds, whichever comes first (default %(default)s)")
+    p.add_argument("-q", "--quiet", action="store_true",
+                   help="no progress bar or lines, no summary table")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     return p
 
@@ -150,16 +158,19 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"amm-prep: error: {e}", file=sys.stderr)
         return 2
+    report = progress_reporter(args)
     try:
         summary = prepare(
             args.inputs, args.out, jobs=args.jobs, captions=args.captions,
-            progress=not args.quiet and sys.stderr.isatty(), task_index=args.task_index,
-            num_tasks=args.num_tasks, force=args.force,
+            task_index=args.task_index, num_tasks=args.num_tasks, force=args.force,
             sources=synthetic_sources(args.synthetic, args.synthetic_seed) if args.synthetic else None,
-            lock_timeout=args.lock_timeout, log=_log, **options)
+            on_progress=report, lock_timeout=args.lock_timeout, log=_log, **options)
     except OutputBusy as e:
         print(f"amm-prep: error: {e}", file=sys.stderr)
         return 3
+    finally:
+        if report is not None:
+            report.close()
     if args.json:
         print(json.dumps(summary, indent=1))
     elif not args.quiet:
@@ -187,3 +198,98 @@ def print_summary(summary: dict) -> None:
             print(f"  {e['source']}{clip}: {e['reason']}", file=out)
     if "seconds" in summary:
         print(f"done in {summary['seconds']:.1f} s -> {summary['out_dir']}", file=out)
+
+
+# --------------------------------------------------------------------------- progress
+
+def progress_reporter(args) -> "BarReport | LineReport | None":
+    """A bar on a terminal, plain lines in a log file (Slurm), nothing with -q."""
+    if args.quiet:
+        return None
+    if sys.stdout.isatty():
+        return BarReport()
+    return LineReport(every=args.progress_every, seconds=args.progress_seconds)
+
+
+def _stats(p) -> str:
+    return f"accepted {p.accepted}  rejected {p.rejected}  windows {p.windows}"
+
+
+class BarReport:
+    """rich progress bar, one per phase (staging sources, writing subsets)."""
+
+    def __init__(self):
+        self.bar = self.task = self.phase = None
+
+    def __call__(self, p) -> None:
+        if p.phase != self.phase:
+            self.close()
+            from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
+                                       TimeElapsedColumn, TimeRemainingColumn)
+
+            self.phase = p.phase
+            label = "prep" if p.phase == "stage" else "write"
+            self.bar = Progress(TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(),
+                                TextColumn("{task.fields[stats]}"), TimeElapsedColumn(),
+                                TimeRemainingColumn(), transient=False)
+            self.bar.start()
+            self.task = self.bar.add_task(label, total=max(p.total, 1), completed=p.done, stats="")
+        stats = _stats(p) if p.phase == "stage" else p.item
+        self.bar.update(self.task, completed=p.done, stats=stats)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+            self.bar = None
+
+
+class LineReport:
+    """Plain progress lines for a log file: when a phase starts, then every `every`
+    staged sources or `seconds` seconds (whichever first), after every subset
+    written, and when staging ends."""
+
+    def __init__(self, every: int = 50, seconds: float = 30.0, out: TextIO | None = None,
+                 clock: Callable[[], float] = time.monotonic):
+        self.every, self.seconds = max(1, int(every)), float(seconds)
+        self.out, self.clock = out, clock
+        self.phase = None
+
+    def _print(self, text: str) -> None:
+        print(f"amm-prep: {text}", file=self.out or sys.stdout, flush=True)
+
+    def __call__(self, p) -> None:
+        now = self.clock()
+        if p.phase != self.phase:
+            self.phase, self.t0, self.done0 = p.phase, now, p.done
+            self.last_t, self.last_done = now, p.done
+            if p.phase == "stage":
+                self._print(f"staging {p.total} sources ({p.done} finished before)")
+            else:
+                self._print(f"writing {p.total} samples")
+            return
+        if p.phase == "stage" and p.done < p.total and p.done - self.last_done < self.every \
+                and now - self.last_t < self.seconds:
+            return
+        self.last_t, self.last_done = now, p.done
+        elapsed = now - self.t0
+        pct = 100 * p.done // max(p.total, 1)
+        if p.phase == "stage":
+            rate = (p.done - self.done0) / elapsed if elapsed > 0 else 0.0
+            eta = f", eta {_duration((p.total - p.done) / rate)}" if rate > 0 and p.done < p.total else ""
+            self._print(f"staged {p.done}/{p.total} sources ({pct}%): {_stats(p)}; "
+                        f"{rate:.2f} sources/s, {_duration(elapsed)}{eta}")
+        else:
+            self._print(f"wrote {p.item}: {p.done}/{p.total} samples ({pct}%), "
+                        f"{_duration(elapsed)}")
+
+    def close(self) -> None:
+        pass
+
+
+def _duration(seconds: float) -> str:
+    seconds = int(round(seconds))
+    if seconds < 60:
+        return f"{seconds}s"
+    if seconds < 3600:
+        return f"{seconds // 60}m{seconds % 60:02d}s"
+    return f"{seconds // 3600}h{seconds // 60 % 60:02d}m"

@@ -389,7 +389,8 @@ def _read_span(path: Path, span: list[int]) -> np.ndarray:
 
 
 def assemble(out_dir: Path, records: list[dict], cfg: PrepConfig, captions: CaptionIndex,
-             rejected_inputs: list[dict]) -> dict:
+             rejected_inputs: list[dict],
+             on_progress: Callable[[Progress], None] = lambda p: None) -> dict:
     """Write every subset's shards and manifest from the staged records.
 
     Pass 1 decides, in sorted source order, which sample goes to which subset (and
@@ -434,6 +435,8 @@ def assemble(out_dir: Path, records: list[dict], cfg: PrepConfig, captions: Capt
                 members[t].append((ri, si))
 
     manifests, writers = {}, []
+    state = Progress("assemble", 0, sum(len(m) for m in members.values()))
+    on_progress(state)
     for name in subsets:
         writer = SubsetWriter(out_dir, name, cfg.shard_max_samples, cfg.shard_max_bytes)
         refs = members[name]
@@ -463,6 +466,9 @@ def assemble(out_dir: Path, records: list[dict], cfg: PrepConfig, captions: Capt
             writer.write(sample, meta)
         manifests[name] = writer.close(prep_config, rejected, {"captions": captions.to_json()})
         writers.append(writer)
+        state.done += len(refs)
+        state.item = name
+        on_progress(state)
     for writer in writers:  # only now, so a failed run replaces no subset at all
         writer.publish()
     split_table = {i: split_of[i] for i in sorted(split_of)}
@@ -482,11 +488,24 @@ def assemble(out_dir: Path, records: list[dict], cfg: PrepConfig, captions: Capt
 
 # --------------------------------------------------------------------------- entry point
 
+@dataclass
+class Progress:
+    """What prepare() reports to its on_progress callback: once when a phase starts
+    and after every source staged ("stage") or subset written ("assemble")."""
+
+    phase: str  # "stage" | "assemble"
+    done: int  # stage: sources finished (cached ones included); assemble: samples written
+    total: int
+    accepted: int = 0  # stage: sources with samples so far
+    rejected: int = 0
+    windows: int = 0
+    item: str = ""  # the source or subset just finished ("" at the start of the phase)
+
 def prepare(inputs: Iterable[str | Path] = (), out_dir: str | Path = "data/shards", *,
-            jobs: int = 1, captions: Iterable[str | Path] = (), progress: bool = False,
+            jobs: int = 1, captions: Iterable[str | Path] = (),
             task_index: int | None = None, num_tasks: int | None = None,
             sources: list[SourceSpec] | None = None, force: bool = False,
-            on_record: Callable[[dict], None] | None = None,
+            on_progress: Callable[[Progress], None] | None = None,
             lock_timeout: float | None = None, log: Callable[[str], None] | None = None,
             **options) -> dict:
     """Prepare shards from raw inputs (files, folders, globs) into out_dir.
@@ -496,7 +515,8 @@ def prepare(inputs: Iterable[str | Path] = (), out_dir: str | Path = "data/shard
     without them assembles). `sources` adds pre-built SourceSpecs (synthetic clips).
     The run holds out_dir's lock (data_prep.lock; exclusive, shared for a slice) and
     waits for another run that holds it, at most lock_timeout seconds (None: as long
-    as it takes), then raises OutputBusy. `log` receives status lines (the lock).
+    as it takes), then raises OutputBusy. `log` receives status lines (the lock),
+    on_progress a Progress per staged source and per written subset.
     Returns the summary dict (also written to out_dir/prep_summary.json).
     """
     t_start = time.perf_counter()
@@ -508,12 +528,12 @@ def prepare(inputs: Iterable[str | Path] = (), out_dir: str | Path = "data/shard
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     with output_lock(out_dir, exclusive=task_index is None, timeout=lock_timeout, log=log):
-        return _prepare_locked(inputs, out_dir, cfg, jobs, captions, progress, task_index,
-                               num_tasks, sources, force, on_record, t_start)
+        return _prepare_locked(inputs, out_dir, cfg, jobs, captions, task_index, num_tasks,
+                               sources, force, on_progress or (lambda p: None), t_start)
 
 
-def _prepare_locked(inputs, out_dir: Path, cfg: PrepConfig, jobs, captions, progress,
-                    task_index, num_tasks, sources, force, on_record, t_start) -> dict:
+def _prepare_locked(inputs, out_dir: Path, cfg: PrepConfig, jobs, captions, task_index,
+                    num_tasks, sources, force, on_progress, t_start) -> dict:
     cache_dir = out_dir / CACHE_DIR
     cache_dir.mkdir(parents=True, exist_ok=True)
 
@@ -534,23 +554,23 @@ def _prepare_locked(inputs, out_dir: Path, cfg: PrepConfig, jobs, captions, prog
         else:
             records[spec.source] = rec
     skipped = len(records)
-    counts = {"accepted": 0, "rejected": 0, "windows": 0}
+    state = Progress("stage", 0, len(mine))
 
-    def note(rec: dict) -> None:
+    def note(rec: dict, report: bool = True) -> None:
         records[rec["source"]] = rec
-        if rec["samples"]:
-            counts["accepted"] += 1
-        else:
-            counts["rejected"] += 1
-        counts["windows"] += len(rec["samples"])
-        if on_record:
-            on_record(rec)
+        state.done += 1
+        state.accepted += bool(rec["samples"])
+        state.rejected += not rec["samples"]
+        state.windows += len(rec["samples"])
+        state.item = rec["source"]
+        if report:
+            on_progress(state)
 
     for rec in list(records.values()):
-        counts["accepted" if rec["samples"] else "rejected"] += 1
-        counts["windows"] += len(rec["samples"])
-    tasks = [(spec, cfg, str(cache_dir)) for spec in todo]
-    _run_stage(tasks, jobs, progress, note, counts, skipped)
+        note(rec, report=False)
+    state.item = ""
+    _run_stage([(spec, cfg, str(cache_dir)) for spec in todo], jobs, note,
+               started=lambda: on_progress(state))
 
     stage_seconds = time.perf_counter() - t_start
     summary: dict = {
@@ -566,7 +586,8 @@ def _prepare_locked(inputs, out_dir: Path, cfg: PrepConfig, jobs, captions, prog
         summary["task"] = [int(task_index), int(num_tasks or 1)]
         summary["rejected"] = rejected_inputs + [e for r in records.values() for e in r["rejected"]]
         return summary
-    summary.update(assemble(out_dir, list(records.values()), cfg, caption_index, rejected_inputs))
+    summary.update(assemble(out_dir, list(records.values()), cfg, caption_index, rejected_inputs,
+                            on_progress))
     summary["seconds"] = round(time.perf_counter() - t_start, 3)
     summary["samples_written"] = sum(summary["subsets"].values())
     summary["bytes_out"] = sum(p.stat().st_size for p in out_dir.glob("DM_*/*.tar"))
@@ -574,42 +595,25 @@ def _prepare_locked(inputs, out_dir: Path, cfg: PrepConfig, jobs, captions, prog
     return summary
 
 
-def _run_stage(tasks, jobs: int, progress: bool, note, counts: dict, skipped: int) -> None:
+def _run_stage(tasks, jobs: int, note, started) -> None:
+    """Stage every task (in a pool for jobs > 1), calling started() once the pool
+    exists and note(record) as each task ends."""
     jobs = max(1, int(jobs))
     pool = None
     if jobs > 1 and len(tasks) > 1:
         import multiprocessing as mp
 
-        # the pool is forked before any progress-bar thread exists
+        # forked before the first progress report, so before any progress-bar thread
         method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
         pool = mp.get_context(method).Pool(min(jobs, len(tasks)))
         results = pool.imap_unordered(_stage_task, tasks, chunksize=1)
     else:
         results = map(_stage_task, tasks)
-    bar = None
     try:
-        if progress:
-            from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
-                                       TimeElapsedColumn, TimeRemainingColumn)
-
-            bar = Progress(TextColumn("[bold]prep"), BarColumn(), MofNCompleteColumn(),
-                           TextColumn("{task.fields[stats]}"), TimeElapsedColumn(),
-                           TimeRemainingColumn(), transient=False)
-            bar.start()
-            task = bar.add_task("prep", total=len(tasks) + skipped, completed=skipped,
-                                stats=_stats_text(counts))
+        started()
         for rec in results:
             note(rec)
-            if bar is not None:
-                bar.update(task, advance=1, stats=_stats_text(counts))
     finally:
-        if bar is not None:
-            bar.stop()
         if pool is not None:
             pool.close()
             pool.join()
-
-
-def _stats_text(counts: dict) -> str:
-    return (f"accepted {counts['accepted']}  rejected {counts['rejected']}  "
-            f"windows {counts['windows']}")

@@ -354,9 +354,16 @@ def main(argv=None) -> int:
             path.parent.mkdir(parents=True, exist_ok=True)
             np.savez(path, vertices=m.vertices, faces=m.faces, fps=m.fps, caption=m.caption,
                      clip=m.clip, licence=m.licence)
-    summary = prepare_synthetic(args.out, args.clips, args.seed, jobs=args.jobs,
-                                reverse=args.reverse, progress=not args.quiet and sys.stderr.isatty(),
-                                vertex_dtype="float16" if args.float16 else "float32")
+    from data_prep.cli import BarReport
+
+    report = BarReport() if not args.quiet and sys.stdout.isatty() else None
+    try:
+        summary = prepare_synthetic(args.out, args.clips, args.seed, jobs=args.jobs,
+                                    reverse=args.reverse, on_progress=report,
+                                    vertex_dtype="float16" if args.float16 else "float32")
+    finally:
+        if report is not None:
+            report.close()
     if not args.quiet:
         from data_prep.cli import print_summary
 
