@@ -84,6 +84,14 @@ def contact_sheet(frames: np.ndarray, max_frames: int = 8, columns: int = 4) -> 
     return sheet
 
 
+def video_tensor(frames: np.ndarray):
+    """(T, H, W, 3) uint8 -> torch uint8 (1, T, 3, H, W): the layout of TensorBoard's
+    SummaryWriter.add_video and of wandb.Video."""
+    import torch
+
+    return torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2)[None]
+
+
 def _atomic_target(path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     return path.with_name(path.stem + ".tmp" + path.suffix)

@@ -77,3 +77,12 @@ def test_mp4_without_encoder_is_a_clear_error(tmp_path):
         frames = np.zeros((2, 8, 8, 3), np.uint8)
         (mp4, _) = write_preview(tmp_path / "p.mp4", frames)
         assert mp4.stat().st_size > 0
+
+
+def test_video_tensor_layout_for_loggers():
+    from amm_lightning.render import video_tensor
+
+    frames = np.random.default_rng(0).integers(0, 255, (4, 6, 5, 3), dtype=np.uint8)
+    v = video_tensor(frames)
+    assert tuple(v.shape) == (1, 4, 3, 6, 5)
+    assert int(v[0, 2, 1, 3, 4]) == int(frames[2, 3, 4, 1])
