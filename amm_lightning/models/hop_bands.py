@@ -9,7 +9,7 @@ Computed by a truncated multi-source BFS in vectorised numpy: sources are proces
 blocks of S, the (source, vertex) pairs of one BFS level are expanded through the CSR
 graph at once, and a dense (S, M) int8 distance scratch (S * M <= 4M cells, cache
 friendly) marks what was reached. Work is O(pairs x degree), memory O(M x reach)
-(50K-vertex grid: ~4 s, vs ~70 s for the earlier sparse-matrix-product BFS).
+(50K-vertex grid: ~4 s).
 The graph is the FLATTENED batch graph (index b*N + i); padding slots have no edges,
 so their only band-0 neighbour is themselves. Caching per topology and the attention
 layout built from the bands live in topology.py.
