@@ -124,6 +124,13 @@ class DyMeshVAEFlex(nn.Module):
             raise ValueError(f"chunking must be 'chunk' or 'holistic', got {chunking!r}")
         if neighbourhood not in ("plta", "one_ring", "none"):
             raise ValueError(f"neighbourhood must be 'plta', 'one_ring' or 'none', got {neighbourhood!r}")
+        for k in ("width", "num_heads", "plta_heads", "dec_blocks"):
+            if not isinstance(size[k], int) or isinstance(size[k], bool) or size[k] < (0 if k == "dec_blocks" else 1):
+                raise ValueError(f"{k} must be a positive integer, got {size[k]!r}")
+        for k in ("num_heads", "plta_heads"):  # every head gets width / heads channels
+            if size["width"] % size[k]:
+                raise ValueError(f"width={size['width']} is not divisible by {k}={size[k]} (preset {preset!r}; "
+                                 f"set width and {k} so that width % {k} == 0)")
         C = self.width = size["width"]
         self.latent_dim, self.chunking, self.tdgw = latent_dim, chunking, tdgw
         self.L_S, self.L_C = (chunk_stride, chunk_size) if chunking == "chunk" else (holistic_frames, holistic_frames)

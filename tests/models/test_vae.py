@@ -293,3 +293,15 @@ def test_token_floor(real_meshes):
     assert out.token_mask.sum(1).tolist() == [8, 16]
     with pytest.raises(ValueError, match="min_tokens"):
         DyMeshVAEFlex("tiny", min_tokens=-1)
+
+
+@pytest.mark.parametrize("kw, msg", [
+    (dict(width=30), "width=30 is not divisible by num_heads=8"),  # paper preset: 8 heads
+    (dict(preset="tiny", num_heads=3), "width=32 is not divisible by num_heads=3"),
+    (dict(preset="tiny", plta_heads=5), "width=32 is not divisible by plta_heads=5"),
+    (dict(preset="tiny", num_heads=0), "num_heads must be a positive integer"),
+])
+def test_width_heads_mismatch_is_a_build_error(kw, msg):
+    """Issue 10: caught when the network is built, naming the keywords (not deep in a view)."""
+    with pytest.raises(ValueError, match=msg):
+        DyMeshVAEFlex(**kw)
