@@ -2,10 +2,14 @@
 
 Trainer settings it relies on (conf/trainer/default.yaml has them):
 
-- ``reload_dataloaders_every_n_epochs=1``: ``train_dataloader`` is rebuilt each epoch and
+- ``reload_dataloaders_every_n_epochs=1``: ``train_dataloader`` is requested each epoch and
   picks the curriculum stage from ``trainer.global_step``; an "epoch" is
   ``min(epoch_steps, steps left in the stage)`` optimizer steps, so it never crosses a
   stage boundary, and a resumed run lands in the stage its global step belongs to.
+  Within a stage the same DataLoader (persistent workers) and the same endless stream are
+  returned every epoch: the stream continues where the last epoch stopped instead of
+  restarting at the top of a shard. A new stage (or a new rank layout) builds a new one.
+  With ``trainer.overfit_batches`` the stream is fixed: every epoch the same batches.
 - ``use_distributed_sampler=False``: the streams split shards over ranks themselves.
 - ``max_epochs=-1`` with ``max_steps`` = the curriculum's total steps (sum of ``steps``).
 - validation metrics logged with ``on_epoch=True`` (ranks may get different numbers of
@@ -27,7 +31,7 @@ from torch.utils.data import DataLoader
 
 from amm_lightning.data.curriculum import Stage, StagePosition, parse_stages, stage_at, total_steps
 from amm_lightning.data.pipeline import MeshStream, StreamSpec
-from amm_lightning.data.sources import resolve_shards
+from amm_lightning.data.sources import manifest_sample_counts, resolve_shards
 
 # sqrt(2)-spaced edges: on the demo data a batch pads 6-10% of its vertex slots, where
 # octave edges (512/1024/...) padded 23-30% (bench/loader_bench.py)
@@ -42,6 +46,20 @@ def _plain(x: Any) -> Any:
     return OmegaConf.to_container(x, resolve=True) if OmegaConf.is_config(x) else x
 
 
+class ContinuingLoader(DataLoader):
+    """DataLoader for the persistent training stream. Lightning asks for ``iter()`` twice at
+    the start of every epoch after the first (FitLoop.setup_data, then
+    TrainingEpochLoop.on_run_start); with persistent workers the second call would reset
+    the workers and throw away the batches they had already prefetched from the endless
+    stream. A repeated request before any batch was taken returns the running iterator."""
+
+    def __iter__(self):
+        it = getattr(self, "_iterator", None)
+        if self.persistent_workers and self.num_workers > 0 and it is not None and it._num_yielded == 0:
+            return it
+        return super().__iter__()
+
+
 class MeshDataModule(pl.LightningDataModule):
     """Args:
         data_dir: root of the subset folders; subset names in shard specs resolve under it
@@ -54,8 +72,11 @@ class MeshDataModule(pl.LightningDataModule):
             bounds padded vertex slots x chunks x batch size; with both, both apply.
         steps_per_stage: default ``steps`` for stages without one (null: open-ended,
             allowed for the last stage only).
-        epoch_steps: optimizer steps per training epoch (loader rebuild interval).
-        shuffle_buffer: decoded samples held per worker for shuffling.
+        epoch_steps: optimizer steps per training epoch (how often the stage is checked).
+        shuffle_buffer: decoded samples held per worker for shuffling. Memory per worker
+            is about shuffle_buffer x (12 T N bytes of vertices + 12 N of normals), plus the
+            faces, edges and incidence of the distinct meshes in it (~200 N bytes each): ~0.8 MB per
+            4096-vertex 16-frame sample, ~6.4 MB per 8192-vertex 64-frame one.
         val / test: shard specs used for every stage (else each stage's own; test falls
             back to the last stage's).
         val_batch_size / val_max_tokens: evaluation batching (default: the stage's).
@@ -66,7 +87,12 @@ class MeshDataModule(pl.LightningDataModule):
         compute_normals: put frame-0 vertex normals in the batch (else no "normals" key).
         topology_cache: per-worker LRU size of per-mesh edge lists (windows of one clip
             share faces); 0 disables.
-        seed: base seed; streams are seeded by (seed, stage, epoch, rank, worker).
+        hop_bands_l_hop: compute PLTA hop bands for this ``l_hop`` in the loader workers and
+            put them in the batch as ``hop`` (the model's ``hop=``), so the training step
+            does not wait on a new mesh's BFS; null: off (the model computes/caches them).
+            Must equal the model's ``l_hop``.
+        seed: base seed; training streams are seeded by (seed, stage, the global step and
+            epoch at which they were built, rank, worker).
         rank / world_size: override the trainer's (tests, tools).
     """
 
@@ -81,7 +107,7 @@ class MeshDataModule(pl.LightningDataModule):
         epoch_steps: int = 1000,
         num_workers: int = 2,
         val_num_workers: int | None = None,
-        shuffle_buffer: int = 64,
+        shuffle_buffer: int = 256,
         val: Any = None,
         test: Any = None,
         val_batch_size: int | None = None,
@@ -92,6 +118,7 @@ class MeshDataModule(pl.LightningDataModule):
         topology_cache: int = 64,
         pin_memory: bool = False,
         prefetch_factor: int | None = 2,
+        hop_bands_l_hop: int | None = None,
         seed: int = 0,
         rank: int | None = None,
         world_size: int | None = None,
@@ -117,18 +144,27 @@ class MeshDataModule(pl.LightningDataModule):
         self.topology_cache = int(topology_cache)
         self.pin_memory = bool(pin_memory)
         self.prefetch_factor = prefetch_factor
+        self.hop_bands_l_hop = None if hop_bands_l_hop is None else int(hop_bands_l_hop)
         self.seed = int(seed)
         self._rank = rank
         self._world_size = world_size
         self._urls: dict[str, list[str]] = {}
+        self._counts: dict[str, dict[str, int]] = {}
         self.train_stage_index: int | None = None  # stage of the stream last built
+        self._train_loader: DataLoader | None = None
+        self._train_loader_key: tuple | None = None
 
     # ---- resolution ---------------------------------------------------------------
     def _resolve(self, spec: Any) -> list[str]:
         key = repr(spec)
         if key not in self._urls:
             self._urls[key] = resolve_shards(spec, self.data_dir)
+            self._counts[key] = manifest_sample_counts(self._urls[key])
         return self._urls[key]
+
+    def _expected(self, spec: Any) -> dict[str, int]:
+        self._resolve(spec)
+        return self._counts[repr(spec)]
 
     def _eval_spec(self, split: str, stage: Stage) -> Any:
         if split == "val":
@@ -171,6 +207,11 @@ class MeshDataModule(pl.LightningDataModule):
             return 0, 0, 1
         return int(trainer.global_step), int(trainer.current_epoch), int(trainer.accumulate_grad_batches)
 
+    def _overfit(self) -> bool:
+        """trainer.overfit_batches > 0 (debug=overfit): the training batches must repeat."""
+        trainer = self._trainer_or_none()
+        return bool(trainer is not None and (getattr(trainer, "overfit_batches", 0) or 0) > 0)
+
     def stage_position(self, global_step: int | None = None) -> StagePosition:
         return stage_at(self.stages, self._progress()[0] if global_step is None else global_step)
 
@@ -179,20 +220,31 @@ class MeshDataModule(pl.LightningDataModule):
         return total_steps(self.stages)
 
     # ---- streams ------------------------------------------------------------------
-    def train_stream(self, global_step: int, epoch: int = 0, accumulate: int = 1,
-                     rank: int | None = None, world_size: int | None = None) -> MeshStream:
+    def _epoch_batches(self, global_step: int, accumulate: int) -> int:
         pos = stage_at(self.stages, global_step)
         left = pos.steps_left(global_step)
         steps = self.epoch_steps if not left else min(self.epoch_steps, left)
+        return steps * accumulate
+
+    def train_stream(self, global_step: int, epoch: int = 0, accumulate: int = 1,
+                     rank: int | None = None, world_size: int | None = None) -> MeshStream:
+        """The endless training stream of the stage that owns ``global_step``; its length
+        (one epoch) is ``min(epoch_steps, steps left in the stage) x accumulate`` batches.
+        Under ``trainer.overfit_batches`` it is fixed (seeded independently of step and
+        epoch, the same batches every epoch)."""
+        pos = stage_at(self.stages, global_step)
+        fixed = self._overfit()
         r, w = self._rank_world() if rank is None else (rank, world_size or 1)
         st = pos.stage
         return MeshStream(StreamSpec(
             urls=self._resolve(st.train), frames=st.frames, vertex_buckets=self.vertex_buckets,
             batch_size=st.batch_size, max_tokens=st.max_tokens, train=True,
-            num_batches=steps * accumulate, shuffle_buffer=self.shuffle_buffer, seed=self.seed,
-            stage_index=pos.index, epoch=epoch, rank=r, world_size=w,
-            min_frames=self.min_frames, max_vertices=self.max_vertices,
+            num_batches=self._epoch_batches(global_step, accumulate), shuffle_buffer=self.shuffle_buffer,
+            seed=self.seed, stage_index=pos.index, epoch=0 if fixed else epoch,
+            start_step=0 if fixed else global_step, fixed=fixed, stage_name=st.name,
+            rank=r, world_size=w, min_frames=self.min_frames, max_vertices=self.max_vertices,
             compute_normals=self.compute_normals, topology_cache=self.topology_cache,
+            expected_samples=self._expected(st.train), hop_bands_l_hop=self.hop_bands_l_hop,
         ))
 
     def eval_stream(self, split: str, stage_index: int | None = None, rank: int | None = None,
@@ -213,23 +265,50 @@ class MeshDataModule(pl.LightningDataModule):
             train=False, seed=self.seed, stage_index=stage_index, rank=r, world_size=w,
             min_frames=self.min_frames, max_vertices=self.max_vertices,
             compute_normals=self.compute_normals, topology_cache=self.topology_cache,
+            stage_name=st.name, expected_samples=self._expected(spec),
+            hop_bands_l_hop=self.hop_bands_l_hop,
         ))
 
-    def loader(self, stream: MeshStream, num_workers: int) -> DataLoader:
+    def loader(self, stream: MeshStream, num_workers: int, persistent: bool = False) -> DataLoader:
         # batching happens inside the stream (bucketing), hence batch_size=None. A plain
         # DataLoader (not wds.WebLoader, which wraps one in a pipeline) keeps len() and
-        # Lightning's DataLoader handling intact.
-        return DataLoader(
+        # Lightning's DataLoader handling intact. persistent: workers (and with them the
+        # endless training stream inside each) live from one epoch to the next.
+        cls = ContinuingLoader if persistent else DataLoader
+        return cls(
             stream, batch_size=None, num_workers=num_workers, pin_memory=self.pin_memory,
-            persistent_workers=False,
+            persistent_workers=persistent and num_workers > 0,
             prefetch_factor=self.prefetch_factor if num_workers > 0 else None,
         )
 
     def train_dataloader(self) -> DataLoader:
         step, epoch, accumulate = self._progress()
+        pos = stage_at(self.stages, step)
+        key = (pos.index, *self._rank_world(), accumulate, self._overfit())
+        if self._train_loader is not None and key == self._train_loader_key:
+            # same stage: the same loader and stream, only this epoch's length is new (the
+            # main-process copy's length is what Lightning reads; a shorter last epoch of a
+            # stage is cut there, and the next request builds the next stage's stream)
+            self._train_loader.dataset.spec.num_batches = self._epoch_batches(step, accumulate)
+            return self._train_loader
+        self._close_train_loader()
         stream = self.train_stream(step, epoch, accumulate)
         self.train_stage_index = stream.spec.stage_index
-        return self.loader(stream, self.num_workers)
+        self._train_loader = self.loader(stream, self.num_workers, persistent=True)
+        self._train_loader_key = key
+        return self._train_loader
+
+    def _close_train_loader(self) -> None:
+        loader, self._train_loader, self._train_loader_key = self._train_loader, None, None
+        iterator = getattr(loader, "_iterator", None)
+        if iterator is not None and hasattr(iterator, "_shutdown_workers"):
+            iterator._shutdown_workers()  # the previous stage's persistent workers
+        if loader is not None:
+            loader._iterator = None
+
+    def teardown(self, stage: str | None = None) -> None:
+        if stage in (None, "fit"):
+            self._close_train_loader()
 
     def val_dataloader(self):
         stream = self.eval_stream("val")

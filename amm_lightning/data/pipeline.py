@@ -2,20 +2,30 @@
 shuffle -> bucket -> collate. Batching happens here, inside the worker, so the
 DataLoader runs with batch_size=None.
 
-Training streams resample shards forever (rank- and worker-split first when there are
-enough shards) and stop after their share of ``num_batches``; evaluation streams read
-each sample exactly once across all ranks and workers (see sources.plan_split)."""
+Training streams are endless and persistent: each (rank, worker) reads its shards in a
+freshly shuffled order pass after pass, and every ``iter()`` of the stream continues
+where the previous epoch stopped (an epoch is the next ``num_batches`` batches), so a
+short epoch never restarts at the top of a shard. Under a DataLoader with workers this
+needs ``persistent_workers=True`` and the same DataLoader every epoch (the datamodule does
+both). With ``fixed=True`` (``debug=overfit``) every epoch replays the same batches.
+Evaluation streams read each sample exactly once across all ranks and workers (see
+sources.plan_split).
+
+A training pass that yields no usable sample at all (empty shards, every sample filtered
+or rejected) raises ``StreamError`` with the counts per reason instead of spinning."""
 
 from __future__ import annotations
 
 import hashlib
+import tarfile
 import warnings
-from dataclasses import dataclass
+from collections import Counter
+from dataclasses import dataclass, field
 from typing import Iterable, Iterator, Sequence
 
 import numpy as np
+import torch
 from torch.utils.data import IterableDataset, get_worker_info
-import tarfile
 
 from webdataset.tariterators import group_by_keys
 
@@ -31,26 +41,59 @@ class BadSampleWarning(UserWarning):
     """A sample or shard was skipped because it could not be read or failed the schema."""
 
 
+class StreamError(RuntimeError):
+    """A training stream that cannot make a batch: no usable sample in its shards."""
+
+
+def sample_error_reason(exn: Exception) -> str:
+    """Short category of a schema rejection, for the per-reason counts (a ``reason``
+    attribute of the exception wins; else the schema's message wording decides)."""
+    reason = getattr(exn, "reason", None)
+    if reason:
+        return str(reason)
+    msg = str(exn)
+    if "NaN" in msg or "Inf" in msg:
+        return "non-finite vertices"
+    if "implausible" in msg or ("vertices" in msg and ("outside" in msg or "range" in msg)):
+        return "implausible vertex values"
+    if "face index" in msg:
+        return "face index out of range"
+    if "missing members" in msg:
+        return "missing members"
+    if "unreadable member" in msg:
+        return "unreadable member"
+    if "meta" in msg:
+        return "bad meta.json"
+    return "schema"
+
+
 class SkipCounter:
-    """Counts skipped samples / failed shards in one worker; ``take`` returns the count
-    since the previous take (it goes into each batch as ``batch["skipped"]``)."""
+    """Counts skipped samples / failed shards (per reason) and filtered samples in one
+    worker; ``take`` returns the skips since the previous take (each batch carries it as
+    ``batch["skipped"]``)."""
 
     def __init__(self, max_consecutive: int = 1000):
         self.total = 0
         self.pending = 0
         self.consecutive = 0
         self.max_consecutive = max_consecutive
+        self.reasons: Counter = Counter()  # skip reason -> count
+        self.filtered: Counter = Counter()  # filter -> count (not errors: not in "skipped")
 
-    def skip(self, reason: str) -> None:
+    def skip(self, message: str, reason: str = "unreadable") -> None:
         self.total += 1
         self.pending += 1
         self.consecutive += 1
-        warnings.warn(f"skipping: {reason}", BadSampleWarning, stacklevel=2)
+        self.reasons[reason] += 1
+        warnings.warn(f"skipping: {message}", BadSampleWarning, stacklevel=2)
         if self.consecutive >= self.max_consecutive:
             # every shard unreadable (wrong URL scheme, no credentials, ...) would otherwise
             # spin forever on a resampled stream
             raise RuntimeError(f"{self.consecutive} consecutive unreadable samples/shards; "
-                               f"last: {reason}")
+                               f"last: {message}")
+
+    def filter(self, reason: str) -> None:
+        self.filtered[reason] += 1
 
     def ok(self) -> None:
         self.consecutive = 0
@@ -61,7 +104,7 @@ class SkipCounter:
 
     def handler(self, exn: Exception) -> bool:
         """webdataset exception handler: count, warn, continue."""
-        self.skip(f"{type(exn).__name__}: {exn}")
+        self.skip(f"{type(exn).__name__}: {exn}", "bad tar member")
         return True
 
 
@@ -70,7 +113,7 @@ def _opened(urls: Iterable[str], counter: SkipCounter) -> Iterator[dict]:
         try:
             stream = open_url(url)
         except Exception as exn:
-            counter.skip(f"cannot open shard {url}: {type(exn).__name__}: {exn}")
+            counter.skip(f"cannot open shard {url}: {type(exn).__name__}: {exn}", "unreadable shard")
             continue
         try:
             yield {"url": url, "stream": stream}
@@ -97,13 +140,16 @@ def _tarfile_members(stream, seekable: bool) -> Iterator[tuple[str, bytes]]:
                 yield info.name, data
 
 
-def _tar_members(sources: Iterable[dict], counter: SkipCounter) -> Iterator[dict]:
+def _tar_members(sources: Iterable[dict], counter: SkipCounter, complete: dict | None = None
+                 ) -> Iterator[dict]:
     """{fname, data, __url__} per regular tar member, {} after each shard (the
     group_by_keys end-of-shard marker). Seekable uncompressed files go through
     tar_reader (direct header parsing); other streams through tarfile's stream mode,
-    which copies every member through 10 KB chunks."""
+    which copies every member through 10 KB chunks. ``complete[url]`` is set to whether
+    the shard was read to its end without error."""
     for source in sources:
         url, stream = source["url"], source["stream"]
+        ok = True
         try:
             seekable = getattr(stream, "seekable", lambda: False)() and not url.startswith("pipe:")
             if seekable and not _compressed(stream):
@@ -114,14 +160,34 @@ def _tar_members(sources: Iterable[dict], counter: SkipCounter) -> Iterator[dict
                 if not name.startswith("__"):
                     yield {"fname": name, "data": data, "__url__": url}
         except Exception as exn:  # truncated or corrupt tar: keep what was read, go on
-            counter.skip(f"shard {url}: {type(exn).__name__}: {exn}")
+            ok = False
+            counter.skip(f"shard {url}: {type(exn).__name__}: {exn}", "corrupt or truncated shard")
+        if complete is not None:
+            complete[url] = ok
         yield {}
 
 
-def raw_samples(urls: Iterable[str], counter: SkipCounter) -> Iterator[dict]:
+def shard_samples(url: str, counter: SkipCounter, expected: int | None = None) -> Iterator[dict]:
+    """Raw samples of one shard. When the shard is read to its end and its sample count
+    differs from ``expected`` (the manifest's), that is counted as one skip: a shard
+    replaced or rewritten behind the manifest's back."""
+    complete: dict[str, bool] = {}
+    n = 0
+    for raw in group_by_keys(_tar_members(_opened([url], counter), counter, complete),
+                             handler=counter.handler):
+        n += 1
+        yield raw
+    if expected is not None and complete.get(url) and n != expected:
+        counter.skip(f"shard {url} holds {n} samples, its manifest says {expected}",
+                     "shard sample count differs from manifest")
+
+
+def raw_samples(urls: Iterable[str], counter: SkipCounter,
+                expected: dict[str, int] | None = None) -> Iterator[dict]:
     """Tar member groups {__key__, __url__, member: bytes}. No decoding here: webdataset's
     default decoders include pickle, and shards may come from anywhere."""
-    return group_by_keys(_tar_members(_opened(urls, counter), counter), handler=counter.handler)
+    for url in urls:
+        yield from shard_samples(url, counter, None if expected is None else expected.get(url))
 
 
 @dataclass
@@ -138,13 +204,18 @@ class StreamSpec:
     shuffle_buffer: int = 0
     seed: int = 0
     stage_index: int = 0
-    epoch: int = 0
+    epoch: int = 0  # training: epoch at which the stream was built (part of the seed)
     rank: int = 0
     world_size: int = 1
     min_frames: int = 2
     max_vertices: int | None = None
     compute_normals: bool = True
     topology_cache: int = 64  # meshes whose edges/incidence a worker keeps (0: off)
+    start_step: int = 0  # training: global step at which the stream was built (part of the seed)
+    fixed: bool = False  # training: every epoch yields the same batches (overfit runs)
+    stage_name: str = ""  # for messages
+    expected_samples: dict[str, int] = field(default_factory=dict)  # url -> manifest sample count
+    hop_bands_l_hop: int | None = None  # put PLTA hop bands (batch["hop"]) into each batch
 
 
 class MeshStream(IterableDataset):
@@ -159,11 +230,20 @@ class MeshStream(IterableDataset):
         self.spec = spec
         self.counter: SkipCounter | None = None
         self.topologies: TopologyCache | None = None
+        self._source: Iterator[dict] | None = None  # training: the endless batch stream
+        self._source_worker: tuple[int, int] | None = None
+        self._replay: list[dict] = []  # fixed streams: the batches made so far
 
     def __len__(self) -> int:
         if self.spec.num_batches is None:
             raise TypeError("evaluation streams have no fixed length")
         return self.spec.num_batches
+
+    def __getstate__(self):
+        # what goes to a DataLoader worker: the spec, never a running generator
+        state = self.__dict__.copy()
+        state.update(counter=None, topologies=None, _source=None, _source_worker=None, _replay=[])
+        return state
 
     # ---- pieces -------------------------------------------------------------------
     def _worker(self) -> tuple[int, int]:
@@ -172,17 +252,17 @@ class MeshStream(IterableDataset):
 
     def _rng(self, worker: int) -> np.random.Generator:
         s = self.spec
-        # distinct and reproducible per (seed, stage, epoch, rank, worker)
-        return np.random.default_rng([s.seed, s.stage_index, s.epoch, s.rank, worker])
+        # distinct and reproducible per (seed, stage, build step and epoch, rank, worker)
+        return np.random.default_rng([s.seed, s.stage_index, s.start_step, s.epoch, s.rank, worker])
 
     def _shard_urls(self, worker: int, num_workers: int, rng: np.random.Generator):
+        """(url iterator, sample filter) for streams that do their own iteration
+        (evaluation here; subclasses). Training: resampled with replacement, forever."""
         s = self.spec
         urls, sample_filter = plan_split(s.urls, s.rank, s.world_size, worker, num_workers)
         if not s.train:
             return iter(urls), sample_filter
-        # training ignores the sample filter: too few shards to split means every worker
-        # resamples all of them, and distinct seeds keep the streams apart.
-        # resampled with replacement: an infinite stream, no epoch end at shard boundaries
+
         def resampled():
             while True:
                 yield urls[int(rng.integers(len(urls)))]
@@ -195,14 +275,17 @@ class MeshStream(IterableDataset):
             try:
                 sample = schema.decode_sample(raw)
             except schema.SampleError as exn:
-                counter.skip(str(exn))
+                counter.skip(str(exn), sample_error_reason(exn))
                 continue
             faces_digest = hashlib.blake2b(raw[schema.FACES_KEY], digest_size=16).digest()
             counter.ok()
             T, N, _ = sample.vertices.shape
             if s.max_vertices is not None and N > s.max_vertices:
-                continue  # a filter, not an error: the subset may hold bigger meshes
+                # a filter, not an error: the subset may hold bigger meshes
+                counter.filter(f"more than max_vertices={s.max_vertices} vertices")
+                continue
             if T < s.min_frames:
+                counter.filter(f"fewer than min_frames={s.min_frames} frames")
                 continue
             yield self._crop(sample, rng, (faces_digest, N))
 
@@ -229,46 +312,147 @@ class MeshStream(IterableDataset):
             num_chunks=schema.num_chunks(length),
         )
 
+    def _size_of(self, sample) -> tuple[int, int]:
+        """(bucketed size, chunk count) of a decoded sample."""
+        return sample.num_vertices, sample.num_chunks
+
+    def _collate(self, group: list, skipped: int) -> dict:
+        batch = collate_samples(group, skipped=skipped)
+        if self.spec.hop_bands_l_hop is not None:
+            from amm_lightning.models.hop_bands import hop_bands
+
+            B, N = batch["vertex_mask"].shape
+            # the BFS runs here, in the loader worker, not in the training step
+            batch["hop"] = hop_bands(batch["edge_index"], B * N, int(self.spec.hop_bands_l_hop))
+        return batch
+
     @staticmethod
-    def _shuffled(items: Iterable, size: int, rng: np.random.Generator) -> Iterator:
+    def _shuffled(items: Iterable, size: int, rng: np.random.Generator,
+                  initial: int | None = None) -> Iterator:
+        """Reservoir shuffle with a buffer of ``size`` items. The first item leaves once
+        ``initial`` (default size // 4) are in; the buffer then grows by one extra item per
+        item out until full, so a large buffer does not delay the first batch."""
         if size <= 1:
             yield from items
             return
+        initial = max(1, min(size, size // 4 if initial is None else initial))
+        items = iter(items)
         buf: list = []
         for item in items:
+            buf.append(item)
             if len(buf) < size:
-                buf.append(item)
+                nxt = next(items, None)
+                if nxt is not None:
+                    buf.append(nxt)
+            if len(buf) < initial:
                 continue
-            i = int(rng.integers(size))
-            yield buf[i]
-            buf[i] = item
+            i = int(rng.integers(len(buf)))
+            buf[i], buf[-1] = buf[-1], buf[i]
+            yield buf.pop()
         rng.shuffle(buf)
         yield from buf
+
+    # ---- training: endless passes over the shards --------------------------------
+    def _train_samples(self, worker: int, num_workers: int, rng: np.random.Generator,
+                       counter: SkipCounter) -> Iterator:
+        """Decoded samples of endless passes over this (rank, worker)'s shards, each pass
+        in a new random shard order. With fewer shards than (rank, worker) slots every slot
+        reads all shards and keeps a disjoint share of the samples (by their position in
+        the shard list, whatever the order). A pass without a usable sample widens to all
+        shards of the stream once (this slot's share may just be empty); a pass over all
+        of them without one raises StreamError."""
+        s = self.spec
+        urls, sample_filter = plan_split(s.urls, s.rank, s.world_size, worker, num_workers)
+        widened = False
+        while True:
+            before_skips, before_filters = Counter(counter.reasons), Counter(counter.filtered)
+            read = usable = empty = 0
+            for i in rng.permutation(len(urls)):
+                url = urls[int(i)]
+                n_in_shard = 0
+                raws = shard_samples(url, counter, s.expected_samples.get(url))
+                if sample_filter is not None:
+                    k, n = sample_filter
+                    raws = (r for j, r in enumerate(raws) if (j + int(i)) % n == k)
+                for raw in raws:
+                    n_in_shard += 1
+                    read += 1
+                    for sample in self._decoded((raw,), rng, counter):
+                        usable += 1
+                        yield sample
+                empty += n_in_shard == 0
+            if usable:
+                continue
+            if not widened and (sample_filter is not None or len(urls) < len(s.urls)):
+                widened = True
+                warnings.warn(f"training stream of stage {s.stage_name!r} (rank {s.rank}, worker {worker}): "
+                              f"no usable sample in its share of the shards; reading all {len(s.urls)} "
+                              f"shards instead", BadSampleWarning)
+                urls, sample_filter = list(s.urls), None
+                continue
+            raise StreamError(self._nothing_usable(
+                urls, read, empty, counter.reasons - before_skips, counter.filtered - before_filters))
+
+    def _nothing_usable(self, urls: list[str], read: int, empty: int, skips: Counter,
+                        filters: Counter) -> str:
+        s = self.spec
+        shown = ", ".join(urls[:3]) + (f", ... ({len(urls)} shards)" if len(urls) > 3 else "")
+        parts = [f"{read} samples read"]
+        if filters:
+            parts.append("filtered out: " + ", ".join(f"{n} with {why}" for why, n in filters.most_common()))
+        if skips:
+            parts.append("rejected/skipped: " + ", ".join(f"{n} x {why}" for why, n in skips.most_common()))
+        if empty:
+            parts.append(f"{empty} of {len(urls)} shards yielded no sample")
+        hint = ""
+        if filters:
+            hint = " (check data.max_vertices / data.min_frames against the subset)"
+        return (f"training stream of stage {s.stage_name or s.stage_index!r} found no usable sample in "
+                f"a full pass over {shown}: " + "; ".join(parts) + hint)
+
+    def _train_batches(self, worker: int, num_workers: int) -> Iterator[dict]:
+        s = self.spec
+        rng = self._rng(worker)
+        counter = self.counter = SkipCounter()
+        self.topologies = TopologyCache(s.topology_cache)
+        decoded = self._shuffled(self._train_samples(worker, num_workers, rng, counter), s.shuffle_buffer, rng)
+        bucketer = Bucketer(s.vertex_buckets, s.batch_size, s.max_tokens, size_of=self._size_of)
+        for group in bucketed(decoded, bucketer, flush=False):
+            yield self._collate(group, counter.take())
+
+    @staticmethod
+    def _copy(batch: dict) -> dict:
+        # a replayed batch must not carry in-place edits of the previous epoch
+        return {k: (v.clone() if torch.is_tensor(v) else list(v) if isinstance(v, list) else v)
+                for k, v in batch.items()}
 
     # ---- iteration ----------------------------------------------------------------
     def __iter__(self) -> Iterator[dict]:
         s = self.spec
         worker, num_workers = self._worker()
+        if not s.train:
+            yield from self._eval_batches(worker, num_workers)
+            return
+        # exact split of the epoch over workers: the DataLoader then yields exactly
+        # num_batches per epoch, so an epoch can end right at a curriculum boundary
+        quota = s.num_batches // num_workers + (1 if worker < s.num_batches % num_workers else 0)
+        if self._source is None or self._source_worker != (worker, num_workers):
+            self._source, self._source_worker, self._replay = self._train_batches(worker, num_workers), (worker, num_workers), []
+        for i in range(quota):
+            if not s.fixed:
+                yield next(self._source)
+                continue
+            if i == len(self._replay):
+                self._replay.append(next(self._source))
+            yield self._copy(self._replay[i])
+
+    def _eval_batches(self, worker: int, num_workers: int) -> Iterator[dict]:
+        s = self.spec
         rng = self._rng(worker)
         counter = self.counter = SkipCounter()
         self.topologies = TopologyCache(s.topology_cache)
         urls, sample_filter = self._shard_urls(worker, num_workers, rng)
-        samples = select_every(raw_samples(urls, counter), sample_filter)
-        decoded = self._decoded(samples, rng, counter)
-        if s.train:
-            decoded = self._shuffled(decoded, s.shuffle_buffer, rng)
-        bucketer = Bucketer(s.vertex_buckets, s.batch_size, s.max_tokens)
-        batches = bucketed(decoded, bucketer, flush=not s.train)
-        quota = None
-        if s.train:
-            # exact split of the epoch over workers: the DataLoader then yields exactly
-            # num_batches per epoch, so an epoch can end right at a curriculum boundary
-            # (webdataset's with_epoch counts per worker and would give W x n)
-            quota = s.num_batches // num_workers + (1 if worker < s.num_batches % num_workers else 0)
-            if quota == 0:
-                return
-        for i, group in enumerate(batches):
-            yield collate_samples(group, skipped=counter.take())
-            if quota is not None and i + 1 >= quota:
-                return
-
+        samples = select_every(raw_samples(urls, counter, s.expected_samples), sample_filter)
+        bucketer = Bucketer(s.vertex_buckets, s.batch_size, s.max_tokens, size_of=self._size_of)
+        for group in bucketed(self._decoded(samples, rng, counter), bucketer, flush=True):
+            yield self._collate(group, counter.take())

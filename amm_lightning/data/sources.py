@@ -49,31 +49,67 @@ def _read_manifest(folder: str) -> dict | None:
             return None
     if not os.path.isfile(path):
         return None
-    with open(path, encoding="utf-8") as f:
-        return json.load(f)
+    try:
+        with open(path, encoding="utf-8") as f:
+            return json.load(f)
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise FileNotFoundError(f"{path}: not a readable manifest ({type(e).__name__}: {e})") from None
 
 
 def _resolve_subset(name: str, data_dir: str | None) -> list[str]:
+    """Shards of a subset folder, from its manifest only: data_prep publishes a subset
+    together with its manifest, so a folder without one is unfinished (a killed or running
+    prep) and its tars are never read."""
     if data_dir is None:
         raise FileNotFoundError(f"shard spec {name!r} is a subset name but data_dir is not set")
     folder = _join(data_dir, name)
     manifest = _read_manifest(folder)
-    if manifest is not None:
-        shards = [_join(folder, s) for s in manifest.get("shards", [])]
-        if not shards:
-            raise FileNotFoundError(f"subset {name!r}: {folder}/{schema.MANIFEST_NAME} lists no shards")
-        if not is_remote(folder):
-            missing = [s for s in shards if not os.path.isfile(s)]
-            if missing:
-                raise FileNotFoundError(f"subset {name!r}: manifest lists shards that do not "
-                                        f"exist, e.g. {missing[0]} ({len(missing)} missing)")
-        return shards
-    if is_remote(folder):
-        raise FileNotFoundError(f"subset {name!r}: no {schema.MANIFEST_NAME} under {folder}")
-    shards = sorted(glob.glob(os.path.join(glob.escape(folder), "*.tar")))
+    if manifest is None:
+        hint = ("; its *.tar without a manifest are an unfinished data_prep run (rerun it, or name "
+                "the tar files as a path/glob to read them anyway)"
+                if not is_remote(folder) and glob.glob(os.path.join(glob.escape(folder), "*.tar")) else "")
+        raise FileNotFoundError(f"subset {name!r}: no {schema.MANIFEST_NAME} under {folder}{hint}")
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("shards", []), list):
+        raise FileNotFoundError(f"subset {name!r}: {_join(folder, schema.MANIFEST_NAME)} is not a "
+                                f"subset manifest (no 'shards' list)")
+    shards = [_join(folder, s) for s in manifest.get("shards", [])]
     if not shards:
-        raise FileNotFoundError(f"subset {name!r}: no manifest and no *.tar under {folder}")
+        raise FileNotFoundError(f"subset {name!r}: {folder}/{schema.MANIFEST_NAME} lists no shards")
+    if not is_remote(folder):
+        missing = [s for s in shards if not os.path.isfile(s)]
+        if missing:
+            raise FileNotFoundError(f"subset {name!r}: manifest lists shards that do not "
+                                    f"exist, e.g. {missing[0]} ({len(missing)} missing)")
     return shards
+
+
+def manifest_sample_counts(urls: Sequence[str]) -> dict[str, int]:
+    """url -> sample count that the manifest of the url's folder records for it (for the
+    reader's check), for every url whose folder has a manifest with ``shard_samples``.
+    ``pipe:`` urls have no folder and are left out."""
+    by_folder: dict[str, list[str]] = {}
+    for url in urls:
+        if url.startswith("pipe:"):
+            continue
+        folder = url.rsplit("/", 1)[0] if is_remote(url) else os.path.dirname(url)
+        by_folder.setdefault(folder, []).append(url)
+    counts: dict[str, int] = {}
+    for folder, members in by_folder.items():
+        try:
+            manifest = _read_manifest(folder)
+        except Exception:  # unreadable or not JSON: no counts to check (resolution reports it)
+            continue
+        if not isinstance(manifest, dict):
+            continue
+        shards, per_shard = manifest.get("shards"), manifest.get("shard_samples")
+        if not isinstance(shards, list) or not isinstance(per_shard, list) or len(shards) != len(per_shard):
+            continue
+        known = {str(name): n for name, n in zip(shards, per_shard) if isinstance(n, int)}
+        for url in members:
+            name = url.rsplit("/", 1)[-1] if is_remote(url) else os.path.basename(url)
+            if name in known:
+                counts[url] = int(known[name])
+    return counts
 
 
 def _expand_pattern(spec: str, data_dir: str | None) -> list[str]:
@@ -98,7 +134,7 @@ def _expand_pattern(spec: str, data_dir: str | None) -> list[str]:
 
 def resolve_shards(spec: str | Sequence[str], data_dir: str | None = None) -> list[str]:
     """Shard spec -> list of URLs. A spec is a subset name (``DM_4096v_16f_train``, read
-    from ``data_dir/<name>/manifest.json`` or its ``*.tar``), a path, glob or brace
+    from ``data_dir/<name>/manifest.json``, which must exist), a path, glob or brace
     pattern (relative ones are tried under ``data_dir``), a remote URL (``s3://``,
     ``https://``, ``pipe:...``; braces expanded, not checked), a ``::``-joined string of
     those, or a list of any of these. Local specs that match nothing raise

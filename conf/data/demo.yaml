@@ -12,5 +12,8 @@ max_vertices: 4096
 epoch_steps: 50
 num_workers: 0
 val_num_workers: 0
-shuffle_buffer: 16
+# ~0.2 MB per demo sample in the buffer (mean 178 KB of vertices/faces, plus normals):
+# ~50 MB. Larger buffers mix more but repeat more samples in a short run (300 steps:
+# 944 of 987 distinct at 256, 842 at 1000; python -m amm_lightning.data.coverage)
+shuffle_buffer: 256
 pin_memory: false

@@ -17,6 +17,11 @@ max_vertices: 8192
 epoch_steps: 1000       # loader rebuild interval; also cut at stage boundaries
 num_workers: 8
 val_num_workers: 4
+# per worker (x num_workers per rank). Memory per buffered sample ~12 T N bytes of
+# vertices + 12 N of normals (+ ~200 N of faces/edges per distinct mesh): ~1.6 MB at 8192v/16f,
+# ~6.4 MB at 8192v/64f, so 128 x 8 workers = ~1-6 GB per rank at the largest meshes.
+# data_prep shuffles samples across a subset's shards, and each worker reads its shards
+# in a fresh random order every pass: the buffer only has to mix within a shard.
 shuffle_buffer: 128
 val: null               # null: each stage validates on its own subset
 test: null

@@ -48,17 +48,19 @@ def animated_sample(num_vertices: int, frames: int, rng: np.random.Generator,
 
 
 def write_subset(root: Path, subset: str, sizes: list[tuple[int, int]], per_shard: int = 4,
-                 seed: int = 0, vertex_dtype: str = "float32") -> list[str]:
+                 seed: int = 0, vertex_dtype: str = "float32", keys: list[str] | None = None) -> list[str]:
     """Write samples of the given (num_vertices, frames) into root/subset/*.tar with a
-    manifest. Returns the keys in write order."""
+    manifest (``keys``: sample keys in write order, default ``{subset}-s{i}``). Returns
+    the keys in write order."""
     rng = np.random.default_rng(seed)
     folder = Path(root) / subset
     folder.mkdir(parents=True, exist_ok=True)
-    keys, counts, shard_counts = [], {}, []
+    names, keys, counts, shard_counts = keys, [], {}, []
     pattern = str(folder / schema.shard_pattern(subset))
     with wds.ShardWriter(pattern, maxcount=per_shard, verbose=0) as sink:
         for i, (n, t) in enumerate(sizes):
-            key, verts, faces, meta = animated_sample(n, t, rng, f"{subset}-s{i:05d}", subset)
+            name = names[i] if names is not None else f"{subset}-s{i:05d}"
+            key, verts, faces, meta = animated_sample(n, t, rng, name, subset)
             sink.write(schema.encode_sample(key, verts, faces, meta, vertex_dtype=vertex_dtype))
             keys.append(key)
             c = str(meta["num_chunks"])

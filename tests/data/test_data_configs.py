@@ -1,4 +1,4 @@
-"""conf/data/*.yaml compose under the primary config and instantiate a MeshDataModule
+"""conf/data/*.yaml compose under the primary config and instantiate a MeshDataModule (or subclass)
 (shards are only resolved at setup, so no data is needed here)."""
 
 from pathlib import Path
@@ -9,8 +9,12 @@ from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 from hydra.core.hydra_config import HydraConfig
 
+from amm_lightning.data.datamodule import MeshDataModule
+
 CONF = Path(__file__).resolve().parents[2] / "conf"
-OPTIONS = sorted(p.stem for p in (CONF / "data").glob("*.yaml"))
+# latents_*.yaml (GEN-MODULE) interpolate model.vae_bundle: they compose with model=sgtt*
+# and are tested under tests/generator
+OPTIONS = sorted(p.stem for p in (CONF / "data").glob("*.yaml") if not p.stem.startswith("latents"))
 
 
 def _data_cfg(option, tmp_path, extra=()):
@@ -25,8 +29,8 @@ def _data_cfg(option, tmp_path, extra=()):
 @pytest.mark.parametrize("option", OPTIONS)
 def test_data_option_instantiates(option, tmp_path):
     cfg = _data_cfg(option, tmp_path)
-    assert cfg.data._target_ == "amm_lightning.data.datamodule.MeshDataModule"
     dm = hydra.utils.instantiate(cfg.data)
+    assert isinstance(dm, MeshDataModule)  # or a subclass (SGTTDataModule for latents_*)
     assert dm.stages and all(s.batch_size or s.max_tokens for s in dm.stages)
 
 

@@ -7,7 +7,7 @@ import torch
 
 from amm_lightning.data.bucketing import vertex_bucket
 from amm_lightning.data.datamodule import MeshDataModule
-from amm_lightning.data.pipeline import BadSampleWarning, MeshStream, StreamSpec
+from amm_lightning.data.pipeline import BadSampleWarning, MeshStream, StreamError, StreamSpec
 from amm_lightning.data.sources import resolve_shards
 from data_prep import schema
 from mesh_shards import animated_sample, npy_bytes, truncate_file, write_raw_shard, write_subset
@@ -17,12 +17,13 @@ BUCKETS = (512, 1024, 2048, 4096)
 
 def _dm(root, frames=32, **kw):
     stage = dict(name=f"{frames}f", train=f"DM_4096v_{frames}f_train", val=f"DM_4096v_{frames}f_val",
-                 frames=frames, steps=10, batch_size=kw.pop("batch_size", 4))
+                 frames=frames, steps=kw.pop("steps", 10), batch_size=kw.pop("batch_size", 4))
     if "max_tokens" in kw:
         stage["max_tokens"] = kw.pop("max_tokens")
     kw.setdefault("num_workers", 0)
     kw.setdefault("vertex_buckets", BUCKETS)
-    return MeshDataModule(stages=[stage], data_dir=str(root), epoch_steps=6, **kw)
+    kw.setdefault("epoch_steps", 6)
+    return MeshDataModule(stages=[stage], data_dir=str(root), **kw)
 
 
 def _manifest_keys(root, subset):
@@ -95,7 +96,7 @@ def test_train_batches_share_chunks_and_bucket(shard_root, frames, workers):
 
 def test_token_budget_respected(shard_root):
     budget = 6000
-    dm = _dm(shard_root, frames=64, batch_size=None, max_tokens=budget)
+    dm = _dm(shard_root, frames=64, batch_size=None, max_tokens=budget, steps=30, epoch_steps=30)
     sizes = []
     for b in dm.loader(dm.train_stream(0), 0):
         B, T, N, _ = b["vertices"].shape
@@ -205,7 +206,7 @@ def test_unreadable_everything_fails_instead_of_spinning(tmp_path):
                       batch_size=2, train=True, num_batches=1)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        with pytest.raises(RuntimeError, match="consecutive"):
+        with pytest.raises(StreamError, match="no usable sample.*1 x unreadable shard"):
             next(iter(MeshStream(spec)))
 
 
