@@ -9,15 +9,16 @@ their manifest, whether the run finishes, fails or is killed.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import shutil
+import tarfile
 from collections import Counter
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import webdataset as wds
 
 from data_prep import schema
 
@@ -25,6 +26,33 @@ VERTEX_HISTOGRAM_EDGES = (0, 256, 512, 1024, 2048, 4096, 8192, 16384, 32768, 500
 # hidden working folders of a run next to the subset folders (never a subset name)
 PARTIAL_TAG = ".partial-"
 OLD_TAG = ".old-"
+
+
+class ShardTar:
+    """One WebDataset shard: each sample field is a member <key>.<field>, fields in
+    sorted order, owner amm:amm, mode 0444, mtime 0 (byte-stable). The same bytes as
+    webdataset.TarWriter(mtime=0, user="amm", group="amm") writes, without importing
+    webdataset (which imports torch: seconds per prep process)."""
+
+    def __init__(self, path: str | Path):
+        self._file = open(path, "wb")
+        # PAX allows member names over 100 characters
+        self._tar = tarfile.open(fileobj=self._file, mode="w|", format=tarfile.PAX_FORMAT)
+
+    def write(self, sample: dict[str, Any]) -> None:
+        key = sample["__key__"]
+        for field in sorted(sample):
+            if field.startswith("_"):
+                continue
+            data = sample[field]
+            info = tarfile.TarInfo(f"{key}.{field}")
+            info.size, info.mtime, info.mode = len(data), 0, 0o444
+            info.uname = info.gname = "amm"
+            self._tar.addfile(info, io.BytesIO(data))
+
+    def close(self) -> None:
+        self._tar.close()
+        self._file.close()
 
 
 class SubsetWriter:
@@ -48,15 +76,13 @@ class SubsetWriter:
         self.vertex_counts: list[int] = []
         self.chunk_counts: Counter = Counter()
         self.total_bytes = 0
-        self._tar: wds.TarWriter | None = None
+        self._tar: ShardTar | None = None
         self._size = 0
 
     def _next_shard(self) -> None:
         self._close_shard()
         name = schema.shard_pattern(self.subset) % len(self.shards)
-        # PAX allows member names over 100 characters; integer mtime keeps it byte-stable
-        self._tar = wds.TarWriter(str(self.dir / name), mtime=0, user="amm", group="amm",
-                                  mode=0o444, format="PAX_FORMAT")
+        self._tar = ShardTar(self.dir / name)
         self.shards.append(name)
         self.shard_samples.append(0)
         self.shard_bytes.append(0)
