@@ -14,7 +14,9 @@ import time
 from typing import Callable, TextIO
 
 from data_prep.lock import OutputBusy
+from data_prep.pipeline import prepare
 from data_prep.process import DISPLACEMENT_MODES, PrepConfig
+from data_prep.synthetic import synthetic_sources
 
 
 def _log(line: str) -> None:
@@ -127,8 +129,6 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     # intermixed: inputs may also come after options (`DIR --out O DIR2`)
     args = parser.parse_intermixed_args(argv)
-    from data_prep.pipeline import prepare
-    from data_prep.synthetic import synthetic_sources
 
     if args.task_index is not None and not args.num_tasks:
         print("amm-prep: error: --task-index needs --num-tasks", file=sys.stderr)

@@ -7,17 +7,15 @@ several paraphrased captions. Clip `index` of seed `seed` is always the same mes
 
     python -m data_prep.synthetic --out DIR --clips K --seed S [-j N]
 
-writes shards through the same pipeline as real data; metadata says synthetic: true.
+(data_prep/synthetic/__main__.py) writes shards through the same pipeline as real
+data; metadata says synthetic: true.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-import sys
-
 import numpy as np
 
+from data_prep.sources import SourceSpec
 from data_prep.types import AnimatedMesh
 
 SHAPES = ("sphere", "box", "cylinder", "torus", "flag", "limb", "figure")
@@ -320,59 +318,7 @@ def make_clip(seed: int, index: int, fps: float = 30.0) -> AnimatedMesh:
                         synthetic=True, extra={"spec": s})
 
 
-def synthetic_sources(clips: int, seed: int = 0, start: int = 0):
-    from data_prep.pipeline import SourceSpec
-
+def synthetic_sources(clips: int, seed: int = 0, start: int = 0) -> list[SourceSpec]:
+    """SourceSpecs of clips start .. start + clips - 1 of `seed` (for prepare(sources=...))."""
     return [SourceSpec(source_name(seed, i), synthetic=(int(seed), i))
             for i in range(start, start + clips)]
-
-
-def prepare_synthetic(out_dir, clips: int, seed: int = 0, **options) -> dict:
-    """Shards of `clips` synthetic clips through the standard pipeline."""
-    from data_prep.pipeline import prepare
-
-    return prepare([], out_dir, sources=synthetic_sources(clips, seed), **options)
-
-
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m data_prep.synthetic", description=__doc__.split("\n")[0])
-    p.add_argument("--out", required=True)
-    p.add_argument("--clips", type=int, default=100)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("-j", "--jobs", type=int, default=1)
-    p.add_argument("--reverse", action="store_true")
-    p.add_argument("--float16", action="store_true")
-    p.add_argument("--npz", default=None, help="also write each raw clip as DIR/<name>.npz")
-    p.add_argument("-q", "--quiet", action="store_true")
-    args = p.parse_args(argv)
-    if args.npz:
-        from pathlib import Path
-
-        for i in range(args.clips):
-            m = make_clip(args.seed, i)
-            path = Path(args.npz) / f"{m.source.replace('/', '_')}.npz"
-            path.parent.mkdir(parents=True, exist_ok=True)
-            np.savez(path, vertices=m.vertices, faces=m.faces, fps=m.fps, caption=m.caption,
-                     clip=m.clip, licence=m.licence)
-    from data_prep.cli import BarReport
-
-    report = BarReport() if not args.quiet and sys.stdout.isatty() else None
-    try:
-        summary = prepare_synthetic(args.out, args.clips, args.seed, jobs=args.jobs,
-                                    reverse=args.reverse, on_progress=report,
-                                    vertex_dtype="float16" if args.float16 else "float32")
-    finally:
-        if report is not None:
-            report.close()
-    if not args.quiet:
-        from data_prep.cli import print_summary
-
-        print_summary(summary)
-    else:
-        print(json.dumps({k: summary[k] for k in ("accepted_sources", "rejected_sources",
-                                                  "windows", "samples_written")}))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

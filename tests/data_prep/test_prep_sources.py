@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from data_prep.pipeline import collect_sources, expand_glob
+from data_prep.sources import collect_sources, expand_glob
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -31,7 +31,7 @@ def looped(tmp_path):
 
 def collect_in_subprocess(inputs, timeout=60):
     """collect_sources in a child, so a walk that never ends fails the test instead of hanging it."""
-    code = ("import json, sys; from data_prep.pipeline import collect_sources; "
+    code = ("import json, sys; from data_prep.sources import collect_sources; "
             "specs, rejected, _ = collect_sources(sys.argv[1:]); "
             "print(json.dumps([[s.source for s in specs], rejected]))")
     out = subprocess.run([sys.executable, "-c", code, *map(str, inputs)], cwd=REPO,
