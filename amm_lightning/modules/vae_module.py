@@ -20,9 +20,8 @@ from amm_lightning.modules.losses import KL_REDUCTIONS, REC_LOSSES, check_choice
 from amm_lightning.modules.metrics import metric_names, reconstruction_metrics, rho_name
 from amm_lightning.utils.distributed import max_over_ranks
 
-__all__ = ["CHUNK_FRAMES", "EMA_CHECKPOINT_KEY", "VAELitModule", "run_vae"]
+__all__ = ["EMA_CHECKPOINT_KEY", "VAELitModule", "run_vae"]
 
-CHUNK_FRAMES = 16
 # metrics that also get one key per frame count (val/ave_16f, val/rho_abn_2_64f ...)
 PER_FRAME_COUNT = ("ave", "rho_abn")
 
@@ -79,8 +78,7 @@ class VAELitModule(BaseLitModule):
         averaged over the batch."""
         rec = reconstruction_loss(out.vertices_rec, batch["vertices"], batch["vertex_mask"], batch["frame_mask"],
                                   self.rec_loss)
-        kl = gaussian_kl(out.mu, out.logvar, out.token_mask, getattr(out, "chunk_mask", None),
-                         self.kl_reduction).mean()
+        kl = gaussian_kl(out.mu, out.logvar, out.token_mask, out.chunk_mask, self.kl_reduction).mean()
         return {"rec": rec, "kl": kl, "loss": rec + self.kl_weight * kl}
 
     # ----------------------------------------------------------------- training
@@ -137,11 +135,7 @@ class VAELitModule(BaseLitModule):
                     the two nearly agree)."""
         out = self(batch, sample_posterior=True)
         tok = out.token_mask.bool()  # (B, n)
-        chunk_ok = getattr(out, "chunk_mask", None)  # (B, K) chunks with a valid frame
-        if chunk_ok is None:
-            K, fm = out.mu.shape[1], batch["frame_mask"].bool()
-            chunk_ok = torch.stack([fm[:, k * CHUNK_FRAMES:(k + 1) * CHUNK_FRAMES].any(dim=1) for k in range(K)], 1)
-        traj_mask = chunk_ok.bool()[:, :, None] & tok[:, None, :]  # (B, K, n)
+        traj_mask = out.chunk_mask.bool()[:, :, None] & tok[:, None, :]  # (B, K, n) valid chunk x token
         return {
             "vertex": out.v0_latent[tok].float(),
             "traj": out.z[traj_mask].float(),

@@ -112,6 +112,7 @@ class StandInOutput:
     z: torch.Tensor
     v0_latent: torch.Tensor
     token_mask: torch.Tensor
+    chunk_mask: torch.Tensor
 
 
 class StandInVAE(nn.Module):
@@ -151,9 +152,8 @@ class StandInVAE(nn.Module):
         attn = torch.einsum("bnw,bqw->bnq", fv, self.key_from_v0(v0_latent)).softmax(dim=-1)  # (B, N, n)
         h = torch.einsum("bnq,bcqw->bcnw", attn, self.value_from_z(z)) + fv[:, None]
         offs = self.head(h).reshape(B, C, N, CHUNK, 3).permute(0, 1, 3, 2, 4).reshape(B, T, N, 3)
+        chunk_mask = (frame_mask if frame_mask is not None else torch.ones(B, T, dtype=torch.bool,
+                      device=vertices.device)).reshape(B, C, CHUNK).any(dim=-1)  # (B, C)
         return StandInOutput(offs, v0[:, None] + offs, mu, logvar, z, v0_latent,
-                             torch.ones(B, mu.shape[2], dtype=torch.bool, device=mu.device))
+                             torch.ones(B, mu.shape[2], dtype=torch.bool, device=mu.device), chunk_mask)
 
-    def kl_loss(self, out) -> torch.Tensor:
-        kl = 0.5 * (out.mu.square() + out.logvar.exp() - 1.0 - out.logvar).sum(dim=-1)  # (B, C, n)
-        return kl.mean(dim=(1, 2))
