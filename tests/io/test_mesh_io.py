@@ -153,3 +153,21 @@ def test_unreferenced_vertices_follow_their_nearest_neighbour():
     assert len(mesh.vertices) == 3 and mesh.raw_to_welded.tolist() == [0, 1, 2, 1]
     frames = mesh.vertices[None] + np.array([[[0, 0, 0], [0, 0, 1], [0, 0, 0]]])
     np.testing.assert_allclose(mesh.raw_frames(frames)[0, 3], [1.01, 0, 1])
+
+
+def test_real_textured_file_keeps_its_texture(tmp_path, real_data_dir):
+    src = real_data_dir / "static" / "dragon.glb"  # textured, root node with a matrix
+    mesh = load_static_mesh(src)
+    assert mesh.info["raw_vertices"] == 9639 and len(mesh.faces) == 16074
+    frames = _wave(mesh, frames=2, amp=0.5)
+    out = write_animated_scene_glb(tmp_path / "dragon_anim.glb", mesh, frames, morph_normals=False)
+    g, ref = pygltflib.GLTF2().load(str(out)), pygltflib.GLTF2().load(str(src))
+    (prim,) = g.meshes[0].primitives
+    mat = g.materials[prim.material]
+    assert mat.pbrMetallicRoughness.baseColorTexture is not None and len(g.images) >= 1
+    uv_in = GltfFile(src).accessor(ref.meshes[0].primitives[0].attributes.TEXCOORD_0)
+    uv_out = GltfFile(out).accessor(prim.attributes.TEXCOORD_0)
+    np.testing.assert_allclose(uv_out, uv_in, atol=1e-6)
+    (played,) = read_gltf(out)
+    (rest,) = read_gltf(src)  # data_prep applies the root matrix the same way
+    np.testing.assert_allclose(played.vertices[0], rest.vertices[0], atol=1e-4)
