@@ -25,12 +25,10 @@ from typing import Iterable, Iterator, Sequence
 import numpy as np
 import torch
 
-from amm_lightning.data.bucketing import Bucketer, bucketed
 from amm_lightning.data.datamodule import MeshDataModule
 from amm_lightning.data.latent_shards import (LatentSample, LatentShardError, bundle_hash,
                                               check_latent_shards, decode_latent_sample)
-from amm_lightning.data.pipeline import MeshStream, SkipCounter, StreamSpec, raw_samples
-from amm_lightning.data.sources import select_every
+from amm_lightning.data.pipeline import MeshStream, SkipCounter, StreamSpec
 from data_prep.schema import num_chunks
 
 # n = N / 8 tokens for the vertex buckets of datamodule.DEFAULT_VERTEX_BUCKETS
@@ -101,6 +99,7 @@ class LatentStream(MeshStream):
                 continue
             counter.ok()
             if s.max_vertices is not None and sample.rest.shape[0] > s.max_vertices:
+                counter.filter(f"more than max_vertices={s.max_vertices} vertices")
                 continue
             if sample.num_chunks > num_chunks(s.frames):
                 # encoded windows cannot be cropped: a longer one means the stage names the
@@ -110,26 +109,13 @@ class LatentStream(MeshStream):
                 continue
             yield sample
 
-    def __iter__(self) -> Iterator[dict]:
-        s = self.spec
-        worker, num_workers = self._worker()
-        rng = self._rng(worker)
-        counter = self.counter = SkipCounter()
-        urls, sample_filter = self._shard_urls(worker, num_workers, rng)
-        decoded = self._decoded(select_every(raw_samples(urls, counter), sample_filter), rng, counter)
-        if s.train:
-            decoded = self._shuffled(decoded, s.shuffle_buffer, rng)
-        bucketer = Bucketer(s.vertex_buckets, s.batch_size, s.max_tokens,
-                            size_of=lambda x: (x.num_tokens, x.num_chunks))
-        quota = None
-        if s.train:
-            quota = s.num_batches // num_workers + (1 if worker < s.num_batches % num_workers else 0)
-            if quota == 0:
-                return
-        for i, group in enumerate(bucketed(decoded, bucketer, flush=not s.train)):
-            yield collate_latents(group, skipped=counter.take())
-            if quota is not None and i + 1 >= quota:
-                return
+    # MeshStream's iteration (endless persistent training stream, evaluation split) with
+    # latent buckets and collation
+    def _size_of(self, sample: LatentSample) -> tuple[int, int]:
+        return sample.num_tokens, sample.num_chunks
+
+    def _collate(self, group: list, skipped: int) -> dict:
+        return collate_latents(group, skipped=skipped)
 
 
 class SGTTDataModule(MeshDataModule):
