@@ -1,4 +1,5 @@
-"""The one in-memory type every reader returns and the processing stage consumes."""
+"""In-memory types shared by the stages: AnimatedMesh (what every reader returns and
+the processing stage consumes) and Progress (what a run reports as it goes)."""
 
 from __future__ import annotations
 
@@ -44,3 +45,17 @@ class AnimatedMesh:
     def __repr__(self) -> str:  # arrays are too long for the default repr
         return (f"AnimatedMesh(clip={self.clip!r}, source={self.source!r}, T={self.num_frames}, "
                 f"N={self.num_vertices}, M={self.num_faces}, fps={self.fps})")
+
+
+@dataclass
+class Progress:
+    """What prepare() reports to its on_progress callback: once when a phase starts
+    and after every source staged ("stage") or subset written ("assemble")."""
+
+    phase: str  # "stage" | "assemble"
+    done: int  # stage: sources finished (cached ones included); assemble: samples written
+    total: int
+    accepted: int = 0  # stage: sources with samples so far
+    rejected: int = 0
+    windows: int = 0
+    item: str = ""  # the source or subset just finished ("" at the start of the phase)

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from data_prep.pipeline import assign_splits
+from data_prep.splits import assign_splits
 from data_prep.process import (DISPLACEMENT_MODES, PrepConfig, Rejected, clean_clip, clean_faces,
                                iter_windows, max_displacement_from_first, max_step_displacement,
                                normalise, subsets_for, weld, window_displacement, window_starts)

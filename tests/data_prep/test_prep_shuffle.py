@@ -7,7 +7,7 @@ import webdataset as wds
 
 from data_prep import prepare, schema
 from data_prep.cli import build_parser
-from data_prep.pipeline import shuffle_order
+from data_prep.assembly import shuffle_order
 from data_prep.synthetic import synthetic_sources
 
 SUBSET = "DM_4096v_16f_train"
