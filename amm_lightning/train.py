@@ -4,41 +4,124 @@
 
 Composes conf/train.yaml, instantiates datamodule, LightningModule, callbacks, loggers and
 trainer, seeds, fits, optionally tests, and says where everything went.
+
+Nothing is lost on a cluster (amm_lightning/cluster.py):
+- ``ckpt_path=last`` (and, under SLURM, ``ckpt_path=null``) resumes from the run folder's
+  readable checkpoint with the highest step: ``checkpoints/*.ckpt`` or the ``hpc_ckpt_*.ckpt``
+  Lightning writes on SIGUSR1; unreadable ones are skipped and named.
+- SIGTERM: ``checkpoints/interrupted.ckpt`` is saved, then the process exits with 143.
+- Checkpoints are written to a temp file next to the target and renamed (never a partial file).
+- metrics.csv continues across resumes; wandb resumes the same run id; the resolved config is
+  logged to every logger as hyperparameters.
+Configuration errors (e.g. ``trainer.max_steps=abc``) and unusable checkpoints: one line
+naming the key or file, exit status 2.
 """
 
 from __future__ import annotations
 
 import os
+import signal
+import sys
+import typing
 from pathlib import Path
 
 import hydra
 import lightning.pytorch as pl
 from lightning.pytorch.utilities import rank_zero_only
+from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig, OmegaConf
 
-from amm_lightning.utils.instantiate import instantiate_callbacks, instantiate_loggers
+from amm_lightning.bundle import BundleError, _annotation_kinds, _json_kind
+from amm_lightning.cluster import (SIGTERM_EXIT_CODE, AppendingCSVLogger, AtomicCheckpointIO,
+                                   SigtermCheckpoint, find_resume_checkpoint, read_checkpoint,
+                                   record_run_id, remove_stale_temp_files, run_id_for)
 from amm_lightning.utils.cpu_memory import set_mmap_threshold
+from amm_lightning.utils.instantiate import instantiate_callbacks, instantiate_loggers
 from amm_lightning.utils.seeding import RankSeedCallback
 
 CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
+PROG = "amm-train"
 
 # no network on compute nodes: never reach a hub, keep wandb offline unless told otherwise
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 os.environ.setdefault("WANDB_MODE", "offline")
 
+# ${amm_run_id:${paths.output_dir}}: the logger run id of a run folder (conf/logger/wandb.yaml)
+if not OmegaConf.has_resolver("amm_run_id"):
+    OmegaConf.register_new_resolver("amm_run_id", lambda run_dir: run_id_for(str(run_dir)))
 
-def resolve_ckpt_path(ckpt_path: str | None, output_dir: str) -> str | None:
-    """'last' -> this run dir's checkpoints/last.ckpt when it exists (SLURM requeue with a
-    fixed run dir), else start fresh; a given path must exist."""
-    if ckpt_path is None:
-        return None
-    if str(ckpt_path) == "last":
-        last = Path(output_dir) / "checkpoints" / "last.ckpt"
-        return str(last) if last.is_file() else None
-    if not Path(ckpt_path).is_file():
-        raise FileNotFoundError(f"ckpt_path={ckpt_path!r} does not exist")
-    return str(ckpt_path)
+
+class ConfigError(ValueError):
+    """A configuration value that cannot work; one line naming the key."""
+
+
+def _on_slurm() -> bool:
+    from lightning.fabric.plugins.environments import SLURMEnvironment
+
+    return SLURMEnvironment.detect()
+
+
+def resolve_ckpt_path(ckpt_path: str | None, output_dir: str) -> tuple[str | None, int]:
+    """-> (checkpoint to resume from or None, its global step or -1).
+    'last' -> the run folder's newest readable checkpoint by step (hpc_ckpt_* included), else a
+    fresh start; under SLURM null means the same (a requeued job resumes by itself);
+    a given path must be a readable checkpoint."""
+    if ckpt_path is None and not _on_slurm():
+        return None, -1
+    if ckpt_path is None or str(ckpt_path) == "last":
+        choice = find_resume_checkpoint(output_dir)
+        for reason in choice.skipped:
+            _say(f"resume: skipped unreadable checkpoint {reason}")
+        if choice.path is None:
+            if choice.candidates:
+                _say(f"resume: none of the {choice.candidates} checkpoints in {output_dir} is "
+                     "readable; starting from scratch")
+            return None, -1
+        if choice.skipped:
+            _say(f"resume: falling back to the newest readable checkpoint {choice.path} "
+                 f"(step {choice.step})")
+        else:
+            _say(f"resume: from {choice.path} (step {choice.step})")
+        return choice.path, choice.step
+    ckpt = read_checkpoint(ckpt_path, mmap=True)  # CheckpointError: one line, exit 2
+    return str(ckpt_path), int(ckpt.get("global_step", -1))
+
+
+@rank_zero_only
+def _say(msg: str) -> None:
+    print(f"[amm_lightning] {msg}", flush=True)
+
+
+# ------------------------------------------------------------------------------ config checks
+
+
+def check_config(cfg: DictConfig) -> None:
+    """Type-check the values that Lightning would otherwise reject deep inside (or misuse):
+    every plain value of cfg.trainer against the Trainer's annotations, and a few top keys."""
+    try:
+        trainer_cfg = OmegaConf.to_container(cfg.trainer, resolve=True)
+    except Exception as e:
+        raise ConfigError(f"trainer: {type(e).__name__}: {' '.join(str(e).split())}") from None
+    hints = typing.get_type_hints(pl.Trainer.__init__)
+    for key, value in trainer_cfg.items():
+        if key.startswith("_") or key not in hints or isinstance(value, dict):
+            continue  # _target_, and objects built by Hydra (strategy, profiler, ...)
+        kinds = _annotation_kinds(hints[key])
+        if not kinds or "any" in kinds:
+            continue
+        kind = _json_kind(value)
+        if kind in kinds or (kind == "int" and "float" in kinds):
+            continue
+        raise ConfigError(f"trainer.{key}={value!r} is a {kind}; it must be "
+                          f"{' or '.join(sorted(kinds))}")
+    for key, kinds in (("seed", ("int",)), ("train", ("bool",)), ("test", ("bool",)),
+                       ("export", ("bool",)), ("ckpt_path", ("str", "null"))):
+        if key in cfg and _json_kind(cfg[key]) not in kinds:
+            raise ConfigError(f"{key}={cfg[key]!r} must be {' or '.join(kinds)}")
+
+
+# ------------------------------------------------------------------------------ run
 
 
 @rank_zero_only
@@ -47,6 +130,15 @@ def _save_resolved_config(cfg: DictConfig, output_dir: str) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     OmegaConf.save(cfg, path, resolve=True)
     return path
+
+
+@rank_zero_only
+def _prepare_run_folder(cfg: DictConfig, output_dir: str) -> None:
+    for p in remove_stale_temp_files(output_dir):
+        _say(f"removed the temp file of an interrupted save: {p}")
+    wandb_cfg = (cfg.get("logger") or {}).get("wandb") if cfg.get("logger") else None
+    if wandb_cfg is not None and wandb_cfg.get("id"):
+        record_run_id(output_dir, str(wandb_cfg.id))
 
 
 @rank_zero_only
@@ -64,29 +156,59 @@ def _report(trainer: pl.Trainer, output_dir: str, metrics: dict) -> None:
         print(f"[amm_lightning] final metrics: {shown}")
 
 
+def _kill_other_ranks(trainer: pl.Trainer | None) -> None:
+    """After a failure on the launching rank, its child ranks must not wait in a collective."""
+    launcher = getattr(getattr(trainer, "strategy", None), "launcher", None)
+    procs = getattr(launcher, "procs", None)
+    if procs:
+        launcher.kill(signal.SIGKILL)
+
+
 def train(cfg: DictConfig) -> dict:
+    check_config(cfg)
     # same seed on every rank for the initial weights; RankSeedCallback then splits streams
     pl.seed_everything(cfg.seed, workers=True)
     set_mmap_threshold(cfg.get("malloc_mmap_threshold_mb"))
     output_dir = cfg.paths.output_dir
+    ckpt_path, resume_step = resolve_ckpt_path(cfg.get("ckpt_path"), output_dir)
+    _prepare_run_folder(cfg, output_dir)
 
     datamodule: pl.LightningDataModule = hydra.utils.instantiate(cfg.data, _convert_="object")
     model: pl.LightningModule = hydra.utils.instantiate(cfg.model, _convert_="object")
-    callbacks = instantiate_callbacks(cfg.get("callbacks")) + [RankSeedCallback(cfg.seed)]
+    callbacks = instantiate_callbacks(cfg.get("callbacks")) + [RankSeedCallback(cfg.seed),
+                                                               SigtermCheckpoint()]
     loggers = instantiate_loggers(cfg.get("logger"))
+    for lg in loggers:
+        if isinstance(lg, AppendingCSVLogger):
+            lg.resume_step = resume_step if ckpt_path else None
+    plugins = list(hydra.utils.instantiate(cfg.trainer.get("plugins")) or [])
+    plugins.append(AtomicCheckpointIO())
     trainer: pl.Trainer = hydra.utils.instantiate(
-        cfg.trainer, callbacks=callbacks, logger=loggers or False, _convert_="object")
+        cfg.trainer, callbacks=callbacks, logger=loggers or False, plugins=plugins, _convert_="object")
 
     _save_resolved_config(cfg, output_dir)
+    hparams = OmegaConf.to_container(OmegaConf.masked_copy(cfg, [k for k in cfg if k != "hydra"]),
+                                     resolve=True)
+    for lg in trainer.loggers:  # rank-zero only inside each logger
+        lg.log_hyperparams(hparams)
     metrics: dict = {}
-    if cfg.get("train", True):
-        trainer.fit(model, datamodule=datamodule,
-                    ckpt_path=resolve_ckpt_path(cfg.get("ckpt_path"), output_dir),
-                    weights_only=True)
-        metrics.update(trainer.callback_metrics)
-    if cfg.get("test", False):
-        trainer.test(model, datamodule=datamodule, weights_only=True)
-        metrics.update(trainer.callback_metrics)
+    try:
+        if cfg.get("train", True):
+            trainer.fit(model, datamodule=datamodule, ckpt_path=ckpt_path, weights_only=True)
+            metrics.update(trainer.callback_metrics)
+        if cfg.get("test", False):
+            trainer.test(model, datamodule=datamodule, weights_only=True)
+            metrics.update(trainer.callback_metrics)
+    except SIGTERMException:
+        _kill_other_ranks(trainer)
+        _say(f"stopped by SIGTERM at step {trainer.global_step}; exit {SIGTERM_EXIT_CODE}")
+        raise SystemExit(SIGTERM_EXIT_CODE) from None
+    except BaseException:
+        _kill_other_ranks(trainer)
+        raise
+    if trainer.received_sigterm:  # arrived after the loops' last check (e.g. in on_train_end)
+        _say(f"SIGTERM received at step {trainer.global_step}; exit {SIGTERM_EXIT_CODE}")
+        raise SystemExit(SIGTERM_EXIT_CODE)
     if cfg.get("export", False) and trainer.is_global_zero and not trainer.fast_dev_run:
         from amm_lightning.export import export_bundle
 
@@ -99,8 +221,26 @@ def train(cfg: DictConfig) -> dict:
 
 
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="train")
-def main(cfg: DictConfig) -> None:
-    train(cfg)
+def _hydra_main(cfg: DictConfig) -> None:
+    try:
+        train(cfg)
+    except (ConfigError, BundleError) as e:
+        if os.environ.get("AMM_DEBUG"):
+            raise
+        print(f"{PROG}: error: {e}", file=sys.stderr, flush=True)
+        raise SystemExit(2) from None
+
+
+def normalise_experiment_override(argv: list[str]) -> list[str]:
+    """`+experiment=NAME` -> `experiment=NAME`: conf/train.yaml lists `experiment: null` before
+    `debug` (so debug settings win over the experiment's), which makes `+` an error in Hydra;
+    both spellings keep working."""
+    return [a[1:] if a.startswith("+experiment=") else a for a in argv]
+
+
+def main() -> None:
+    sys.argv[1:] = normalise_experiment_override(sys.argv[1:])
+    _hydra_main()
 
 
 if __name__ == "__main__":

@@ -1,5 +1,8 @@
-# Primary config: python -m amm_lightning.train [+experiment=NAME] [overrides]
-# `experiment` is deliberately absent from the defaults so that `+experiment=...` composes.
+# Primary config: python -m amm_lightning.train [experiment=NAME] [overrides]
+# Order matters: an experiment overrides the groups above it, and `debug` comes after the
+# experiment so that debug=limit|fast_dev_run|overfit|profiler wins over its step counts
+# (as in lightning-hydra-template). The train entry also accepts `+experiment=NAME`
+# (rewritten to `experiment=NAME`; Hydra itself refuses `+` for a group in this list).
 defaults:
   - _self_
   - data: demo
@@ -9,6 +12,7 @@ defaults:
   - trainer: cpu
   - paths: default
   - hydra: default
+  - experiment: null
   - debug: null
 
 task_name: train
@@ -16,7 +20,9 @@ tags: [dev]
 seed: 42
 train: true
 test: false
-# checkpoint to resume from: a path, "last" (this run dir's checkpoints/last.ckpt), or null
+# checkpoint to resume from: a path; "last" = this run folder's readable checkpoint with the
+# highest step (checkpoints/*.ckpt and SIGUSR1's hpc_ckpt_*.ckpt); null = fresh, except under
+# SLURM where null behaves like "last" (a requeued job resumes by itself)
 ckpt_path: null
 # write the (EMA) weights as a safetensors bundle under paths.export_dir after fit
 export: false

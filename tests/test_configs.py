@@ -37,10 +37,12 @@ def _resolve(cfg):
     return OmegaConf.create(OmegaConf.to_container(body, resolve=True))
 
 
-def test_experiment_not_in_defaults():
+def test_debug_comes_after_experiment_in_defaults():
+    # debug=... must win over the experiment's settings (issue 10); the train entry rewrites
+    # `+experiment=` to `experiment=` so both spellings work on the command line
     defaults = OmegaConf.to_container(OmegaConf.load(CONF / "train.yaml").defaults)
     names = [next(iter(d)) if isinstance(d, dict) else d for d in defaults]
-    assert "experiment" not in names
+    assert names.index("experiment") < names.index("debug")
     assert {"data", "model", "trainer", "logger", "callbacks", "paths", "hydra", "debug"} <= set(names)
 
 
@@ -61,7 +63,7 @@ def test_there_are_experiments():
 
 @pytest.mark.parametrize("name", EXPERIMENTS)
 def test_experiment_composes_and_instantiates(name, tmp_path):
-    cfg = _compose([f"+experiment={name}", "trainer=cpu", "debug=fast_dev_run",
+    cfg = _compose([f"experiment={name}", "trainer=cpu", "debug=fast_dev_run",
                     f"hydra.run.dir={tmp_path}"])
     _resolve(cfg)
     assert cfg.trainer.fast_dev_run is True
@@ -91,7 +93,7 @@ ABLATION_ROWS = [o for o in _options("model") if o.startswith("ablation/")]
 def test_ablation_row_is_a_model_choice_of_one_experiment(row, tmp_path):
     """`-m +experiment=ablation/tiny model=ablation/a,ablation/b` sweeps the rows: the
     command-line model choice beats the experiment's default row, and the run is tagged."""
-    cfg = _compose(["+experiment=ablation/tiny", f"model={row}", f"hydra.run.dir={tmp_path}"])
+    cfg = _compose(["experiment=ablation/tiny", f"model={row}", f"hydra.run.dir={tmp_path}"])
     resolved = _resolve(cfg)
     assert row in resolved.tags
     row_net = OmegaConf.load(CONF / "model" / f"{row}.yaml").net

@@ -7,3 +7,6 @@ model_checkpoint:
   save_top_k: -1
   save_last: true
   save_on_train_epoch_end: false
+  # a resume from an older checkpoint overwrites the files of the steps it redoes (and
+  # last.ckpt) instead of writing last-v1.ckpt / step...-v1.ckpt next to them
+  enable_version_counter: false

@@ -3,8 +3,8 @@
 defaults:
   - default
 accelerator: gpu
-devices: ${oc.env:SLURM_NTASKS_PER_NODE,auto}
-num_nodes: ${oc.env:SLURM_NNODES,1}
+devices: ${oc.decode:${oc.env:SLURM_NTASKS_PER_NODE,auto}}
+num_nodes: ${oc.decode:${oc.env:SLURM_NNODES,1}}
 precision: bf16-mixed
 strategy:
   _target_: lightning.pytorch.strategies.DDPStrategy
