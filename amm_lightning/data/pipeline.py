@@ -54,7 +54,7 @@ def sample_error_reason(exn: Exception) -> str:
     msg = str(exn)
     if "NaN" in msg or "Inf" in msg:
         return "non-finite vertices"
-    if "implausible" in msg or ("vertices" in msg and ("outside" in msg or "range" in msg)):
+    if "implausible" in msg or "vertex coordinate" in msg or "outside the normalised range" in msg:
         return "implausible vertex values"
     if "face index" in msg:
         return "face index out of range"
