@@ -259,3 +259,30 @@ def test_explicit_unreadable_checkpoint_is_one_line_exit_2(repo_root, tmp_path):
     assert out.returncode == 2 and "Traceback" not in out.stderr, out.log[-3000:]
     assert out.stderr.strip().splitlines()[-1] == f"amm-train: error: {bad}: checkpoint is empty " \
                                                   "(0 bytes; an interrupted save?)"
+
+
+def _processes_mentioning(text: str) -> list[int]:
+    pids = []
+    for proc in Path("/proc").iterdir():
+        if proc.name.isdigit():
+            try:
+                if text in (proc / "cmdline").read_bytes().decode(errors="replace"):
+                    pids.append(int(proc.name))
+            except OSError:
+                pass
+    return pids
+
+
+@pytest.mark.parametrize("trainer", ["cpu", "ddp_sim"])
+def test_all_filtered_stream_exits_nonzero_within_a_minute(repo_root, tiny_data_root, tmp_path, trainer):
+    """Every sample is larger than max_vertices: the stream gives up with an error (DATA), the
+    run exits non-zero and, under DDP, no rank is left waiting in a collective."""
+    run = tmp_path / f"run_{trainer}"
+    t0 = time.monotonic()
+    out = run_train(repo_root, tiny_data_root, run, f"trainer={trainer}", "data.max_vertices=3",
+                    "trainer.max_steps=5", timeout=60)
+    elapsed = time.monotonic() - t0
+    assert out.returncode != 0, out.log[-4000:]
+    assert "max_vertices" in out.log, out.log[-4000:]  # the error says what was filtered and why
+    time.sleep(1.0)
+    assert not _processes_mentioning(str(run)), f"ranks still running after {elapsed:.0f}s"
