@@ -14,7 +14,7 @@ from pathlib import Path, PurePosixPath
 from typing import Iterable, Iterator
 
 from data_prep.captions import CAPTIONS_FILE
-from data_prep.readers import INPUT_SUFFIXES, is_frame_folder
+from data_prep.readers import INPUT_SUFFIXES, is_frame_folder, is_gltf_buffer
 
 MAX_KEY_BASE = 80
 
@@ -43,11 +43,6 @@ class SourceSpec:
     @property
     def cache_name(self) -> str:
         return hashlib.sha1(self.source.encode("utf-8")).hexdigest()[:24]
-
-
-def _is_gltf_buffer(path: Path) -> bool:
-    return path.suffix.lower() == ".bin" and any(
-        path.with_suffix(s).exists() for s in (".gltf", ".GLTF"))
 
 
 def walk_dirs(root: Path) -> Iterator[tuple[Path, list[str], list[str]]]:
@@ -148,7 +143,7 @@ def collect_sources(inputs: Iterable[str | Path]) -> tuple[list[SourceSpec], lis
                         continue
                     for f in files:
                         fp = root_p / f
-                        if fp.suffix.lower() in INPUT_SUFFIXES and not _is_gltf_buffer(fp):
+                        if fp.suffix.lower() in INPUT_SUFFIXES and not is_gltf_buffer(fp):
                             add(fp, str(fp.relative_to(p)))
             elif p.is_file():
                 if (p.parent / CAPTIONS_FILE).is_file():

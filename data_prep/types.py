@@ -12,6 +12,30 @@ class ReadError(ValueError):
     """A file that cannot be turned into animated meshes; the message says why."""
 
 
+def mesh_arrays(vertices, faces, max_frames: int | None = None,
+                what: str = "") -> tuple[np.ndarray, np.ndarray]:
+    """A reader's raw arrays checked and converted: vertices (N, 3) or (T, N, 3) ->
+    (T, N, 3) float32, cut to max_frames first; faces integer (M, 3) -> int64.
+    Raises ReadError (messages start with `what`, e.g. "npz ")."""
+    try:
+        vertices, faces = np.asarray(vertices), np.asarray(faces)
+    except (TypeError, ValueError) as e:  # ragged lists, odd objects
+        raise ReadError(f"{what}vertices/faces are not numeric arrays ({e})") from e
+    if vertices.ndim == 2:
+        vertices = vertices[None]  # a static mesh: one frame
+    if vertices.ndim != 3 or vertices.shape[-1] != 3:
+        raise ReadError(f"{what}vertices must be (T, N, 3), got {vertices.shape}")
+    if faces.ndim != 2 or faces.shape[-1] != 3 or faces.dtype.kind not in "iu":
+        raise ReadError(f"{what}faces must be integer (M, 3), got {faces.dtype} {faces.shape}")
+    if max_frames:
+        vertices = vertices[:max_frames]
+    try:
+        vertices = vertices.astype(np.float32)
+    except (TypeError, ValueError) as e:
+        raise ReadError(f"{what}vertices are not numeric ({vertices.dtype}: {e})") from e
+    return vertices, faces.astype(np.int64)
+
+
 @dataclass
 class AnimatedMesh:
     """One animation clip of one source file, in the source's own coordinates.

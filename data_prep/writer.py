@@ -177,6 +177,3 @@ def write_json_atomic(path: str | Path, obj: Any) -> None:
     tmp.write_text(json.dumps(obj, indent=1, sort_keys=True) + "\n", encoding="utf-8")
     os.replace(tmp, path)
 
-
-def read_manifest(subset_dir: str | Path) -> dict:
-    return json.loads((Path(subset_dir) / schema.MANIFEST_NAME).read_text(encoding="utf-8"))

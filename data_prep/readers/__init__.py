@@ -38,7 +38,7 @@ def read_any(path: str | Path, **options) -> list[AnimatedMesh]:
     if path.is_dir():
         return read_frames(path, **options)
     suffix = path.suffix.lower()
-    if suffix == ".bin" and _is_gltf_buffer(path):
+    if is_gltf_buffer(path):
         raise ReadError("this .bin is a glTF buffer, read it through its .gltf")
     reader = READERS.get(suffix)
     if reader is None:
@@ -53,11 +53,12 @@ def read_any(path: str | Path, **options) -> list[AnimatedMesh]:
         raise ReadError(f"{type(e).__name__}: {e}") from e
 
 
-def _is_gltf_buffer(path: Path) -> bool:
+def is_gltf_buffer(path: Path) -> bool:
     """A .bin next to a .gltf with the same stem is that file's external buffer."""
-    return any(path.with_suffix(s).exists() for s in (".gltf", ".GLTF"))
+    return path.suffix.lower() == ".bin" and any(
+        path.with_suffix(s).exists() for s in (".gltf", ".GLTF"))
 
 
 __all__ = ["AnimatedMesh", "ReadError", "read_any", "read_gltf", "read_anime", "read_npz",
            "read_frames", "read_dymesh_bin", "INPUT_SUFFIXES", "FRAME_SUFFIXES",
-           "is_frame_folder"]
+           "is_frame_folder", "is_gltf_buffer"]

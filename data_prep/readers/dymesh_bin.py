@@ -12,9 +12,7 @@ import io
 import pickle
 from pathlib import Path
 
-import numpy as np
-
-from data_prep.types import AnimatedMesh, ReadError
+from data_prep.types import AnimatedMesh, ReadError, mesh_arrays
 
 # (module, name) pairs a DyMesh pickle may reference. Protocol 2+ pickles build
 # lists, dicts, tuples, strings and numbers with opcodes, never via find_class.
@@ -77,22 +75,10 @@ def _to_mesh(record, path: Path, clip: str, fps: float, max_frames) -> AnimatedM
     v, f = _pick(record, VERTEX_KEYS), _pick(record, FACE_KEYS)
     if v is None or f is None:
         raise ReadError(f"record {clip or 0} lacks vertices/faces (keys: {sorted(map(str, record))})")
-    try:
-        vertices = np.asarray(v, dtype=np.float32)
-        faces = np.asarray(f)
-    except (TypeError, ValueError) as e:
-        raise ReadError(f"record {clip or 0}: vertices/faces are not numeric arrays ({e})") from e
-    if vertices.ndim == 2:
-        vertices = vertices[None]
-    if vertices.ndim != 3 or vertices.shape[-1] != 3:
-        raise ReadError(f"vertices must be (T, N, 3), got {vertices.shape}")
-    if faces.ndim != 2 or faces.shape[-1] != 3 or faces.dtype.kind not in "iu":
-        raise ReadError(f"faces must be integer (M, 3), got {faces.dtype} {faces.shape}")
-    if max_frames:
-        vertices = vertices[:max_frames]
+    vertices, faces = mesh_arrays(v, f, max_frames, f"record {clip or 0}: ")
     caption = _pick(record, CAPTION_KEYS)
     name = _pick(record, NAME_KEYS)
-    return AnimatedMesh(vertices, faces.astype(np.int64), float(record.get("fps", fps)),
+    return AnimatedMesh(vertices, faces, float(record.get("fps", fps)),
                         str(name) if name is not None and not clip else clip, str(path),
                         str(record.get("licence", record.get("license", ""))),
                         str(caption) if caption is not None else "")

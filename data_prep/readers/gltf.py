@@ -328,31 +328,28 @@ class _Scene:
             roots = scenes[s].get("nodes", [])
         else:
             roots = [i for i in range(n) if self.parent[i] == -1]
-        # depth-first order: a parent always comes before its children
-        self.order: list[int] = []
-        seen = set()
+        seen: set[int] = set()
+        self.order = self._depth_first(roots, seen)
+        # world matrices are computed for every node (a joint might sit outside the scene)
+        self.all_order = self.order + self._depth_first(
+            [i for i in range(n) if self.parent[i] == -1 and i not in seen], seen)
+        self.rest_trs = [self._rest_trs(node) for node in self.nodes]
+
+    def _depth_first(self, roots: list[int], seen: set[int]) -> list[int]:
+        """Nodes below roots, a parent always before its children; adds them to seen.
+        A node met twice (a cycle, or one already walked) or missing is an error."""
+        order: list[int] = []
         stack = list(reversed(roots))
         while stack:
             i = stack.pop()
-            if not 0 <= i < n:
+            if not 0 <= i < len(self.nodes):
                 raise ReadError(f"scene refers to node {i} that does not exist")
             if i in seen:
                 raise ReadError(f"node hierarchy has a cycle at node {i}")
             seen.add(i)
-            self.order.append(i)
+            order.append(i)
             stack.extend(reversed(self.nodes[i].get("children", [])))
-        self.in_scene = seen
-        # world matrices are computed for every node (a joint might sit outside the scene)
-        self.all_order = list(self.order)
-        stack = [i for i in reversed(range(n)) if self.parent[i] == -1 and i not in seen]
-        while stack:
-            i = stack.pop()
-            if i in seen:
-                raise ReadError(f"node hierarchy has a cycle at node {i}")
-            seen.add(i)
-            self.all_order.append(i)
-            stack.extend(reversed(self.nodes[i].get("children", [])))
-        self.rest_trs = [self._rest_trs(node) for node in self.nodes]
+        return order
 
     @staticmethod
     def _rest_trs(node: dict):

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from data_prep.types import AnimatedMesh, ReadError
+from data_prep.types import AnimatedMesh, ReadError, mesh_arrays
 
 
 def _scalar_str(data, name: str) -> str:
@@ -29,17 +29,8 @@ def read_npz(path: str | Path, fps: float = 30.0, max_frames: int | None = None,
         for name in ("vertices", "faces"):
             if name not in data.files:
                 raise ReadError(f"npz lacks array {name!r} (has {sorted(data.files)})")
-        vertices = np.asarray(data["vertices"])
-        faces = np.asarray(data["faces"])
-        if vertices.ndim == 2:
-            vertices = vertices[None]
-        if vertices.ndim != 3 or vertices.shape[-1] != 3:
-            raise ReadError(f"npz vertices must be (T, N, 3), got {vertices.shape}")
-        if faces.ndim != 2 or faces.shape[-1] != 3 or faces.dtype.kind not in "iu":
-            raise ReadError(f"npz faces must be integer (M, 3), got {faces.dtype} {faces.shape}")
-        if max_frames:
-            vertices = vertices[:max_frames]
+        vertices, faces = mesh_arrays(data["vertices"], data["faces"], max_frames, "npz ")
         file_fps = float(data["fps"]) if "fps" in data.files else float(fps)
-        return [AnimatedMesh(vertices.astype(np.float32), faces.astype(np.int64), file_fps,
+        return [AnimatedMesh(vertices, faces, file_fps,
                              _scalar_str(data, "clip"), str(path), _scalar_str(data, "licence"),
                              _scalar_str(data, "caption"))]

@@ -3,7 +3,6 @@ strips on small hand-built glTF files (no real file has them)."""
 
 import numpy as np
 import pygltflib
-import pytest
 from scipy.spatial.transform import Rotation
 
 from data_prep.readers.gltf import read_gltf, sample_sampler

@@ -144,3 +144,29 @@ def test_truncated_glb(real_data_dir, tmp_path):
     (tmp_path / "junk.gltf").write_text("{not json")
     with pytest.raises(ReadError, match="JSON does not parse"):
         read_any(tmp_path / "junk.gltf")
+
+
+@pytest.mark.parametrize("vertices, faces, problem", [
+    (np.zeros((4, 5, 2)), np.array([[0, 1, 2]]), "vertices must be (T, N, 3), got (4, 5, 2)"),
+    (np.zeros((4, 5, 3)), np.array([[0.0, 1.0, 2.0]]), "faces must be integer (M, 3)"),
+    (np.zeros((4, 5, 3)), np.array([0, 1, 2]), "faces must be integer (M, 3)"),
+    (np.array([["a", "b", "c"]] * 3), np.array([[0, 1, 2]]), "vertices are not numeric"),
+])
+def test_npz_and_dymesh_bin_check_arrays_alike(tmp_path, vertices, faces, problem):
+    np.savez(tmp_path / "m.npz", vertices=vertices, faces=faces)
+    (tmp_path / "m.bin").write_bytes(pickle.dumps({"vertices": vertices, "faces": faces}))
+    for name, prefix in (("m.npz", "npz "), ("m.bin", "record 0: ")):
+        with pytest.raises(ReadError) as e:
+            read_any(tmp_path / name)
+        assert str(e.value).startswith(prefix + problem), str(e.value)
+
+
+def test_static_mesh_arrays_get_one_frame_and_max_frames_cuts(tmp_path):
+    v, f = wobble(t=12)
+    np.savez(tmp_path / "static.npz", vertices=v[0], faces=f)
+    (clip,) = read_any(tmp_path / "static.npz")
+    assert clip.vertices.shape == (1, 30, 3) and clip.vertices.dtype == np.float32
+    assert clip.faces.dtype == np.int64
+    (tmp_path / "m.bin").write_bytes(pickle.dumps({"vertices": v.astype(np.float64), "faces": f}))
+    (clip,) = read_any(tmp_path / "m.bin", max_frames=5)
+    assert clip.vertices.shape == (5, 30, 3) and clip.vertices.dtype == np.float32
