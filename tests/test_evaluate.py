@@ -78,6 +78,8 @@ def test_metrics_json_matches_a_direct_computation_and_glbs(setup, capsys):
     assert rc == 0
     table = capsys.readouterr().out
     assert "rho_abn_10" in table and f"{BATCH * BATCHES} samples in {BATCHES} batches" in table
+    names = [line.split()[0] for line in table.splitlines() if line[:1].isalpha()]
+    assert names[names.index("ave") + 1] == "static_ave"  # issue 9: printed next to AVE
     res = json.loads(out_json.read_text())
     assert res["frames"] == 16 and res["num_batches"] == BATCHES
     assert res["num_samples"] == BATCH * BATCHES
