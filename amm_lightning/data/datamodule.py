@@ -87,10 +87,13 @@ class MeshDataModule(pl.LightningDataModule):
         compute_normals: put frame-0 vertex normals in the batch (else no "normals" key).
         topology_cache: per-worker LRU size of per-mesh edge lists (windows of one clip
             share faces); 0 disables.
-        hop_bands_l_hop: compute PLTA hop bands for this ``l_hop`` in the loader workers and
-            put them in the batch as ``hop`` (the model's ``hop=``), so the training step
-            does not wait on a new mesh's BFS; null: off (the model computes/caches them).
-            Must equal the model's ``l_hop``.
+        plan_topology: build each batch's PLTA topology plan in the loader workers and put
+            it in the batch as ``topology_plan`` (the network's ``plan=``), so a training or
+            validation step never waits on a new mesh's hop bands and sparse layout.
+            "auto": with the options of the first network in the trainer's LightningModule
+            that has ``plan_options()`` (DyMeshVAEFlex; none found: off); a dict: the
+            keyword arguments of ``models.topology.plan_topology`` (l_hop, mode, ...);
+            null: off (the network plans, with its own per-process cache).
         seed: base seed; training streams are seeded by (seed, stage, the global step and
             epoch at which they were built, rank, worker).
         rank / world_size: override the trainer's (tests, tools).
@@ -118,7 +121,7 @@ class MeshDataModule(pl.LightningDataModule):
         topology_cache: int = 64,
         pin_memory: bool = False,
         prefetch_factor: int | None = 2,
-        hop_bands_l_hop: int | None = None,
+        plan_topology: str | dict | None = None,
         seed: int = 0,
         rank: int | None = None,
         world_size: int | None = None,
@@ -144,7 +147,11 @@ class MeshDataModule(pl.LightningDataModule):
         self.topology_cache = int(topology_cache)
         self.pin_memory = bool(pin_memory)
         self.prefetch_factor = prefetch_factor
-        self.hop_bands_l_hop = None if hop_bands_l_hop is None else int(hop_bands_l_hop)
+        plan_topology = _plain(plan_topology)
+        if not (plan_topology is None or plan_topology == "auto" or isinstance(plan_topology, dict)):
+            raise ValueError(f"data.plan_topology must be 'auto', null or a dict of plan_topology "
+                             f"options, got {plan_topology!r}")
+        self.plan_topology = plan_topology
         self.seed = int(seed)
         self._rank = rank
         self._world_size = world_size
@@ -212,6 +219,19 @@ class MeshDataModule(pl.LightningDataModule):
         trainer = self._trainer_or_none()
         return bool(trainer is not None and (getattr(trainer, "overfit_batches", 0) or 0) > 0)
 
+    def topology_plan_options(self) -> dict | None:
+        """plan_topology keyword arguments for the loader workers (see ``plan_topology``)."""
+        if self.plan_topology is None or isinstance(self.plan_topology, dict):
+            return self.plan_topology
+        trainer = self._trainer_or_none()
+        module = getattr(trainer, "lightning_module", None) if trainer is not None else None
+        if module is None:
+            return None
+        for m in module.modules():
+            if callable(getattr(m, "plan_options", None)):
+                return dict(m.plan_options())
+        return None
+
     def stage_position(self, global_step: int | None = None) -> StagePosition:
         return stage_at(self.stages, self._progress()[0] if global_step is None else global_step)
 
@@ -244,7 +264,7 @@ class MeshDataModule(pl.LightningDataModule):
             start_step=0 if fixed else global_step, fixed=fixed, stage_name=st.name,
             rank=r, world_size=w, min_frames=self.min_frames, max_vertices=self.max_vertices,
             compute_normals=self.compute_normals, topology_cache=self.topology_cache,
-            expected_samples=self._expected(st.train), hop_bands_l_hop=self.hop_bands_l_hop,
+            expected_samples=self._expected(st.train), topology_plan=self.topology_plan_options(),
         ))
 
     def eval_stream(self, split: str, stage_index: int | None = None, rank: int | None = None,
@@ -266,7 +286,7 @@ class MeshDataModule(pl.LightningDataModule):
             min_frames=self.min_frames, max_vertices=self.max_vertices,
             compute_normals=self.compute_normals, topology_cache=self.topology_cache,
             stage_name=st.name, expected_samples=self._expected(spec),
-            hop_bands_l_hop=self.hop_bands_l_hop,
+            topology_plan=self.topology_plan_options(),
         ))
 
     def loader(self, stream: MeshStream, num_workers: int, persistent: bool = False) -> DataLoader:

@@ -215,7 +215,9 @@ class StreamSpec:
     fixed: bool = False  # training: every epoch yields the same batches (overfit runs)
     stage_name: str = ""  # for messages
     expected_samples: dict[str, int] = field(default_factory=dict)  # url -> manifest sample count
-    hop_bands_l_hop: int | None = None  # put PLTA hop bands (batch["hop"]) into each batch
+    # keyword arguments of models.topology.plan_topology (a network's plan_options()):
+    # each batch then carries its PLTA plan as batch["topology_plan"]; None: no plan
+    topology_plan: dict | None = None
 
 
 class MeshStream(IterableDataset):
@@ -318,12 +320,14 @@ class MeshStream(IterableDataset):
 
     def _collate(self, group: list, skipped: int) -> dict:
         batch = collate_samples(group, skipped=skipped)
-        if self.spec.hop_bands_l_hop is not None:
-            from amm_lightning.models.hop_bands import hop_bands
+        if self.spec.topology_plan is not None:
+            from amm_lightning.models.topology import plan_topology
 
             B, N = batch["vertex_mask"].shape
-            # the BFS runs here, in the loader worker, not in the training step
-            batch["hop"] = hop_bands(batch["edge_index"], B * N, int(self.spec.hop_bands_l_hop))
+            # hop-band BFS, sparse layout and dense/sparse choice run here, in the loader
+            # worker (cached per worker process by topology), not in the training step
+            batch["topology_plan"] = plan_topology(batch["edge_index"], B * N,
+                                                   vertex_mask=batch["vertex_mask"], **self.spec.topology_plan)
         return batch
 
     @staticmethod

@@ -30,6 +30,10 @@ val_max_tokens: null
 min_frames: 2
 compute_normals: true
 topology_cache: 64      # per-worker LRU of per-mesh edge lists (windows of a clip share faces)
+# PLTA topology plans (hop bands + sparse layout) built in the loader workers, batch key
+# "topology_plan"; auto = the options of the model's network (DyMeshVAEFlex.plan_options),
+# null = the network plans in the training step (cached per process)
+plan_topology: auto
 pin_memory: true
 prefetch_factor: 2
 seed: ${seed}
