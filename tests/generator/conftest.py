@@ -59,12 +59,15 @@ def export_vae_bundle(net: torch.nn.Module, kwargs: dict, out: Path, batches) ->
 @pytest.fixture(scope="session")
 def gen_data_root(tmp_path_factory) -> Path:
     """data/demo-like synthetic shards: DM_4096v_{16,32}f_{train,val,test}."""
-    from data_prep.pipeline import prepare
-    from data_prep.synthetic import synthetic_sources
+    from data_prep.pipeline import SourceSpec, prepare
+    from data_prep.synthetic import clip_spec, source_name
 
+    # small meshes (resolution <= 8: at most a few hundred vertices) keep the VAE passes cheap
+    seed = 3
+    small = [i for i in range(400) if clip_spec(seed, i)["res"] <= 8][:12]
     root = tmp_path_factory.mktemp("gen_data")
-    summary = prepare([], root / "demo", sources=synthetic_sources(10, seed=3), windows=(16, 32),
-                      subset_max_vertices=(4096,))
+    summary = prepare([], root / "demo", sources=[SourceSpec(source_name(seed, i), synthetic=(seed, i)) for i in small],
+                      windows=(16, 32), subset_max_vertices=(4096,))
     assert summary["subsets"].get("DM_4096v_16f_train", 0) > 0
     return root
 
@@ -80,3 +83,34 @@ def tiny_vae_bundle(gen_data_root, tmp_path_factory) -> Path:
         net.head.weight.normal_(0.0, 0.02)
     out = tmp_path_factory.mktemp("bundles") / "vae_tiny"
     return export_vae_bundle(net, kwargs, out, mesh_batches(gen_data_root / "demo", "DM_4096v_16f_train"))
+
+
+def encode(bundle: Path, data_dir: Path, subsets: list[str], out: Path, *extra: str) -> Path:
+    from amm_lightning.encode_latents import main
+
+    rc = main(["--bundle", str(bundle), "--data-dir", str(data_dir), "--shards", *subsets, "--out", str(out),
+               "--batch-size", "4", "-q", *extra])
+    assert rc == 0
+    return out
+
+
+@pytest.fixture(scope="session")
+def latent_root(gen_data_root, tiny_vae_bundle, tmp_path_factory) -> Path:
+    """<root>/latents/demo/DM_4096v_16f_{train,val} + DM_4096v_32f_val (what conf/data/latents_demo.yaml
+    reads under paths.data_dir=<root>) and <root>/latents/DM_8192v_{16,32,64}f_{train,val,test}
+    (the paper experiments' folder names, linked to small folders) with the tiny bundle."""
+    root = tmp_path_factory.mktemp("latent_root")
+    demo = root / "latents" / "demo"
+    subsets = ["DM_4096v_16f_train", "DM_4096v_16f_val", "DM_4096v_32f_val"]
+    encode(tiny_vae_bundle, gen_data_root / "demo", subsets, demo)
+    for f, src in ((16, "DM_4096v_16f_val"), (32, "DM_4096v_32f_val"), (64, "DM_4096v_32f_val")):
+        for split in ("train", "val", "test"):
+            (root / "latents" / f"DM_8192v_{f}f_{split}").symlink_to(demo / src, target_is_directory=True)
+    return root
+
+
+@pytest.fixture(scope="session")
+def minilm():
+    from amm_lightning.models.text_encoder import build_text_encoder
+
+    return build_text_encoder("minilm")

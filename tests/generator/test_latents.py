@@ -1,0 +1,119 @@
+"""Cached latents: encode_latents output, the latent datamodule (bucketing, VAE check), and
+the same flow loss from cached latents as from encoding the mesh batch on the fly."""
+
+from __future__ import annotations
+
+import functools
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+
+from amm_lightning.data.latent_datamodule import SGTTDataModule, collate_latents
+from amm_lightning.data.latent_shards import (LatentShardError, VAEMismatchError, bundle_hash,
+                                              decode_latent_sample)
+from amm_lightning.data.pipeline import SkipCounter, raw_samples
+from amm_lightning.data.sources import resolve_shards
+from conftest import encode, mesh_batches
+
+
+def _latent_samples(folder: Path) -> dict:
+    urls = resolve_shards(str(folder / "*.tar"))
+    return {s.key: s for s in map(decode_latent_sample, raw_samples(urls, SkipCounter()))}
+
+
+def _module(bundle: Path, **kw):
+    from amm_lightning.models.sgtt import SGTT
+    from amm_lightning.modules.sgtt_module import SGTTLitModule
+
+    torch.manual_seed(0)
+    net = SGTT.from_preset("tiny")
+    with torch.no_grad():  # a fresh SGTT predicts 0 everywhere: make the loss depend on its input
+        net.final.linear.weight.normal_(0.0, 0.05)
+        for blk in net.blocks:
+            blk.mod_x[-1].weight.normal_(0.0, 0.02)
+    return SGTTLitModule(net, functools.partial(torch.optim.AdamW, lr=1e-3), vae_bundle=str(bundle), **kw)
+
+
+def test_manifest_records_the_bundle_and_batches_bucket(gen_data_root, tiny_vae_bundle, latent_root):
+    folder = latent_root / "latents" / "demo" / "DM_4096v_16f_train"
+    manifest = json.loads((folder / "manifest.json").read_text())
+    raw = json.loads((gen_data_root / "demo" / "DM_4096v_16f_train" / "manifest.json").read_text())
+    assert manifest["kind"] == "sgtt_latents"
+    assert manifest["vae_bundle_hash"] == bundle_hash(tiny_vae_bundle)
+    assert manifest["num_samples"] == raw["num_samples"] > 0
+    assert manifest["text_encoder"] is None
+
+    dm = SGTTDataModule(source="latents", data_dir=str(latent_root / "latents" / "demo"),
+                        stages=[{"name": "16f", "frames": 16, "train": "DM_4096v_16f_train",
+                                 "val": "DM_4096v_16f_train"}],
+                        batch_size=3, token_buckets=[16, 64, 256, 1024], vae_bundle=str(tiny_vae_bundle),
+                        num_workers=0, epoch_steps=4)
+    dm.setup("fit")
+    seen = 0
+    for batch in dm.val_dataloader():
+        B, C, n, D = batch["mu"].shape
+        assert D == 32 and C == int(batch["num_chunks"][0]) and (batch["num_chunks"] == C).all()
+        assert batch["token_mask"].sum(1).tolist() == batch["num_tokens"].tolist()
+        # one token bucket per batch: every sample's count lies in the same bucket
+        edges = [0, 16, 64, 256, 1024]
+        buckets = {next(i for i, e in enumerate(edges) if k <= e) for k in batch["num_tokens"].tolist()}
+        assert len(buckets) == 1
+        assert (batch["mu"].transpose(1, 2)[~batch["token_mask"]] == 0).all()  # padding is zero
+        assert len(batch["rest_vertices"]) == B and batch["rest_vertices"][0].shape[1] == 3
+        seen += B
+    assert seen == manifest["num_samples"]  # evaluation reads every sample once
+    assert len(list(dm.train_dataloader())) == 4  # epoch_steps batches per training epoch
+
+
+def test_other_vae_bundle_is_refused(gen_data_root, tiny_vae_bundle, latent_root, tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    other = tmp_path / "vae_other"
+    shutil.copytree(tiny_vae_bundle, other)
+    sd = load_file(str(other / "model.safetensors"))
+    sd["head.bias"] = sd["head.bias"] + 1e-3
+    save_file(sd, str(other / "model.safetensors"))
+    stages = [{"name": "16f", "frames": 16, "train": "DM_4096v_16f_train", "val": "DM_4096v_16f_val"}]
+    dm = SGTTDataModule(source="latents", data_dir=str(latent_root / "latents" / "demo"), stages=stages,
+                        batch_size=2, vae_bundle=str(other), num_workers=0)
+    with pytest.raises(VAEMismatchError, match="encoded by VAE bundle .* re-run python -m amm_lightning.encode_latents"):
+        dm.setup("fit")
+    # the bundle they were made with passes
+    SGTTDataModule(source="latents", data_dir=str(latent_root / "latents" / "demo"), stages=stages,
+                   batch_size=2, vae_bundle=str(tiny_vae_bundle), num_workers=0).setup("fit")
+    # raw mesh shards are not latent shards
+    raw = SGTTDataModule(source="latents", data_dir=str(gen_data_root / "demo"), stages=stages, batch_size=2,
+                         vae_bundle=str(tiny_vae_bundle), num_workers=0)
+    with pytest.raises(LatentShardError, match="not a latent manifest"):
+        raw.setup("fit")
+
+
+def test_cached_and_on_the_fly_give_the_same_loss(gen_data_root, tiny_vae_bundle, latent_root, tmp_path):
+    batch = next(iter(mesh_batches(gen_data_root / "demo", "DM_4096v_16f_val", batch_size=4)))
+    cached = _latent_samples(latent_root / "latents" / "demo" / "DM_4096v_16f_val")
+    lat_batch = collate_latents([cached[k] for k in batch["keys"]])
+    module = _module(tiny_vae_bundle)
+
+    def loss(b, seed):
+        return module.flow_losses(b, generator=torch.Generator().manual_seed(seed))["loss"]
+
+    with torch.no_grad():
+        on_the_fly, from_cache = loss(batch, 7), loss(lat_batch, 7)
+        other_seed = loss(lat_batch, 8)
+    print(f"\non-the-fly {on_the_fly.item():.6f}  cached {from_cache.item():.6f}  (seed 8: {other_seed.item():.6f})")
+    torch.testing.assert_close(from_cache, on_the_fly, rtol=1e-4, atol=1e-5)
+    assert abs(other_seed.item() - from_cache.item()) > 1e-3  # the comparison can fail
+
+    # cached text states (float16 in the shard) give the same loss up to their rounding
+    out = encode(tiny_vae_bundle, gen_data_root / "demo", ["DM_4096v_16f_val"], tmp_path / "with_text",
+                 "--text-encoder", "minilm")
+    manifest = json.loads((out / "DM_4096v_16f_val" / "manifest.json").read_text())
+    assert manifest["text_encoder"]["name"] == "minilm"
+    with_text = _latent_samples(out / "DM_4096v_16f_val")
+    text_batch = collate_latents([with_text[k] for k in batch["keys"]])
+    assert "text" in text_batch and text_batch["text_mask"].any(1).all()
+    with torch.no_grad():
+        torch.testing.assert_close(loss(text_batch, 7), on_the_fly, rtol=1e-2, atol=1e-4)
