@@ -1,0 +1,90 @@
+"""animate(): shape, the input's own coordinates (frame 0 == input), any number of frames
+(48 = 3 chunks, 20 = not a whole number of chunks), determinism, bad inputs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from amm_lightning.animate import animate
+from amm_lightning.encode_latents import load_frozen_vae
+
+
+@pytest.fixture(scope="module")
+def parts(tiny_vae_bundle, minilm):
+    from amm_lightning.models.sgtt import SGTT
+
+    torch.manual_seed(0)
+    sgtt = SGTT.from_preset("tiny").eval()
+    with torch.no_grad():  # untrained but not the zero field: samples then differ per seed
+        sgtt.final.linear.weight.normal_(0.0, 0.1)
+    return load_frozen_vae(tiny_vae_bundle), sgtt, minilm
+
+
+@pytest.fixture(scope="module")
+def mesh():
+    from data_prep.synthetic import make_shape
+
+    v, f, _ = make_shape("box", 4)
+    # own coordinates far from the unit cube: scaled and moved
+    return (v * 3.0 + np.array([10.0, -2.0, 5.0])).astype(np.float32), f
+
+
+def _run(parts, mesh, prompts, frames, **kw):
+    vae, sgtt, enc = parts
+    return animate(vae.net, sgtt, enc, mesh[0], mesh[1], prompts, frames, latent_stats=vae.latent_stats,
+                   steps=kw.pop("steps", 3), **kw)
+
+
+def test_shape_and_frame0_in_own_coordinates(parts, mesh):
+    v = mesh[0]
+    out = _run(parts, mesh, ["a box jumps up and down", "a box spins around"], 16, num_samples=2)
+    assert out.shape == (4, 16, v.shape[0], 3) and out.dtype == torch.float32
+    assert torch.isfinite(out).all()
+    extent = float(np.abs(v - v.mean(0)).max())
+    # frame 0 is the input mesh itself (float32 round trip through the unit cube)
+    err = (out[:, 0] - torch.from_numpy(v)).abs().max().item()
+    print(f"\nframe-0 max error {err:.2e} (mesh extent {extent:.2f}; tolerance 1e-5 x extent)")
+    assert err <= 1e-5 * extent
+    assert (out[:, 1:] - out[:, :1]).abs().max() > 1e-4 * extent  # it moves
+    # samples of one prompt differ (different noise), prompt-major order
+    assert not torch.allclose(out[0], out[1])
+
+
+def test_any_number_of_frames(parts, mesh):
+    v = torch.from_numpy(mesh[0])
+    for frames in (48, 20):  # 3 chunks (training saw 1, 2, 4); not a whole number of chunks
+        out = _run(parts, mesh, "a box spins around", frames)
+        assert out.shape == (1, frames, v.shape[0], 3)
+        assert torch.isfinite(out).all()
+        assert (out[0, 0] - v).abs().max() <= 1e-5 * 3.0
+
+
+def test_deterministic_for_a_seed(parts, mesh):
+    a = _run(parts, mesh, "a box jumps", 16, seed=5)
+    b = _run(parts, mesh, "a box jumps", 16, seed=5)
+    c = _run(parts, mesh, "a box jumps", 16, seed=6)
+    assert torch.equal(a, b)
+    assert not torch.allclose(a, c)
+
+
+@pytest.mark.parametrize("prompts,frames,match", [
+    (["   "], 16, "empty"),
+    ([], 16, "at least one prompt"),
+    (["a box jumps"], 0, "whole number >= 1"),
+    (["a box jumps"], 2.5, "whole number >= 1"),
+])
+def test_bad_inputs(parts, mesh, prompts, frames, match):
+    with pytest.raises(ValueError, match=match):
+        _run(parts, mesh, prompts, frames)
+
+
+def test_bad_meshes(parts, mesh):
+    v, f = mesh
+    bad = v.copy()
+    bad[3, 1] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        _run(parts, (bad, f), "a box jumps", 16)
+    with pytest.raises(ValueError, match="out of range"):
+        _run(parts, (v, f + len(v)), "a box jumps", 16)
