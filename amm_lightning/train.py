@@ -220,10 +220,24 @@ def train(cfg: DictConfig) -> dict:
     return {k: float(v) for k, v in metrics.items()}
 
 
+def monitored_metric(cfg: DictConfig, metrics: dict) -> float | None:
+    """The value a Hydra sweeper (Optuna, ...) optimises: ``metrics[cfg.optimized_metric]``,
+    None when the config names none. A name this run did not log is reported, not fatal
+    (the run itself is complete; a sweep goes on with its next job)."""
+    name = cfg.get("optimized_metric")
+    if not name:
+        return None
+    if name not in metrics:
+        _say(f"optimized_metric={name!r} was not logged by this run (logged: "
+             f"{', '.join(sorted(metrics)) or 'nothing'}); returning None")
+        return None
+    return float(metrics[name])
+
+
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="train")
-def _hydra_main(cfg: DictConfig) -> None:
+def _hydra_main(cfg: DictConfig) -> float | None:
     try:
-        train(cfg)
+        return monitored_metric(cfg, train(cfg))
     except (ConfigError, BundleError) as e:
         if os.environ.get("AMM_DEBUG"):
             raise
@@ -240,7 +254,8 @@ def normalise_experiment_override(argv: list[str]) -> list[str]:
 
 def main() -> None:
     sys.argv[1:] = normalise_experiment_override(sys.argv[1:])
-    _hydra_main()
+    _hydra_main()  # the task function returns monitored_metric(...) to Hydra's sweeper; main
+    # itself returns None (the amm-train console script exits with main()'s value)
 
 
 if __name__ == "__main__":

@@ -95,8 +95,9 @@ def test_ablation_row_is_a_model_choice_of_one_experiment(row, tmp_path):
     command-line model choice beats the experiment's default row, and the run is tagged."""
     cfg = _compose(["experiment=ablation/tiny", f"model={row}", f"hydra.run.dir={tmp_path}"])
     resolved = _resolve(cfg)
-    assert row in resolved.tags
-    row_net = OmegaConf.load(CONF / "model" / f"{row}.yaml").net
+    name = row.removeprefix("ablation/")
+    assert resolved.ablation.row == name and name in resolved.tags  # the row names itself
+    row_net = OmegaConf.load(CONF / "model" / f"{row}.yaml").model.net
     for key, value in row_net.items():  # the row's switches arrive unchanged
         assert resolved.model.net[key] == value, key
     assert resolved.model.net.width == 48  # on the tiny widths of the experiment

@@ -1,11 +1,22 @@
+# @package _global_
 # M2 = M1 + (b): chunks + PLTA; no normals, no TDGW.
-# Paper Tab. ablation_hybrid / plta / normal_pe / chunk / tdgw; everything else as vae.yaml.
+# Tab. ablation_hybrid 'M2: M1 + (b)'.
+# One row of the ablation tables (amm_lightning/ablation/tables.py holds the tables; the
+# switches below must match its row, tests/ablation checks). Everything else as vae.yaml.
+# Package _global_ so that the row can name itself: `ablation.row` tags the run, names its
+# folder in a sweep and is logged with the hyperparameters.
 defaults:
-  - /model/vae@_here_
+  - /model/vae@model
   - _self_
 
-net:
-  chunking: chunk
-  neighbourhood: plta
-  normal_mode: none
-  tdgw: false
+ablation:
+  row: m2_flex_plta
+model:
+  net:
+    chunking: chunk
+    neighbourhood: plta
+    normal_mode: none
+    tdgw: false
+    l_hop: 4
+    gamma: 0.5
+    gamma_learnable: false

@@ -1,11 +1,22 @@
+# @package _global_
 # w/ (c) V_nor only: holistic trajectory, 1-ring attention, normals Enc2.
-# Paper Tab. ablation_hybrid / plta / normal_pe / chunk / tdgw; everything else as vae.yaml.
+# Tab. ablation_hybrid 'w/ (c) V_nor only', Tab. normal_pe 'Normal Enc2'.
+# One row of the ablation tables (amm_lightning/ablation/tables.py holds the tables; the
+# switches below must match its row, tests/ablation checks). Everything else as vae.yaml.
+# Package _global_ so that the row can name itself: `ablation.row` tags the run, names its
+# folder in a sweep and is logged with the hyperparameters.
 defaults:
-  - /model/vae@_here_
+  - /model/vae@model
   - _self_
 
-net:
-  chunking: holistic
-  neighbourhood: one_ring
-  normal_mode: enc2
-  tdgw: false
+ablation:
+  row: vnor_only
+model:
+  net:
+    chunking: holistic
+    neighbourhood: one_ring
+    normal_mode: enc2
+    tdgw: false
+    l_hop: 4
+    gamma: 0.5
+    gamma_learnable: false
