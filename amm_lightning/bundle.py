@@ -386,19 +386,22 @@ def read_safetensors(path: Path, device: str = "cpu") -> dict[str, torch.Tensor]
 
 
 def load_weights_into(net: torch.nn.Module, path: Path, device: str = "cpu") -> None:
-    """Names and shapes must match the built network exactly."""
-    tensors = read_safetensors(path, device)
+    """Names and shapes must match the built network exactly; they are compared from the
+    checked header before any tensor data is read."""
+    header = check_safetensors_file(path)
     own = net.state_dict()
-    missing = sorted(set(own) - set(tensors))
-    unexpected = sorted(set(tensors) - set(own))
+    missing = sorted(set(own) - set(header))
+    unexpected = sorted(set(header) - set(own))
     if missing or unexpected:
         raise BundleError(f"{path}: weights do not match {type(net).__name__} "
                           f"({len(missing)} missing e.g. {missing[:3]}, "
                           f"{len(unexpected)} unexpected e.g. {unexpected[:3]})")
-    for k, t in tensors.items():
-        if tuple(t.shape) != tuple(own[k].shape):
-            raise BundleError(f"{path}: tensor {k!r} has shape {tuple(t.shape)}, "
+    for k, info in header.items():
+        if tuple(info["shape"]) != tuple(own[k].shape):
+            raise BundleError(f"{path}: tensor {k!r} has shape {tuple(info['shape'])}, "
                               f"{type(net).__name__} expects {tuple(own[k].shape)}")
+    tensors = read_safetensors(path, device)
+    for k, t in tensors.items():
         if t.is_floating_point() != own[k].is_floating_point():
             raise BundleError(f"{path}: tensor {k!r} is {t.dtype}, expected {own[k].dtype}")
     net.load_state_dict(tensors, strict=True)
