@@ -102,7 +102,9 @@ def test_broad_phase_matches_brute_force_boxes():
     centres = rng.uniform(0, 1, (120, 1, 3))
     tri = centres + rng.normal(0, 0.05, (120, 3, 3))
     tri[0] *= 8.0  # one huge face must not blow up the grid
-    pairs = {tuple(p) for p in gm.candidate_pairs(tri).tolist()}
+    found = gm.candidate_pairs(tri).tolist()
+    pairs = {tuple(p) for p in found}
+    assert len(pairs) == len(found) and all(a < b for a, b in found)  # each pair once
     lo, hi = tri.min(1), tri.max(1)
     brute = {(i, j) for i in range(120) for j in range(i + 1, 120)
              if ((lo[i] <= hi[j]) & (lo[j] <= hi[i])).all()}

@@ -132,42 +132,46 @@ def local_rigidity_error(vertices, rest, faces, per_vertex: bool = False):
 
 # --------------------------------------------------------------------------- SIR
 
-def _pairs_within_groups(keys: np.ndarray, items: np.ndarray) -> np.ndarray:
-    """All (a, b) pairs of items that share a key. keys/items (K,) -> (P, 2)."""
+def _pairs_within_groups(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """All pairs of entries that share a key: (first, second) entry indices (P,), P pairs."""
     order = np.argsort(keys, kind="stable")
-    keys, items = keys[order], items[order]
-    starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
-    sizes = np.diff(np.r_[starts, len(keys)])
+    k = keys[order]
+    starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+    sizes = np.diff(np.r_[starts, len(k)])
     group_end = np.repeat(starts + sizes, sizes)  # (K,) end of each entry's group
-    after = group_end - np.arange(len(keys)) - 1  # entries following in the same group
+    after = group_end - np.arange(len(k)) - 1  # entries following in the same group
     total = int(after.sum())
     if total == 0:
-        return np.zeros((0, 2), np.int64)
-    first = np.repeat(np.arange(len(keys)), after)
+        empty = np.zeros(0, np.int64)
+        return empty, empty
+    first = np.repeat(np.arange(len(k)), after)
     run_start = np.repeat(np.cumsum(after) - after, after)
     second = first + 1 + (np.arange(total) - run_start)
-    return np.stack([items[first], items[second]], axis=1)
+    return order[first], order[second]
 
 
 def candidate_pairs(tri: np.ndarray, max_cells_per_face: float = 32.0) -> np.ndarray:
     """Broad phase: pairs (a < b) of triangles (M, 3, 3) whose bounding boxes overlap.
 
-    A uniform grid over the boxes: each triangle goes into every cell its box touches,
-    pairs sharing a cell are candidates, then an exact box-overlap test. The cell size
-    starts at the median box size and doubles while the grid would hold more than
-    max_cells_per_face entries per triangle (a few huge faces), so memory stays O(M).
+    A uniform grid over the boxes: each triangle goes into every cell its box touches and
+    pairs sharing a cell are candidates. A pair whose boxes overlap shares every cell of the
+    overlap box; it is kept only in the cell holding the overlap's lower corner, so each
+    pair comes out once (no sort/unique of pair lists) and non-overlapping pairs drop out.
+    The cell size starts at the median box size and doubles while the grid would hold more
+    than max_cells_per_face entries per triangle (a few huge faces): memory stays O(M).
     """
     M = len(tri)
     if M < 2:
         return np.zeros((0, 2), np.int64)
     lo, hi = tri.min(axis=1), tri.max(axis=1)  # (M, 3)
+    origin = lo.min(axis=0)
     extent = (hi - lo).max(axis=1)
-    cell = float(np.median(extent))
+    cell = 2.0 * float(np.median(extent))  # measured: fewer entries, same pairs
     if not cell > 0:
         cell = float(extent.max()) or 1.0
     while True:
-        ilo = np.floor((lo - lo.min(axis=0)) / cell).astype(np.int64)
-        ihi = np.floor((hi - lo.min(axis=0)) / cell).astype(np.int64)
+        ilo = np.floor((lo - origin) / cell).astype(np.int64)
+        ihi = np.floor((hi - origin) / cell).astype(np.int64)
         span = ihi - ilo + 1  # (M, 3)
         counts = span.prod(axis=1)
         if counts.sum() <= max_cells_per_face * M:
@@ -178,19 +182,16 @@ def candidate_pairs(tri: np.ndarray, max_cells_per_face: float = 32.0) -> np.nda
     # the k-th cell of a face's box, k = (x * sy + y) * sz + z inside the box
     k = np.arange(len(face)) - np.repeat(np.cumsum(counts) - counts, counts)
     sy, sz = span[face, 1], span[face, 2]
-    cx = ilo[face, 0] + k // (sy * sz)
-    cy = ilo[face, 1] + (k // sz) % sy
-    cz = ilo[face, 2] + k % sz
-    key = (cx * dims[1] + cy) * dims[2] + cz
-    pairs = _pairs_within_groups(key, face)
-    if len(pairs) == 0:
-        return pairs
-    pairs = np.sort(pairs, axis=1)
-    pairs = np.unique(pairs[:, 0] * M + pairs[:, 1])
-    pairs = np.stack([pairs // M, pairs % M], axis=1)
-    a, b = pairs[:, 0], pairs[:, 1]
+    cells = np.stack([ilo[face, 0] + k // (sy * sz), ilo[face, 1] + (k // sz) % sy,
+                      ilo[face, 2] + k % sz], axis=1)  # (K, 3)
+    key = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
+    e1, e2 = _pairs_within_groups(key)
+    a, b = face[e1], face[e2]
     overlap = ((lo[a] <= hi[b]) & (lo[b] <= hi[a])).all(axis=1)
-    return pairs[overlap]
+    corner = np.floor((np.maximum(lo[a], lo[b]) - origin) / cell).astype(np.int64)
+    keep = overlap & (corner == cells[e1]).all(axis=1)
+    pairs = np.stack([np.minimum(a, b)[keep], np.maximum(a, b)[keep]], axis=1)
+    return pairs
 
 
 def _segments_hit_triangles(p0, p1, tri) -> np.ndarray:
