@@ -157,7 +157,7 @@ def candidate_pairs(tri: np.ndarray, max_cells_per_face: float = 32.0) -> np.nda
     pairs sharing a cell are candidates. A pair whose boxes overlap shares every cell of the
     overlap box; it is kept only in the cell holding the overlap's lower corner, so each
     pair comes out once (no sort/unique of pair lists) and non-overlapping pairs drop out.
-    The cell size starts at the median box size and doubles while the grid would hold more
+    The cell size starts at twice the median box size and doubles while the grid would hold more
     than max_cells_per_face entries per triangle (a few huge faces): memory stays O(M).
     """
     M = len(tri)
