@@ -115,7 +115,11 @@ def test_bad_inputs_exit_2_with_one_line(tmp_path, capsys, bundles, sphere_obj):
         (_args(sgtt_dir, sphere_obj, out, "--format", "npz"), "does not end in .npz"),
         (_args(sgtt_dir, sphere_obj, out, "--preview", tmp_path / "p.png"), ".gif or .mp4"),
         (_args(sgtt_dir, sphere_obj, out, "--sampler", "rk4"), "invalid choice"),
+        (_args(sgtt_dir, sphere_obj, out, "--device", "tpu:x"), "not a torch device"),
+        (_args(sgtt_dir, sphere_obj, out, "--prompt", "\t "), "--prompt 2 is empty"),
     ]
+    if not torch.cuda.is_available():
+        cases.append((_args(sgtt_dir, sphere_obj, out, "--device", "cuda"), "CUDA is not available"))
     for argv, needle in cases:
         code, _, err = _run(capsys, argv)
         assert code == 2, (argv, err)
