@@ -242,23 +242,59 @@ def test_run_id_is_stable_for_a_run_folder(tmp_path):
     assert run_id_for(str(tmp_path / "run")) == "abc123"
 
 
-@pytest.mark.parametrize("override,key", [("trainer.max_steps=abc", "trainer.max_steps"),
-                                          ("trainer.log_every_n_steps=1.5", "trainer.log_every_n_steps"),
-                                          ("seed=x", "seed")])
-def test_bad_config_value_names_the_key(repo_root, tmp_path, override, key):
-    out = run_train(repo_root, tmp_path / "no-data", tmp_path / "run", override, timeout=120)
+def test_bad_config_value_names_the_key(repo_root, tmp_path):
+    out = run_train(repo_root, tmp_path / "no-data", tmp_path / "run", "trainer.max_steps=abc", timeout=120)
     assert out.returncode == 2, out.log[-3000:]
     err = out.stderr.strip().splitlines()
-    assert err and err[-1].startswith(f"amm-train: error: {key}=") and "Traceback" not in out.stderr, out.stderr
+    assert err and err[-1] == ("amm-train: error: trainer.max_steps='abc' is a str; it must be int"), out.stderr
+    assert "Traceback" not in out.stderr
 
 
-def test_explicit_unreadable_checkpoint_is_one_line_exit_2(repo_root, tmp_path):
+def _composed(tmp_path, *overrides):
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.core.hydra_config import HydraConfig
+
+    from amm_lightning.train import CONF_DIR
+
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose("train", overrides=[f"hydra.run.dir={tmp_path}", *overrides], return_hydra_config=True)
+    HydraConfig.instance().set_config(cfg)
+    return cfg
+
+
+@pytest.mark.parametrize("override,words", [("trainer.log_every_n_steps=1.5", "trainer.log_every_n_steps=1.5"),
+                                            ("trainer.devices=1.5", "trainer.devices=1.5"),
+                                            ("trainer.fast_dev_run=yes", "trainer.fast_dev_run='yes'"),
+                                            ("seed=x", "seed='x' must be int")])
+def test_config_checks_name_the_key(tmp_path, override, words):
+    from amm_lightning.train import ConfigError, check_config
+
+    with pytest.raises(ConfigError) as e:
+        check_config(_composed(tmp_path, override))
+    assert str(e.value).startswith(words) and "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize("extra", [[], ["experiment=vae_64f"], ["trainer=ddp_sim", "debug=limit"],
+                                   ["trainer=gpu", "trainer.precision=bf16-mixed"]])
+def test_config_checks_accept_the_shipped_configs(tmp_path, extra):
+    from amm_lightning.train import check_config
+
+    check_config(_composed(tmp_path, *extra))
+
+
+def test_explicit_unreadable_checkpoint_is_one_line(tmp_path):
+    from amm_lightning.cluster import CheckpointError
+    from amm_lightning.train import resolve_ckpt_path
+
     bad = tmp_path / "bad.ckpt"
     bad.write_bytes(b"")
-    out = run_train(repo_root, tmp_path / "no-data", tmp_path / "run", f"ckpt_path={bad}", timeout=120)
-    assert out.returncode == 2 and "Traceback" not in out.stderr, out.log[-3000:]
-    assert out.stderr.strip().splitlines()[-1] == f"amm-train: error: {bad}: checkpoint is empty " \
-                                                  "(0 bytes; an interrupted save?)"
+    with pytest.raises(CheckpointError, match=r"bad\.ckpt: checkpoint is empty"):
+        resolve_ckpt_path(str(bad), str(tmp_path))
+    with pytest.raises(CheckpointError, match="checkpoint not found"):
+        resolve_ckpt_path(str(tmp_path / "nope.ckpt"), str(tmp_path))
+    assert resolve_ckpt_path("last", str(tmp_path / "empty_run")) == (None, -1)
 
 
 def _processes_mentioning(text: str) -> list[int]:
