@@ -56,16 +56,23 @@ def _randn(shape, generator: torch.Generator | None, device) -> torch.Tensor:
     return torch.randn(tuple(shape), generator=generator, device=gen_device).to(device)
 
 
+# frozen text encoders are read-only: one per configuration and process (tests and tools
+# that build several modules load and hash the weights once)
+_TEXT_ENCODERS: dict[str, Any] = {}
+
+
 def build_text_encoder_from_config(cfg: Any):
     """``model.text_encoder``: a name ("minilm") or {name: ..., **kwargs}; None = no encoder."""
     if cfg is None:
         return None
     from amm_lightning.models.text_encoder import build_text_encoder
 
-    if isinstance(cfg, str):
-        return build_text_encoder(cfg)
-    cfg = dict(cfg)
-    return build_text_encoder(cfg.pop("name"), **cfg)
+    cfg = {"name": cfg} if isinstance(cfg, str) else dict(cfg)
+    key = repr(sorted(cfg.items()))
+    if key not in _TEXT_ENCODERS:
+        kwargs = dict(cfg)
+        _TEXT_ENCODERS[key] = build_text_encoder(kwargs.pop("name"), **kwargs)
+    return _TEXT_ENCODERS[key]
 
 
 def text_encoder_id(encoder) -> dict | None:
