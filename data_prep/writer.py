@@ -35,9 +35,11 @@ class ShardTar:
     webdataset (which imports torch: seconds per prep process)."""
 
     def __init__(self, path: str | Path):
-        self._file = open(path, "wb")
-        # PAX allows member names over 100 characters
-        self._tar = tarfile.open(fileobj=self._file, mode="w|", format=tarfile.PAX_FORMAT)
+        self._file = open(path, "wb", buffering=1 << 20)
+        # PAX allows member names over 100 characters; a plain (not stream) tar on a
+        # buffered file with large copy blocks: the same bytes in fewer, larger writes
+        self._tar = tarfile.open(fileobj=self._file, mode="w", format=tarfile.PAX_FORMAT,
+                                 copybufsize=1 << 22)
 
     def write(self, sample: dict[str, Any]) -> None:
         key = sample["__key__"]
