@@ -257,6 +257,41 @@ def load_sampling_bundle(bundle_dir: str | Path, vae_bundle: str | None = None, 
     return {"sgtt": sgtt, "vae": vae, "text_encoder": encoder, "config": config, "vae_dir": vae_dir}
 
 
+# ----------------------------------------------------------------------------- timing
+
+class StageTimer:
+    """Seconds per sampling stage, measured by wrapping the methods animate() calls (so the
+    timed code is exactly the sampling path): text encoder, VAE encode_shape, SGTT forward
+    (every ODE step, CFG included), VAE decode."""
+
+    def __init__(self):
+        self.seconds: dict[str, float] = {}
+        self.calls: dict[str, int] = {}
+
+    def _timed(self, fn, stage: str):
+        def timed(*args, **kwargs):
+            t = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.seconds[stage] = self.seconds.get(stage, 0.0) + time.perf_counter() - t
+                self.calls[stage] = self.calls.get(stage, 0) + 1
+        return timed
+
+    def wrap(self, obj, method: str, stage: str) -> None:
+        setattr(obj, method, self._timed(getattr(obj, method), stage))
+
+    def wrap_encoder(self, encoder, stage: str = "text"):
+        timer = self
+
+        class _Timed:
+            __call__ = staticmethod(timer._timed(encoder, stage))
+
+            def __getattr__(self, name):
+                return getattr(encoder, name)
+        return _Timed()
+
+
 # ----------------------------------------------------------------------------- writing
 
 def write_output(path: Path, fmt: str, mesh, frames: np.ndarray, fps: float, interpolation: str,
@@ -311,9 +346,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     from amm_lightning.animate import animate
 
+    stages = StageTimer()
+    stages.wrap(loaded["vae"].net, "encode_shape", "encode")
+    stages.wrap(loaded["vae"].net, "decode", "decode")
+    stages.wrap(loaded["sgtt"], "forward", "flow")
+    encoder = stages.wrap_encoder(loaded["text_encoder"])
     t = time.perf_counter()
     try:
-        out = animate(loaded["vae"].net, loaded["sgtt"], loaded["text_encoder"], mesh.vertices, mesh.faces,
+        out = animate(loaded["vae"].net, loaded["sgtt"], encoder, mesh.vertices, mesh.faces,
                       prompts, num_frames, latent_stats=loaded["vae"].latent_stats, steps=args.steps,
                       guidance=args.guidance, sampler=args.sampler, seed=args.seed,
                       num_samples=args.num_samples, device=device)
@@ -321,6 +361,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         raise SampleError(f"cannot animate {args.mesh}: {' '.join(str(e).split())}") from None
     frames_all = out.numpy().astype(np.float64)  # (P*S, T, N, 3)
     timings["animate"] = time.perf_counter() - t
+    timings.update({f"animate.{k}": v for k, v in stages.seconds.items()})
     _print(f"animated: {len(prompts)} prompt(s) x {args.num_samples} sample(s), {num_frames} frames, "
            f"{args.steps} {args.sampler} steps in {timings['animate']:.1f} s")
 

@@ -16,7 +16,6 @@ import argparse
 import json
 import tempfile
 import time
-from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
@@ -56,33 +55,6 @@ def _bundle(root: Path, preset: str, vae_kwargs: dict) -> Path:
     return out
 
 
-class _TimedEncoder:
-    def __init__(self, enc, acc):
-        self._enc, self._acc = enc, acc
-
-    def __call__(self, prompts):
-        t = time.perf_counter()
-        out = self._enc(prompts)
-        self._acc["text"] += time.perf_counter() - t
-        return out
-
-    def __getattr__(self, name):
-        return getattr(self._enc, name)
-
-
-def _wrap(obj, name: str, key: str, acc) -> None:
-    fn = getattr(obj, name)
-
-    def timed(*a, **k):
-        t = time.perf_counter()
-        out = fn(*a, **k)
-        acc[key] += time.perf_counter() - t
-        acc[key + "_calls"] += 1
-        return out
-
-    setattr(obj, name, timed)
-
-
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--vertices", type=int, default=10000)
@@ -111,16 +83,17 @@ def main() -> None:
         for preset in args.presets:
             bundle = _bundle(root, preset, vae_kwargs)
             for T in args.frames:
-                acc: dict[str, float] = defaultdict(float)
                 t0 = time.perf_counter()
                 mesh = load_static_mesh(mesh_path)
                 loaded = sample.load_sampling_bundle(bundle)
                 load = time.perf_counter() - t0
                 vae, sgtt = loaded["vae"].net, loaded["sgtt"]
-                _wrap(vae, "encode_shape", "encode", acc)
-                _wrap(vae, "decode", "decode", acc)
-                _wrap(sgtt, "forward", "flow", acc)
-                enc = _TimedEncoder(loaded["text_encoder"], acc)
+                timer = sample.StageTimer()  # the same split amm-sample prints
+                timer.wrap(vae, "encode_shape", "encode")
+                timer.wrap(vae, "decode", "decode")
+                timer.wrap(sgtt, "forward", "flow")
+                enc = timer.wrap_encoder(loaded["text_encoder"])
+                acc = timer.seconds
                 frames = animate(vae, sgtt, enc, mesh.vertices, mesh.faces, ["a ball bounces"], T,
                                  latent_stats=loaded["vae"].latent_stats, steps=args.steps)
                 t = time.perf_counter()

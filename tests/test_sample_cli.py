@@ -170,6 +170,7 @@ def test_end_to_end_two_prompts_48_frames_glb_preview_metrics(tmp_path, capsys, 
     assert set(summary["metrics_mean"]) >= {"amd", "rho_abn2", "lre", "sir"}
     assert np.isfinite(list(summary["metrics_mean"].values())).all()
     assert "LRE" in stdout and "wrote" in stdout
+    assert "animate.flow" in stdout and "animate.decode" in stdout  # stage split
 
     # 40 frames: 3 chunks sampled, 40 kept; npz in the input's own coordinates, frame 0 = input
     npz = tmp_path / "gen" / "ball40.npz"
