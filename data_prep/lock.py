@@ -6,20 +6,24 @@ array-job slices (--task-index, staging only) hold it shared, so the slices of o
 array run side by side but never next to an assembling run. The lock is flock(2) on
 OUT/.prep.lock: the kernel drops it when the process dies (kill -9 included), so a
 crashed run never leaves a stale lock behind. Linux emulates flock on NFS with POSIX
-byte-range locks; a filesystem without locking support (some Lustre mounts) gets a
-warning and an unprotected run.
+byte-range locks; a filesystem without locking support (some Lustre mounts) or a
+platform without fcntl gets a warning and an unprotected run.
 """
 
 from __future__ import annotations
 
 import errno
-import fcntl
 import os
 import socket
 import time
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable, Iterator
+
+try:
+    import fcntl
+except ImportError:  # not POSIX (Windows): runs are not protected, said once per run
+    fcntl = None
 
 LOCK_NAME = ".prep.lock"
 POLL_SECONDS = 0.2
@@ -56,6 +60,11 @@ def output_lock(out_dir: str | Path, exclusive: bool = True, timeout: float | No
 def _acquire(fd: int, path: Path, exclusive: bool, timeout: float | None,
              log: Callable[[str], None] | None) -> bool:
     """True when locked, False when the filesystem cannot lock (warned)."""
+    if fcntl is None:
+        if log:
+            log(f"warning: no file locking on this platform: {path.parent} is not protected "
+                f"against another run into the same folder")
+        return False
     mode = fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH
     deadline = None if timeout is None else time.monotonic() + max(0.0, float(timeout))
     waiting = False

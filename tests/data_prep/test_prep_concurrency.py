@@ -137,3 +137,14 @@ def test_a_run_killed_while_assembling_leaves_the_old_subsets(tmp_path, monkeypa
     assert again["samples_written"] > 0
     assert published_state(out) == {"s1"}
     assert not [p.name for p in out.iterdir() if p.name.startswith(".DM_")]
+
+
+def test_without_file_locking_the_run_warns_and_goes_on(tmp_path, monkeypatch):
+    import data_prep.lock as lock
+
+    monkeypatch.setattr(lock, "fcntl", None)
+    said = []
+    summary = prepare([], tmp_path, sources=synthetic_sources(2, seed=0), log=said.append,
+                      **OPTIONS)
+    assert summary["samples_written"] > 0
+    assert len(said) == 1 and said[0].startswith("warning: no file locking on this platform")
