@@ -203,12 +203,14 @@ def print_summary(summary: dict) -> None:
 # --------------------------------------------------------------------------- progress
 
 def progress_reporter(args) -> "BarReport | LineReport | None":
-    """A bar on a terminal, plain lines in a log file (Slurm), nothing with -q."""
+    """A bar on a terminal, plain lines in a log file (Slurm; on stderr with --json, so
+    stdout stays one JSON document), nothing with -q."""
     if args.quiet:
         return None
     if sys.stdout.isatty():
         return BarReport()
-    return LineReport(every=args.progress_every, seconds=args.progress_seconds)
+    return LineReport(every=args.progress_every, seconds=args.progress_seconds,
+                      out=sys.stderr if args.json else None)
 
 
 def _stats(p) -> str:

@@ -62,6 +62,11 @@ def test_cli_prints_progress_lines_when_stdout_is_not_a_terminal(tmp_path):
                             str(tmp_path / "o"), "-q", *SMALL],
                            cwd=REPO, capture_output=True, text=True, timeout=180, check=True)
     assert quiet.stdout == ""
+    as_json = subprocess.run([sys.executable, "-m", "data_prep", "--synthetic", "5", "--out",
+                              str(tmp_path / "o"), "--json", *SMALL],
+                             cwd=REPO, capture_output=True, text=True, timeout=180, check=True)
+    assert json.loads(as_json.stdout)["skipped_finished"] == 5
+    assert "amm-prep: staging 5 sources (5 finished before)" in as_json.stderr
 
 
 def test_sbatch_logs_where_slurm_can_open_the_file():
