@@ -196,20 +196,21 @@ def to_markdown(table: Table, records: list[dict], blks: list[Block], runs_dir: 
     for blk in blks:
         lines += ["", f"### ours: {blk.test_set} | paper: {blk.paper_set}", "",
                   "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-        for rec in (r for r in records if r["test_set"] == blk.test_set):
+        recs = [r for r in records if r["test_set"] == blk.test_set]
+        for rec in recs:
             cells = [rec["label"], f"`{rec['config']}`"]
             for m in METRICS:
                 cells += [_fmt(rec[m]), _fmt(rec[f"paper_{m}"])]
             run = Path(rec["run"]).name if rec["run"] else MISSING
             cells += [_fmt(rec["static_ave"]), run]
             lines.append("| " + " | ".join(cells) + " |")
+        missing = [r["row"] for r in recs if r["status"] == MISSING]
+        if missing:
+            lines += ["", f"Missing on {blk.test_set} (no run with test metrics): {', '.join(missing)}."]
     unmatched = [s for s in table.test_sets if s not in {b.test_set for b in blks}]
     for s in unmatched:
         lines += ["", f"Paper test set {s}: no run was evaluated on it (amm-eval --bundle RUN/export/... "
                       f"--shards {s} --json RUN/eval/{s}.json adds it)."]
-    missing = sorted({r["row"] for r in records if r["status"] == MISSING})
-    if missing:
-        lines += ["", f"Missing (no run with test metrics): {', '.join(missing)}."]
     return "\n".join(lines) + "\n"
 
 
@@ -229,7 +230,8 @@ def write_report(runs_dir: Path, table_name: str, out_md: Path, out_csv: Path | 
     records, blks = build_rows(table, runs)
     out_md = Path(out_md)
     out_csv = Path(out_csv) if out_csv is not None else out_md.with_suffix(".csv")
-    out_md.parent.mkdir(parents=True, exist_ok=True)
+    for path in (out_md, out_csv):
+        path.parent.mkdir(parents=True, exist_ok=True)
     out_md.write_text(to_markdown(table, records, blks, Path(runs_dir)))
     out_csv.write_text(to_csv(records))
     return out_md, out_csv
