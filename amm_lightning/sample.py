@@ -9,19 +9,11 @@ animate() (amm_lightning/animate.py: normalise, encode, flow ODE with CFG, decod
 the input's own coordinates) -> writers (amm_lightning/io) -> preview (amm_lightning/render)
 -> generation metrics (modules/generation_metrics.py) as a table and JSON.
 
-Bundle layout (an SGTT bundle "holds or names" its VAE)::
-
-    BUNDLE/config.json        {"format_version": 2, "net": {"class": "SGTT", "kwargs": {...}},
-                               "conditioning": {"vae_bundle": PATH, "vae_bundle_hash": SHA256,
-                                                "text_encoder": {"name": "minilm",
-                                                                 "weights_hash": SHA256}}}
-    BUNDLE/model.safetensors  the SGTT weights
-    BUNDLE/vae/               the VAE bundle it was trained with (optional: else
-                              conditioning.vae_bundle, relative to BUNDLE or as given;
-                              --vae-bundle overrides both)
-
-The VAE bundle's hash must equal conditioning.vae_bundle_hash and the text encoder's weights
-hash conditioning.text_encoder.weights_hash, otherwise the pair is refused.
+Bundle: what `amm-export` writes for an SGTT checkpoint (modules/sgtt_module.py,
+complete_sgtt_bundle): config.json names the SGTT and records "vae_bundle" {path, hash} (the
+VAE bundle copied into BUNDLE/vae) and "text_encoder" {name, weights_hash}. The VAE folder's
+hash and the text encoder's weights hash must match, otherwise the pair is refused;
+--vae-bundle points at another copy of the same VAE (its hash is checked too).
 
 Frames: the generator works in chunks of 16 frames. --frames T (a whole number >= 1) samples
 ceil(T / 16) chunks and keeps the first T decoded frames (e.g. 40 -> 3 chunks = 48 frames,
@@ -39,7 +31,6 @@ shows the traceback instead.
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import sys
 import time
@@ -51,7 +42,6 @@ import numpy as np
 PROG = "amm-sample"
 FORMATS = ("glb", "npz", "obj")
 CHUNK_FRAMES = 16
-VAE_SUBFOLDER = "vae"
 
 
 class SampleError(ValueError):
@@ -163,94 +153,63 @@ def resolve_device(name: str):
 
 # ----------------------------------------------------------------------------- bundles
 
-def _ensure_sgtt_registered() -> None:
-    """bundle.py registers the built-in networks; SGTT is added here when it is not (yet)."""
-    from amm_lightning.bundle import NETWORK_REGISTRY, register_network
-
-    if "SGTT" not in NETWORK_REGISTRY:
-        from amm_lightning.models.sgtt import SGTT
-
-        register_network("SGTT", SGTT)
-
-
-@functools.lru_cache(maxsize=2)
-def _text_encoder(name: str, kwargs_json: str):
-    from amm_lightning.models.text_encoder import build_text_encoder
-
-    return build_text_encoder(name, **json.loads(kwargs_json))
-
-
-def _vae_folder(bundle: Path, conditioning: dict, override: str | None) -> Path:
-    if override:
-        return Path(override)
-    if (bundle / VAE_SUBFOLDER / "config.json").is_file():
-        return bundle / VAE_SUBFOLDER
-    named = conditioning.get("vae_bundle")
-    if not isinstance(named, str) or not named:
-        raise SampleError(f"{bundle}: holds no {VAE_SUBFOLDER}/ folder and names no VAE bundle "
-                          f"(conditioning.vae_bundle); pass --vae-bundle")
-    for candidate in (bundle / named, Path(named)):
-        if (candidate / "config.json").is_file():
-            return candidate
-    raise SampleError(f"{bundle}: the VAE bundle it names ({named}) is not found "
-                      f"(relative to the bundle or the current folder); pass --vae-bundle")
-
-
 def load_sampling_bundle(bundle_dir: str | Path, vae_bundle: str | None = None, device="cpu",
                          text_encoder: bool = True) -> dict[str, Any]:
-    """SGTT bundle -> {"sgtt", "vae" (FrozenVAE), "text_encoder", "config"}; refuses a VAE or
-    text encoder other than the ones the SGTT was trained with (SampleError / BundleError)."""
-    from amm_lightning.bundle import load_bundle, read_bundle_config
+    """SGTT bundle -> {"sgtt", "vae" (FrozenVAE), "text_encoder", "config", "vae_dir"}.
+
+    Loading is modules/sgtt_module.load_sgtt_bundle (the VAE folder's hash must be the one
+    recorded at export; the text encoder's weights hash too). ``vae_bundle`` replaces the
+    recorded VAE folder (its hash is still checked). Refusals: SampleError / BundleError.
+    """
+    from amm_lightning.bundle import BundleError, load_bundle, read_bundle_config
+    from amm_lightning.data.latent_shards import bundle_hash
     from amm_lightning.encode_latents import load_frozen_vae
-    from amm_lightning.modules.sgtt_module import (ConditioningMismatchError, check_conditioning,
-                                                   text_encoder_id)
+    from amm_lightning.modules.sgtt_module import SGTTBundle, load_sgtt_bundle
 
     bundle = Path(bundle_dir)
-    _ensure_sgtt_registered()
     if not bundle.is_dir():
         raise SampleError(f"{bundle}: bundle folder not found")
     config, net_class, _ = read_bundle_config(bundle)  # format version + network checked first
     if net_class != "SGTT":
         raise SampleError(f"{bundle}: is a {net_class} bundle; sampling needs an SGTT bundle "
-                          f"(which names its VAE)")
-    conditioning = config.get("conditioning")
-    if not isinstance(conditioning, dict) or "vae_bundle_hash" not in conditioning:
-        raise SampleError(f"{bundle}/config.json: no 'conditioning' with the VAE bundle hash "
-                          f"the SGTT was trained with")
-    vae_dir = _vae_folder(bundle, conditioning, vae_bundle)
+                          f"(which holds or names its VAE)")
     try:
-        vae = load_frozen_vae(vae_dir, device=device)
-    except (FileNotFoundError, ValueError) as e:
-        if type(e).__name__ == "BundleError":
-            raise
-        raise SampleError(str(e)) from None
-    try:
-        check_conditioning(conditioning, {"vae_bundle": str(vae_dir), "vae_bundle_hash": vae.hash},
-                           f"SGTT bundle {bundle}")
-    except ConditioningMismatchError as e:
-        raise SampleError(f"VAE/SGTT pair does not belong together: {e}") from None
-    sgtt = load_bundle(bundle, map_location="cpu").net.to(device).eval().requires_grad_(False)
-    latent_dim = getattr(vae.net, "latent_dim", None) or vae.latent_stats["traj"]["mean"].numel()
-    if getattr(sgtt, "latent_dim", latent_dim) != latent_dim:
+        if vae_bundle is None:
+            loaded = load_sgtt_bundle(bundle, device)
+            ref = config.get("vae_bundle") or {}
+            vae_dir = Path(ref["path"]) if Path(ref["path"]).is_absolute() else bundle / ref["path"]
+        else:
+            vae_dir = Path(vae_bundle)
+            ref = config.get("vae_bundle")
+            if not (isinstance(ref, dict) and isinstance(ref.get("hash"), str)):
+                raise SampleError(f"{bundle}/config.json: no 'vae_bundle' {{path, hash}} entry")
+            try:
+                vae_hash = bundle_hash(vae_dir)
+            except FileNotFoundError as e:
+                raise SampleError(f"--vae-bundle {vae_dir}: {e}") from None
+            if vae_hash != ref["hash"]:
+                raise SampleError(f"VAE/SGTT pair does not belong together: {bundle} was trained on "
+                                  f"VAE {ref['hash'][:12]}..., --vae-bundle {vae_dir} is {vae_hash[:12]}...")
+            sgtt = load_bundle(bundle).net.to(device).eval()
+            loaded = SGTTBundle(bundle, sgtt, load_frozen_vae(vae_dir, device),
+                                config.get("text_encoder"), config)
+    except BundleError:
+        raise
+    except (FileNotFoundError, ValueError) as e:  # load_frozen_vae: missing files / bad stats
+        raise SampleError(" ".join(str(e).split())) from None
+    sgtt, vae = loaded.sgtt.requires_grad_(False), loaded.vae
+    latent_dim = getattr(vae.net, "latent_dim", None)
+    if latent_dim is not None and getattr(sgtt, "latent_dim", latent_dim) != latent_dim:
         raise SampleError(f"VAE/SGTT pair does not belong together: SGTT latent_dim "
-                          f"{sgtt.latent_dim} != VAE latent size {latent_dim}")
+                          f"{sgtt.latent_dim} != VAE latent_dim {latent_dim}")
     encoder = None
     if text_encoder:
-        spec = conditioning.get("text_encoder") or {"name": "minilm"}
-        if not isinstance(spec, dict) or not isinstance(spec.get("name"), str):
-            raise SampleError(f"{bundle}/config.json: conditioning.text_encoder must name an encoder")
-        kwargs = spec.get("kwargs") or {}
         try:
-            encoder = _text_encoder(spec["name"], json.dumps(kwargs, sort_keys=True))
-        except (ValueError, TypeError, FileNotFoundError, OSError) as e:
-            raise SampleError(f"{bundle}: cannot build text encoder {spec['name']!r}: "
-                              f"{' '.join(str(e).split())}") from None
-        try:
-            check_conditioning(conditioning, {"vae_bundle_hash": vae.hash,
-                                              "text_encoder": text_encoder_id(encoder)},
-                               f"SGTT bundle {bundle}")
-        except ConditioningMismatchError as e:
-            raise SampleError(" ".join(str(e).split())) from None
+            encoder = loaded.text_encoder(device)
+        except BundleError:
+            raise
+        except (ValueError, TypeError, OSError) as e:
+            raise SampleError(f"{bundle}: cannot build its text encoder: {' '.join(str(e).split())}") from None
         if int(encoder.dim) != int(getattr(sgtt, "text_dim", encoder.dim)):
             raise SampleError(f"{bundle}: SGTT text_dim {sgtt.text_dim} != text encoder "
                               f"{encoder.name!r} dim {encoder.dim}")

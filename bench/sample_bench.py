@@ -35,10 +35,10 @@ VAE_PRESET = {"tiny": "tiny", "base": "paper"}  # VAE preset paired with each SG
 def _bundle(root: Path, preset: str, vae_kwargs: dict) -> Path:
     from amm_lightning.models.dymesh_vae import DyMeshVAEFlex
     from amm_lightning.models.sgtt import SGTT, SGTT_PRESETS
+    from amm_lightning.modules.sgtt_module import (build_text_encoder_from_config,
+                                                   complete_sgtt_bundle, text_encoder_id)
 
-    sample._ensure_sgtt_registered()
-    out = root / f"sgtt_{preset}"
-    vae_dir = out / "vae"
+    vae_dir = root / f"vae_{preset}"
     vae_dir.mkdir(parents=True)
     kwargs = dict(vae_kwargs, preset=VAE_PRESET[preset])
     vae = DyMeshVAEFlex(**kwargs)
@@ -46,13 +46,14 @@ def _bundle(root: Path, preset: str, vae_kwargs: dict) -> Path:
     write_bundle_config(vae_dir, "DyMeshVAEFlex", kwargs)
     stats = {k: {"mean": [0.0] * 32, "std": [1.0] * 32} for k in ("vertex", "traj")}
     (vae_dir / "latent_stats.json").write_text(json.dumps(stats))
+    out = root / f"sgtt_{preset}"
+    out.mkdir()
     sk = dict(SGTT_PRESETS[preset])
     save_file({k: v.contiguous() for k, v in SGTT(**sk).state_dict().items()}, str(out / "model.safetensors"))
-    enc = sample._text_encoder("minilm", "{}")
-    write_bundle_config(out, "SGTT", sk, conditioning={
-        "vae_bundle": "vae", "vae_bundle_hash": bundle_hash(vae_dir),
-        "text_encoder": {"name": "minilm", "weights_hash": enc.weights_hash()}})
-    return out
+    write_bundle_config(out, "SGTT", sk)
+    enc = build_text_encoder_from_config("minilm")
+    return complete_sgtt_bundle(out, {"vae_bundle": str(vae_dir), "vae_bundle_hash": bundle_hash(vae_dir),
+                                      "text_encoder": text_encoder_id(enc)})
 
 
 def main() -> None:

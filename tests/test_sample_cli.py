@@ -4,6 +4,7 @@ tiny VAE + tiny SGTT bundles, packaged MiniLM) writes GLB / npz, previews and me
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -39,29 +40,30 @@ def _write_net(out: Path, name: str, net: torch.nn.Module, kwargs: dict, **meta)
 
 @pytest.fixture(scope="module")
 def bundles(tmp_path_factory):
-    """(sgtt bundle holding vae/, a second VAE bundle with other weights)."""
+    """(SGTT bundle made by export's complete_sgtt_bundle, holding vae/; another VAE bundle)."""
     from amm_lightning.models.dymesh_vae import DyMeshVAEFlex
     from amm_lightning.models.sgtt import SGTT, SGTT_PRESETS
+    from amm_lightning.modules.sgtt_module import (build_text_encoder_from_config,
+                                                   complete_sgtt_bundle, text_encoder_id)
 
-    sample._ensure_sgtt_registered()
     root = tmp_path_factory.mktemp("sample_bundles")
     torch.manual_seed(0)
     kwargs = _tiny_vae_kwargs()
     vae = DyMeshVAEFlex(**kwargs)
     with torch.no_grad():  # zero-initialised head: give the decoder some motion
         vae.head.weight.normal_(0.0, 0.02)
-    sgtt_dir = root / "sgtt"
-    vae_dir = _write_net(sgtt_dir / "vae", "DyMeshVAEFlex", vae, kwargs)
     stats = {k: {"mean": [0.0] * 32, "std": [1.0] * 32} for k in ("vertex", "traj")}
-    (vae_dir / "latent_stats.json").write_text(json.dumps(stats))
-    sgtt_kwargs = dict(SGTT_PRESETS["tiny"])
-    # the packaged MiniLM (no download); the CLI's cache reuses this instance
-    minilm = sample._text_encoder("minilm", "{}")
-    conditioning = {"vae_bundle": "vae", "vae_bundle_hash": bundle_hash(vae_dir),
-                    "text_encoder": {"name": "minilm", "weights_hash": minilm.weights_hash()}}
-    _write_net(sgtt_dir, "SGTT", SGTT(**sgtt_kwargs), sgtt_kwargs, conditioning=conditioning)
+    vae_src = _write_net(root / "vae_src", "DyMeshVAEFlex", vae, kwargs)
+    (vae_src / "latent_stats.json").write_text(json.dumps(stats))
     other = _write_net(root / "other_vae", "DyMeshVAEFlex", DyMeshVAEFlex(**kwargs), kwargs)
     (other / "latent_stats.json").write_text(json.dumps(stats))
+    sgtt_kwargs = dict(SGTT_PRESETS["tiny"])
+    sgtt_dir = _write_net(root / "sgtt", "SGTT", SGTT(**sgtt_kwargs), sgtt_kwargs)
+    # the packaged MiniLM (no download), cached per configuration for the CLI runs below
+    encoder = build_text_encoder_from_config("minilm")
+    complete_sgtt_bundle(sgtt_dir, {"vae_bundle": str(vae_src), "vae_bundle_hash": bundle_hash(vae_src),
+                                    "text_encoder": text_encoder_id(encoder)})
+    assert (sgtt_dir / "vae" / "model.safetensors").is_file()
     return sgtt_dir, other
 
 
@@ -98,6 +100,10 @@ def test_bad_inputs_exit_2_with_one_line(tmp_path, capsys, bundles, sphere_obj):
     wrong_version.mkdir()
     cfg = json.loads((sgtt_dir / "config.json").read_text())
     (wrong_version / "config.json").write_text(json.dumps({**cfg, "format_version": 3}))
+    # a bundle whose vae/ was swapped for another VAE
+    swapped = tmp_path / "swapped"
+    shutil.copytree(sgtt_dir, swapped)
+    shutil.copyfile(other_vae / "model.safetensors", swapped / "vae" / "model.safetensors")
     out = tmp_path / "o.glb"
     cases = [
         (_args(sgtt_dir, tmp_path / "points.ply", out), "no triangle faces"),
@@ -109,6 +115,7 @@ def test_bad_inputs_exit_2_with_one_line(tmp_path, capsys, bundles, sphere_obj):
         (_args(sgtt_dir, sphere_obj, out, "--frames", "1.5"), "not a whole number"),
         (_args(sgtt_dir, sphere_obj, out, "--frames", "many"), "not a number"),
         (_args(sgtt_dir, sphere_obj, out, "--vae-bundle", other_vae), "does not belong together"),
+        (_args(swapped, sphere_obj, out), "not the one this SGTT was trained with"),
         (_args(wrong_version, sphere_obj, out), "format_version 3"),
         (_args(sgtt_dir / "vae", sphere_obj, out), "needs an SGTT bundle"),
         (_args(sgtt_dir, sphere_obj, tmp_path / "o.fbx"), "cannot tell the format"),
