@@ -18,7 +18,10 @@ Trainer settings it relies on (conf/trainer/default.yaml has them):
 Add ``amm_lightning.data.curriculum.CurriculumCallback`` to log ``curriculum/stage`` and
 to warn about settings that would stop the stages from switching. Each batch carries
 ``batch["skipped"]``: bad samples/shards the producing worker skipped since its previous
-batch; sum it into a metric.
+batch; sum it into a metric. With ``plan_topology`` each batch also carries
+``batch["topology_plan"]`` (models.topology.TopologyPlan, the network's ``plan=``). A
+training stream with no usable sample in its shards raises pipeline.StreamError (counts
+per filter/rejection reason) on every rank instead of waiting forever.
 """
 
 from __future__ import annotations
