@@ -242,7 +242,8 @@ def _at_or_after(step: str | None, resume_step: int) -> bool:
 
 class AppendingCSVLogger(CSVLogger):
     """CSVLogger that continues metrics.csv across resumes of one run folder.
-    ``resume_step``: set by train.py to the step of the checkpoint it resumes from."""
+    ``resume_step``: set by train.py to the step of the checkpoint it resumes from (0 for a
+    fresh start, which empties the file; None keeps every row)."""
 
     resume_step: int | None = None
 

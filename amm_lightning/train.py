@@ -178,9 +178,9 @@ def train(cfg: DictConfig) -> dict:
     callbacks = instantiate_callbacks(cfg.get("callbacks")) + [RankSeedCallback(cfg.seed),
                                                                SigtermCheckpoint()]
     loggers = instantiate_loggers(cfg.get("logger"))
-    for lg in loggers:
+    for lg in loggers:  # resume: keep the rows before the resumed step; fresh start: none
         if isinstance(lg, AppendingCSVLogger):
-            lg.resume_step = resume_step if ckpt_path else None
+            lg.resume_step = resume_step if ckpt_path else 0
     plugins = list(hydra.utils.instantiate(cfg.trainer.get("plugins")) or [])
     plugins.append(AtomicCheckpointIO())
     trainer: pl.Trainer = hydra.utils.instantiate(

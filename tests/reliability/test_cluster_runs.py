@@ -212,6 +212,24 @@ def test_resume_falls_back_and_keeps_the_metrics_history(repo_root, tiny_data_ro
     assert _step(run / "checkpoints" / "last.ckpt") == 6
 
 
+def test_csv_writer_keeps_rows_before_the_resumed_step(tmp_path):
+    from amm_lightning.cluster import AppendingCSVLogger
+
+    metrics = tmp_path / "csv" / "metrics.csv"
+    metrics.parent.mkdir(parents=True)
+    metrics.write_text("epoch,step,train/loss\n0,0,1.0\n0,1,0.9\n0,2,0.8\n0,3,0.7\n")
+    for resume_step, kept in [(None, [0, 1, 2, 3]), (2, [0, 1]), (0, [])]:
+        backup = metrics.read_text()
+        logger = AppendingCSVLogger(save_dir=str(tmp_path), name="csv", version="")
+        logger.resume_step = resume_step
+        logger.log_metrics({"train/loss": 0.5, "val/ave": 0.1}, step=9)  # a new column too
+        logger.save()
+        rows = _rows(metrics)
+        assert [int(r["step"]) for r in rows] == kept + [9], resume_step
+        assert rows[-1]["val/ave"] == "0.1" and all("val/ave" in r for r in rows)
+        metrics.write_text(backup)
+
+
 def test_debug_limit_wins_over_the_experiment_and_config_reaches_loggers(repo_root, tiny_data_root,
                                                                          tmp_path):
     run = tmp_path / "run"
