@@ -58,7 +58,7 @@ class ContinuingLoader(DataLoader):
 
     def __iter__(self):
         it = getattr(self, "_iterator", None)
-        if self.persistent_workers and self.num_workers > 0 and it is not None and it._num_yielded == 0:
+        if self.persistent_workers and self.num_workers > 0 and it is not None and getattr(it, "_num_yielded", None) == 0:
             return it
         return super().__iter__()
 

@@ -95,7 +95,7 @@ class LatentStream(MeshStream):
             try:
                 sample = decode_latent_sample(raw)
             except LatentShardError as exn:
-                counter.skip(str(exn))
+                counter.skip(str(exn), "bad latent sample")
                 continue
             counter.ok()
             if s.max_vertices is not None and sample.rest.shape[0] > s.max_vertices:
@@ -105,7 +105,8 @@ class LatentStream(MeshStream):
                 # encoded windows cannot be cropped: a longer one means the stage names the
                 # wrong folder (counted, so a stream of only such samples stops with an error)
                 counter.skip(f"{raw.get('__url__', '?')}:{sample.key}: {sample.num_chunks} chunks, more than "
-                             f"the stage's {s.frames} frames allow (encode that stage's own subset)")
+                             f"the stage's {s.frames} frames allow (encode that stage's own subset)",
+                             "more chunks than the stage's frames")
                 continue
             yield sample
 
