@@ -176,3 +176,11 @@ def test_launchers_local_default_and_slurm_config(tmp_path):
     raw = OmegaConf.to_container(slurm_h.launcher, resolve=False)
     assert raw["submitit_folder"] == "${hydra.sweep.dir}/.submitit/%j"  # beside the sweep's run folders
     assert local.model == slurm.model  # the launcher changes nothing of the job
+
+
+def test_docs_list_every_row_with_its_config():
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "ABLATIONS.md").read_text()
+    for t in TABLES.values():
+        assert f"### `{t.name}`" in doc
+        for r in t.rows:
+            assert f"| `{r.name}` | {r.label} | `{r.option}` |" in doc, (t.name, r.name)
