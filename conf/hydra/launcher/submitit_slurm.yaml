@@ -6,9 +6,11 @@
 # Without the override a multirun uses Hydra's basic launcher (sequential, in this process).
 # Keys are the plugin's SlurmQueueConf (1.2.0); anything else sbatch takes goes into
 # additional_parameters (e.g. {mail-user: me@site, mail-type: END}).
-# A time-out: Lightning saves hpc_ckpt_* on SIGUSR1 and requeues the job; the requeued job
-# resumes from the run folder (ckpt_path=null means "last" under SLURM, see train.py), so
-# submitit's own resubmission stays off (max_num_timeout 0).
+# A time-out: submitit (1.5) signals USR2 signal_delay_s before the limit and requeues the
+# task (at most max_num_timeout times); the requeued task runs the same job in the same run
+# folder, and under SLURM ckpt_path=null resumes from its newest checkpoint (train.py), so
+# at most callbacks.model_checkpoint.every_n_train_steps steps are redone.
+# Checked without a cluster (fake sbatch/srun on PATH): two rows -> one 2-task array script.
 _target_: hydra_plugins.hydra_submitit_launcher.submitit_launcher.SlurmLauncher
 submitit_folder: ${hydra.sweep.dir}/.submitit/%j
 timeout_min: 4320          # 72 h: the paper's VAE schedule on one node
@@ -31,7 +33,7 @@ mem_per_gpu: null
 mem_per_cpu: null
 account: null
 signal_delay_s: 120        # SIGUSR1 this many seconds before the time limit
-max_num_timeout: 0
+max_num_timeout: 3         # requeues on time-out per row
 additional_parameters: {}
 array_parallelism: 32      # rows running at once
 setup: null                # shell lines before srun, e.g. ["module load cuda", "source .venv/bin/activate"]
