@@ -128,3 +128,37 @@ def test_missing_bundle_or_shards_exit_2_naming_the_path(setup, capsys, tmp_path
     gone = root / "shards" / "DM_4096v_16f_nope"
     assert main(["--bundle", str(bundle), "--shards", str(gone)]) == 2
     assert str(gone) in capsys.readouterr().err
+
+
+def test_preview_gifs_and_contact_sheets_of_the_written_samples(setup, capsys, tmp_path):
+    """--preview without a folder renders into the --write-glb folder: one GIF (ground truth |
+    reconstruction) + PNG contact sheet per sample that got GLBs; --preview DIR elsewhere."""
+    from PIL import Image
+
+    root, bundle, _ = setup
+    shards = str(root / "shards" / "DM_4096v_16f_test")
+    glb_dir = tmp_path / "glb"
+    rc = main(["--bundle", str(bundle), "--shards", shards, "--batch-size", str(BATCH),
+               "--max-batches", "1", "--write-glb", str(glb_dir), "--num-glb", str(NUM_GLB),
+               "--preview", "--preview-size", "48", "--json", str(tmp_path / "r.json"), "--device", "cpu"])
+    assert rc == 0
+    assert f"{2 * NUM_GLB} preview files in {glb_dir}" in capsys.readouterr().out
+    res = json.loads((tmp_path / "r.json").read_text())
+    gifs = sorted(glb_dir.glob("*_preview.gif"))
+    sheets = sorted(glb_dir.glob("*_preview_sheet.png"))
+    assert len(gifs) == len(sheets) == NUM_GLB and len(res["previews"]) == 2 * NUM_GLB
+    # the previews belong to the samples that got GLBs
+    glb_keys = sorted(p.name[:-len("_gt.glb")] for p in glb_dir.glob("*_gt.glb"))
+    assert sorted(p.name[:-len("_preview.gif")] for p in gifs) == glb_keys
+    gif = Image.open(gifs[0])
+    assert gif.n_frames == 16 and gif.size == (2 * 48, 48)  # all frames, two panels
+    assert Image.open(sheets[0]).format == "PNG"
+
+    own = tmp_path / "previews"
+    assert main(["--bundle", str(bundle), "--shards", shards, "--batch-size", str(BATCH),
+                 "--max-batches", "1", "--num-glb", "1", "--preview", str(own),
+                 "--preview-size", "32", "--device", "cpu"]) == 0
+    assert len(list(own.glob("*_preview.gif"))) == 1 and not list(own.glob("*.glb"))
+    capsys.readouterr()
+    assert main(["--bundle", str(bundle), "--shards", shards, "--preview"]) == 2
+    assert "--preview needs a folder" in capsys.readouterr().err
