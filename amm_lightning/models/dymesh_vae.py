@@ -34,7 +34,7 @@ from .fps import farthest_point_sampling
 from .hop_bands import HopBands, hop_bands
 from .plta import PLTABlock
 from .sync_attention import SyncCrossAttention, SyncDecodeCross, SyncSelfBlock
-from .topology import TopologyPlan, build_plan, plan_topology
+from .topology import DENSE_MAX_ELEMS, TopologyPlan, build_plan, plan_topology
 
 
 PRESETS: dict[str, dict] = {
@@ -103,7 +103,7 @@ class DyMeshVAEFlex(nn.Module):
         plta_impl: str = "auto",
         plta_block: int = 128,
         plta_skip_far: bool = True,
-        plta_dense_max_elems: int = 1 << 25,
+        plta_dense_max_elems: int = DENSE_MAX_ELEMS,
         fps_ratio: float = 0.125,
         fps_count: int | None = None,
         min_tokens: int = 512,

@@ -86,6 +86,39 @@ class _BlockSparseAttention(torch.autograd.Function):
         return dq, dk, dv, gtab, None
 
 
+# ------------------------------------------------------------------ dense kernel
+def dense_sdpa(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, bias: torch.Tensor,
+               splits: int | None = None) -> torch.Tensor:
+    """softmax(q k^T / sqrt(d) + bias) v: q, k, v (B, H, N, d), bias (B, 1, N, N) float.
+
+    One fused SDPA call. Its CPU backward works one (batch, head) item per thread, and with
+    fewer items than threads (B = 1 and PLTA's single head) it was measured 5-7x slower per
+    score entry (N = 8192: 25 s vs 3.7 s). Query rows are independent, so they are cut into
+    ``splits`` groups that become extra batch items (k, v and the bias rows broadcast, exact);
+    None = just enough groups for the CPU threads, 1 on other devices."""
+    B, H, N, d = q.shape
+    if splits is None:
+        splits = -(-torch.get_num_threads() // (B * H)) if q.device.type == "cpu" else 1
+    splits = max(1, min(int(splits), N))
+    if splits == 1:
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=bias)
+    L = N // splits
+    n0 = L * splits  # rows n0.. (fewer than ``splits``) go in a call of their own
+
+    def grouped(t, rows):  # (B, h, n0, c) -> (B * splits, h, L, c)
+        return t[:, :, :n0].reshape(B, t.shape[1], splits, L, rows).transpose(1, 2).reshape(
+            B * splits, t.shape[1], L, rows)
+
+    def shared(t):  # (B, H, N, d) -> (B * splits, H, N, d), the same keys for every group
+        return t.unsqueeze(1).expand(B, splits, *t.shape[1:]).reshape(B * splits, *t.shape[1:])
+
+    o = F.scaled_dot_product_attention(grouped(q, d), shared(k), shared(v), attn_mask=grouped(bias, N))
+    o = o.reshape(B, splits, H, L, v.shape[-1]).transpose(1, 2).reshape(B, H, n0, v.shape[-1])
+    if n0 < N:
+        o = torch.cat([o, F.scaled_dot_product_attention(q[:, :, n0:], k, v, attn_mask=bias[:, :, n0:])], dim=2)
+    return o
+
+
 class PLTAAttention(nn.Module):
     """x (B, N, C) -> x + PLTA(LN(x)). ``neighbourhood="one_ring"`` turns the layer into
     the conference DyMeshVAE's hard 1-ring-masked attention (bias 0 inside, -inf outside)."""
@@ -123,7 +156,7 @@ class PLTAAttention(nn.Module):
             q, k, v = (split_heads(t, H) for t in qkv.chunk(3, dim=-1))  # (B, H, N, d)
             table = table.to(q.dtype)
             bias = plan.dense_bias(table, table_key(table)).unsqueeze(1)  # (B, 1, N, N)
-            return merge_heads(F.scaled_dot_product_attention(q, k, v, attn_mask=bias))
+            return merge_heads(dense_sdpa(q, k, v, bias))
         # one gather into plan order for q, k and v together, heads first: (3, H, M, d)
         x = qkv.reshape(B * N, 3, H, C // H)[plan.perm].permute(1, 2, 0, 3)
         with torch.autocast(qkv.device.type, enabled=False):

@@ -15,7 +15,8 @@ A plan is made of
      attended at all. With ``skip_far=False`` a block attends to all real vertices of its
      sample: the exact formula in O(block x N) memory;
   3. the mode: "dense" (one (B, N, N) bias, one fused SDPA call) or "sparse" (the block
-     layout, plta.py's kernel), chosen by ``select_plan``.
+     layout, plta.py's kernel), chosen by ``select_plan`` by measured time within a
+     memory budget (``prefers_dense``).
 
 Band codes: l <= L_hop for Band_l, FAR = L_hop + 1 for pairs of one sample beyond 2^L_hop
 hops (bias log eps); pairs that must never attend (padding, other samples) get -inf.
@@ -319,13 +320,31 @@ def build_dense_plan(hop: HopBands, vertex_mask: torch.Tensor, skip_far: bool = 
                         dense_band=hop.band)
 
 
+# The "auto" policy, by measured time and a memory budget (bench/vae_bench.py and one PLTA
+# block fwd + bwd at width 256, CPU, 2 threads, interleaved runs): a block-sparse score
+# entry costs 6.5-11x a dense fused-SDPA entry (N = 4096 B = 2, sparse work 0.28 of dense:
+# dense 2.9 s vs sparse 5.3 s; N = 8192 B = 1, work 0.16: 4.6 s vs 8.0 s; N = 16384 B = 1,
+# work 0.08: dense 24 s vs sparse 15 s). Dense is chosen when the sparse work exceeds
+# DENSE_WORK_RATIO of dense and the (B, N, N) bias fits DENSE_MAX_ELEMS (fp32: 256 MiB,
+# N = 8192 at B = 1, 4096 at B = 4); larger batches and meshes stay sparse.
+DENSE_WORK_RATIO = 0.12
+DENSE_MAX_ELEMS = 1 << 26
+
+
+def prefers_dense(B: int, N: int, sparse_work: int, dense_max_elems: int = DENSE_MAX_ELEMS,
+                  dense_work_ratio: float = DENSE_WORK_RATIO) -> bool:
+    """The "auto" choice for a (B, N) layout whose sparse layout has ``sparse_work`` entries."""
+    return B * N * N <= dense_max_elems and sparse_work > dense_work_ratio * B * N * N
+
+
 def select_plan(vertex_mask: torch.Tensor, l_hop: int, mode: str, skip_far: bool, dense_max_elems: int,
-                sample_layouts, batch_hop, dense_work_ratio: float = 0.6, dense_cheap: bool = True) -> TopologyPlan:
+                sample_layouts, batch_hop, dense_work_ratio: float = DENSE_WORK_RATIO,
+                dense_cheap: bool = True) -> TopologyPlan:
     """The mode policy. ``sample_layouts()`` -> per-sample SampleLayouts, ``batch_hop()``
-    -> bands of the flattened batch; each is only called when needed. "auto": sparse unless
-    the dense (B, N, N) bias fits ``dense_max_elems`` and sparse score work exceeds
-    ``dense_work_ratio`` of dense (or far pairs are not skipped); ``dense_cheap=False``
-    (batch_hop would have to run a BFS again) keeps "auto" sparse."""
+    -> bands of the flattened batch; each is only called when needed. "auto": dense when
+    ``prefers_dense`` (always within the memory budget when far pairs are not skipped:
+    sparse then does dense work the slow way); ``dense_cheap=False`` (batch_hop would have
+    to run a BFS again) keeps "auto" sparse."""
     B, N = vertex_mask.shape
     if mode not in MODES:
         raise ValueError(f"PLTA mode must be one of {MODES}, got {mode!r}")
@@ -333,13 +352,14 @@ def select_plan(vertex_mask: torch.Tensor, l_hop: int, mode: str, skip_far: bool
     if mode == "dense" or (dense_ok and not skip_far):
         return build_dense_plan(batch_hop(), vertex_mask, skip_far)
     plan = assemble_sparse(sample_layouts(), vertex_mask, l_hop, skip_far)
-    if dense_ok and plan.work > dense_work_ratio * B * N * N:
+    if dense_ok and prefers_dense(B, N, plan.work, dense_max_elems, dense_work_ratio):
         return build_dense_plan(batch_hop(), vertex_mask, skip_far)
     return plan
 
 
 def build_plan(hop: HopBands, vertex_mask: torch.Tensor, mode: str = "auto", block_size: int = 128,
-               skip_far: bool = True, dense_max_elems: int = 1 << 25, dense_work_ratio: float = 0.6) -> TopologyPlan:
+               skip_far: bool = True, dense_max_elems: int = DENSE_MAX_ELEMS,
+               dense_work_ratio: float = DENSE_WORK_RATIO) -> TopologyPlan:
     """Plan from precomputed bands over the flattened (B*N) slots; vertex_mask (B, N) bool.
     Uncached (the ``hop=`` path of the network); the plan lives on vertex_mask's device."""
     B, N = vertex_mask.shape
@@ -393,7 +413,7 @@ def split_batch_edges(edge_index: torch.Tensor, num_valid: list[int], N: int) ->
 
 def plan_topology(edge_index, num_slots: int, l_hop: int, vertex_mask: torch.Tensor | None = None, *,
                   mode: str = "auto", block_size: int = 128, skip_far: bool = True,
-                  dense_max_elems: int = 1 << 25, cache: LRUCache | None = TOPOLOGY_CACHE) -> TopologyPlan:
+                  dense_max_elems: int = DENSE_MAX_ELEMS, cache: LRUCache | None = TOPOLOGY_CACHE) -> TopologyPlan:
     """edge_index (2, E) over the flattened padded batch (slot b*N + i, both directions,
     sorted by source as collate writes it), num_slots = B*N, vertex_mask (B, N) bool
     (None: one sample whose num_slots vertices are all real). Keyword defaults are the
@@ -424,9 +444,9 @@ def plan_topology(edge_index, num_slots: int, l_hop: int, vertex_mask: torch.Ten
         if ent is None:
             h = hop_bands(e, nv[b], l_hop)
             lay = build_sample_layout(h, None, block_size, skip_far)
-            # the bands are only needed again by a dense plan: keep them for small meshes
-            # whose sparse layout is not much cheaper than dense
-            keep = nv[b] ** 2 <= dense_max_elems and lay.work > 0.3 * nv[b] ** 2
+            # the bands are only needed again by a dense plan: keep them for meshes that
+            # would be dense on their own
+            keep = mode == "dense" or (mode == "auto" and prefers_dense(1, nv[b], lay.work, dense_max_elems))
             ent = _CacheEntry(h if keep else None, lay)
             cache.put(key, ent)
         entries.append(ent)

@@ -63,6 +63,55 @@ def test_dense_matches_paper_formula(cesium_setup, real_meshes):
     assert torch.allclose(out[0], ref[0], atol=1e-10)
 
 
+@pytest.mark.parametrize("threads", [1, 7])
+def test_dense_sdpa_matches_formula_padded_batch(real_meshes, monkeypatch, threads):
+    """The fused-SDPA dense path (fp32, float log-weight bias as attn_mask) equals the
+    literal formula per sample within 1e-5 in a padded batch, also with its query rows
+    cut into extra batch items (threads=7: 7 groups at B=1, 4 at B=2)."""
+    monkeypatch.setattr(torch, "get_num_threads", lambda: threads)
+    torch.manual_seed(5)
+    batch = make_batch([real_meshes["RiggedFigure"], real_meshes["robot"], real_meshes["greenman"]])
+    B, _, N, _ = batch["vertices"].shape
+    hb = hop_bands(batch["edge_index"], B * N, 4)
+    layer = PLTAAttention(16, num_heads=1, l_hop=4, gamma=0.5)
+    m = batch["vertex_mask"]
+    for sel in ([0, 1, 2], [1]):  # B = 3, and B = 1 (the case that gets split)
+        x = torch.randn(len(sel), N, 16)
+        sub = m[sel]
+        keep = torch.cat([torch.arange(N) + b * N for b in sel])
+        e = batch["edge_index"]
+        ok = torch.isin(e[0], keep)
+        remap = torch.full((B * N,), -1, dtype=torch.long)
+        remap[keep] = torch.arange(keep.numel())
+        edges = remap[e[:, ok]]
+        plan = build_plan(hop_bands(edges, len(sel) * N, 4), sub, "dense")
+        with torch.no_grad():
+            out = layer(x, plan)
+            ref = paper_formula(x, layer, edges.numpy(), N, sub, 4, 0.5)
+        assert torch.isfinite(out).all()
+        for b in range(len(sel)):
+            n = int(sub[b].sum())
+            assert (out[b, :n] - ref[b]).abs().max() <= 1e-5
+
+
+def test_dense_sdpa_query_groups_exact():
+    """Query groups as batch items: same output and gradients (q, k, v, bias) as one call."""
+    from amm_lightning.models.plta import dense_sdpa
+
+    torch.manual_seed(6)
+    for B, H, N in ((1, 1, 37), (2, 2, 33)):
+        q, k, v = (torch.randn(B, H, N, 8, dtype=torch.float64, requires_grad=True) for _ in range(3))
+        bias = torch.randn(B, 1, N, N, dtype=torch.float64, requires_grad=True)
+        ref = dense_sdpa(q, k, v, bias, splits=1)
+        g = torch.randn_like(ref)
+        gref = torch.autograd.grad(ref, [q, k, v, bias], g)
+        for splits in (2, 5, N + 3):
+            out = dense_sdpa(q, k, v, bias, splits=splits)
+            gout = torch.autograd.grad(out, [q, k, v, bias], g)
+            assert torch.allclose(out, ref, atol=1e-12)
+            assert all(torch.allclose(a, b, atol=1e-12) for a, b in zip(gout, gref))
+
+
 @pytest.mark.parametrize("heads", [1, 4])
 def test_sparse_matches_dense_on_real_mesh(cesium_setup, heads):
     batch, x, hb = cesium_setup

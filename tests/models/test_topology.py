@@ -113,3 +113,23 @@ def test_cached_plan_equals_uncached(batch, mode):
 
     direct = build_plan(hop_bands(batch["edge_index"], B * N, 4), batch["vertex_mask"], mode, 64)
     assert direct.mode == mode and direct.work == cached.work
+
+
+def test_auto_policy_by_measured_cost():
+    """"auto" picks dense when sparse work exceeds DENSE_WORK_RATIO of dense and the
+    (B, N, N) bias fits the memory budget; sparse for large meshes / batches."""
+    from amm_lightning.models.topology import DENSE_MAX_ELEMS, DENSE_WORK_RATIO, prefers_dense
+
+    assert prefers_dense(2, 4096, int(0.28 * 2 * 4096 ** 2))  # measured 1.8x faster dense
+    assert prefers_dense(1, 8192, int(0.156 * 8192 ** 2))
+    assert not prefers_dense(1, 16384, int(0.084 * 16384 ** 2))  # over budget and sparse-cheap
+    assert not prefers_dense(8, 4096, 8 * 4096 ** 2)  # 128M-entry bias: over the budget
+    assert not prefers_dense(1, 4096, int(0.5 * DENSE_WORK_RATIO * 4096 ** 2))
+    assert DENSE_MAX_ELEMS == 8192 ** 2
+
+
+def test_auto_plan_on_real_mesh_is_dense(real_meshes):
+    m = real_meshes["CesiumMan"]
+    n = len(m["v"])
+    plan = plan_topology(torch.from_numpy(m["edges"]), n, 4)
+    assert plan.mode == "dense"  # its 16-hop ball is a quarter of the mesh
