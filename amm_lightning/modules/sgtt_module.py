@@ -92,6 +92,9 @@ class SGTTLitModule(BaseLitModule):
         val_timesteps / val_seed: the fixed validation timesteps and noise seed.
         sample_every_n_val: animate every n-th validation (0: never); sample_num samples per
             rank, sample_steps ODE steps, sample_guidance CFG scale, sample_sampler.
+        preview_size: the first animated sample (rank 0) is also logged as a video + contact
+            sheet, VAE decoding of its data latents | generation, to TensorBoard / wandb
+            (modules/previews.py), at this many pixels per panel; null or 0: no preview.
     """
 
     def __init__(
@@ -111,6 +114,7 @@ class SGTTLitModule(BaseLitModule):
         sample_steps: int = 16,
         sample_guidance: float = 3.0,
         sample_sampler: str = "euler",
+        preview_size: int | None = 128,
         ema_decay: float | None = 0.999,
         ema_start_step: int = 0,
         ema_eval: bool = True,
@@ -133,6 +137,7 @@ class SGTTLitModule(BaseLitModule):
         self.sample_steps = int(sample_steps)
         self.sample_guidance = float(sample_guidance)
         self.sample_sampler = str(sample_sampler)
+        self.preview_size = int(preview_size or 0)
         # frozen parts live in a plain dict: not children, so not in state_dict, not under
         # DDP. Loaded on first use (setup at the latest), so composing a config costs nothing.
         self.vae_bundle = str(vae_bundle)
@@ -333,6 +338,12 @@ class SGTTLitModule(BaseLitModule):
             shape, _ = mesh_latents(vae.net, rest, faces, self.device)
             k, C = int(lat["token_mask"][b].sum()), int(lat["chunk_mask"][b].sum())
             ref = vae.net.decode(shape, lat["mu"][b:b + 1, :C, :k].float(), frames)  # (1, T, N, 3)
+            if self.preview_size and b == 0 and self._samples_left == self.sample_num:
+                from amm_lightning.modules.previews import log_validation_preview
+
+                log_validation_preview(self, "val/preview_generated", [("VAE decoding", ref[0]),
+                                                                       ("generated", gen[0])],
+                                       faces, size=self.preview_size)  # never raises
             self.eval_accumulate("sample_amd", metrics.amd(gen, torch.ones(1, gen.shape[2], dtype=torch.bool)))
             self.eval_accumulate("sample_amd_ref", metrics.amd(ref.float().cpu(),
                                                                torch.ones(1, ref.shape[2], dtype=torch.bool)))

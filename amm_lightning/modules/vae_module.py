@@ -18,6 +18,8 @@ from amm_lightning.modules.base import EMA_CHECKPOINT_KEY, HPARAMS_IGNORE, BaseL
 from amm_lightning.modules.latent_stats import RunningStats, all_gather_merge
 from amm_lightning.modules.losses import KL_REDUCTIONS, REC_LOSSES, check_choice, gaussian_kl, reconstruction_loss
 from amm_lightning.modules.metrics import metric_names, reconstruction_metrics, rho_name
+from amm_lightning.modules.previews import (DEFAULT_PREVIEW_FRAMES, DEFAULT_PREVIEW_SIZE, log_validation_preview,
+                                            preview_due, preview_loggers)
 from amm_lightning.utils.distributed import max_over_ranks
 
 __all__ = ["EMA_CHECKPOINT_KEY", "VAELitModule", "run_vae"]
@@ -41,6 +43,11 @@ class VAELitModule(BaseLitModule):
         rho_taus: thresholds of rho_abn.
         val_frame_counts: frame counts that get their own metric keys (val/ave_16f ...).
             The key set is fixed up front so that every DDP rank reduces the same keys.
+        preview_every_n_val: every n-th validation (not the sanity check; the first one
+            included) logs ground truth | reconstruction of the first sample of its first
+            batch as a video + contact sheet to TensorBoard / wandb (modules/previews.py);
+            null or 0: never. preview_size: pixels per panel; preview_frames: at most this
+            many evenly spaced frames.
     """
 
     def __init__(
@@ -58,6 +65,9 @@ class VAELitModule(BaseLitModule):
         compile: bool = False,
         rho_taus: Sequence[float] = (2.0, 5.0, 10.0),
         val_frame_counts: Sequence[int] = (16, 32, 48, 64),
+        preview_every_n_val: int | None = 1,
+        preview_size: int = DEFAULT_PREVIEW_SIZE,
+        preview_frames: int = DEFAULT_PREVIEW_FRAMES,
     ):
         super().__init__(net, optimizer, scheduler, ema_decay=ema_decay, ema_start_step=ema_start_step,
                          ema_eval=ema_eval, no_decay_1d=no_decay_1d, compile=compile)
@@ -67,6 +77,11 @@ class VAELitModule(BaseLitModule):
         self.kl_reduction = check_choice("kl_reduction", kl_reduction, KL_REDUCTIONS)
         self.rho_taus = tuple(float(t) for t in rho_taus)
         self.val_frame_counts = tuple(int(f) for f in val_frame_counts)
+        self.preview_every_n_val = int(preview_every_n_val or 0)
+        self.preview_size = int(preview_size)
+        self.preview_frames = int(preview_frames)
+        self._val_count = 0  # validations run so far (sanity check not counted)
+        self._preview_pending = False
 
     # ------------------------------------------------------------------ forward
     def forward(self, batch: dict, sample_posterior: bool = True):
@@ -112,8 +127,28 @@ class VAELitModule(BaseLitModule):
         """Per-sample metrics of one batch: {name: (B,)}, all on valid frames/vertices."""
         return reconstruction_metrics(out.vertices_rec, batch, self.rho_taus)
 
+    def on_validation_epoch_start(self) -> None:
+        super().on_validation_epoch_start()
+        if self.trainer.sanity_checking:
+            return
+        self._preview_pending = (preview_due(self.preview_every_n_val, self._val_count)
+                                 and self.trainer.is_global_zero and bool(preview_loggers(self.trainer)))
+        self._val_count += 1
+
+    def log_val_preview(self, batch: dict, out) -> bool:
+        """Ground truth | reconstruction of sample 0 (valid frames / vertices) as a preview."""
+        n, t = int(batch["num_vertices"][0]), int(batch["frame_mask"][0].sum())
+        faces = batch["faces"][0]
+        faces = faces[(faces >= 0).all(dim=-1)]
+        return log_validation_preview(self, "val/preview", [("ground truth", batch["vertices"][0, :t, :n]),
+                                                            ("reconstruction", out.vertices_rec[0, :t, :n])],
+                                      faces, self.preview_size, self.preview_frames)
+
     def eval_step(self, batch: dict, stage: str) -> None:
         out = self(batch, sample_posterior=False)  # posterior mean: a deterministic reconstruction
+        if stage == "val" and self._preview_pending:  # the first validation batch only
+            self._preview_pending = False
+            self.log_val_preview(batch, out)
         losses = self.losses(batch, out)
         for k in ("loss", "rec", "kl"):
             self.eval_accumulate(k, losses[k].reshape(1))

@@ -51,3 +51,6 @@ no_decay_1d: true          # no weight decay on norm gains, biases and hop gamma
 compile: false
 rho_taus: [2, 5, 10]
 val_frame_counts: [16, 32, 48, 64]
+preview_every_n_val: 1     # GT | reconstruction video + contact sheet to TensorBoard/wandb every n-th validation; null: never
+preview_size: 128          # pixels per panel (at most preview_frames evenly spaced frames)
+preview_frames: 16
