@@ -62,3 +62,28 @@ def test_cfg_dropout_rate_and_seed():
     assert torch.equal(dropped, again)
     _, _, none = cfg_dropout(text, mask, null, null_mask, p=0.0)
     assert not none.any()
+
+
+def test_guided_velocity_with_sgtt_matches_separate_calls():
+    # The real network, a padded token mask and text/null of different real lengths: the one
+    # batched call gives exactly the two separate branches.
+    from amm_lightning.models.sgtt import SGTT
+
+    torch.manual_seed(0)
+    net = SGTT.from_preset("tiny", text_dim=8).eval()
+    with torch.no_grad():
+        for blk in net.blocks:
+            blk.mod_x[-1].weight.normal_(std=0.05)
+            blk.mod_c[-1].weight.normal_(std=0.05)
+        net.final.linear.weight.normal_(std=0.05)
+    g = torch.Generator().manual_seed(1)
+    z, shape = torch.randn(2, 3, 5, 32, generator=g), torch.randn(2, 5, 32, generator=g)
+    tm = torch.tensor([[True] * 5, [True] * 3 + [False] * 2])
+    text, mask = torch.randn(2, 6, 8, generator=g), torch.tensor([[True] * 6, [True] * 2 + [False] * 4])
+    null, null_mask = torch.zeros(1, 1, 8), torch.ones(1, 1, dtype=torch.bool)
+    t = torch.tensor([0.3, 0.8])
+    with torch.no_grad():
+        v = guided_velocity(net, z, t, text, mask, null, null_mask, scale=3.0, shape_latent=shape, token_mask=tm)
+        v_c = net(z, t, shape, text, token_mask=tm, text_mask=mask)
+        v_u = net(z, t, shape, null.expand(2, -1, -1), token_mask=tm, text_mask=null_mask.expand(2, -1))
+    torch.testing.assert_close(v, v_u + 3.0 * (v_c - v_u), atol=1e-5, rtol=1e-4)

@@ -131,6 +131,27 @@ def test_fresh_model_trains_output_head():
     assert net.final.linear.weight.grad.abs().sum() > 0
 
 
+def test_fresh_model_fits_a_fixed_batch():
+    # From the zero-init start the whole stack learns: the flow loss on one fixed batch falls.
+    from amm_lightning.flow import flow_loss, interpolate, velocity_target
+
+    torch.manual_seed(0)
+    net = SGTT.from_preset("tiny", text_dim=D_TEXT).train()
+    opt = torch.optim.AdamW(net.parameters(), lr=3e-3)
+    g = torch.Generator().manual_seed(0)
+    z, shape, text = torch.randn(2, 2, 8, 32, generator=g), torch.randn(2, 8, 32, generator=g), \
+        torch.randn(2, 3, D_TEXT, generator=g)
+    eps, t = torch.randn(z.shape, generator=g), torch.rand(2, generator=g)
+    losses = []
+    for _ in range(15):
+        loss = flow_loss(net(interpolate(z, eps, t), t, shape, text), velocity_target(z, eps))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.6 * losses[0], losses[::5]
+
+
 def test_config_rebuilds_same_architecture():
     net = SGTT.from_preset("tiny", text_dim=D_TEXT, shape_guidance="input")
     import json
