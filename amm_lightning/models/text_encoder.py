@@ -74,6 +74,16 @@ def _offline() -> None:
     os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 
 
+def _load(cls, folder: Path, who: str, **kw):
+    """cls.from_pretrained from disk only (weights: safetensors only, never a pickle); a folder
+    that does not hold what cls needs is a one-line error naming it."""
+    try:
+        return cls.from_pretrained(str(folder), local_files_only=True, **kw)
+    except (OSError, ValueError) as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise FileNotFoundError(f"{who} text encoder: cannot load {cls.__name__} from {folder}: {first}") from e
+
+
 class TextEncoder:
     """Base: a frozen transformers text model + tokenizer producing per-token states."""
 
@@ -133,8 +143,8 @@ class MiniLMTextEncoder(TextEncoder):
         folder = Path(path) if path is not None else minilm_folder()
         if not folder.is_dir():
             raise FileNotFoundError(f"minilm text encoder: folder {folder} not found")
-        tok = AutoTokenizer.from_pretrained(str(folder), local_files_only=True)
-        model = AutoModel.from_pretrained(str(folder), local_files_only=True)
+        tok = _load(AutoTokenizer, folder, "minilm")
+        model = _load(AutoModel, folder, "minilm", use_safetensors=True)
         self.folder = folder
         super().__init__(model, tok, model.config.hidden_size, max_length, device)
 
@@ -153,8 +163,10 @@ class CLIPLocalTextEncoder(TextEncoder):
         _offline()
         from transformers import CLIPTextModel, CLIPTokenizer
 
-        tok = CLIPTokenizer.from_pretrained(str(folder / "tokenizer"), local_files_only=True)
-        model = CLIPTextModel.from_pretrained(str(folder / "text_encoder"), local_files_only=True)
+        model = _load(CLIPTextModel, folder / "text_encoder", "clip_local", use_safetensors=True)
+        if not any((folder / "tokenizer" / f).is_file() for f in ("tokenizer.json", "vocab.json")):
+            raise FileNotFoundError(f"clip_local text encoder: {folder / 'tokenizer'} has no tokenizer.json or vocab.json")
+        tok = _load(CLIPTokenizer, folder / "tokenizer", "clip_local")
         max_length = min(max_length, model.config.max_position_embeddings)
         self.folder = folder
         super().__init__(model, tok, model.config.hidden_size, max_length, device)

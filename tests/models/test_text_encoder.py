@@ -109,6 +109,9 @@ def test_clip_local_missing_folder_is_clear(tmp_path):
     (tmp_path / "half" / "text_encoder").mkdir(parents=True)
     with pytest.raises(FileNotFoundError, match="tokenizer"):
         build_text_encoder("clip_local", path=tmp_path / "half")
+    (tmp_path / "half" / "tokenizer").mkdir()
+    with pytest.raises(FileNotFoundError, match="model.safetensors"):  # no weights (and never a pickle)
+        build_text_encoder("clip_local", path=tmp_path / "half")
     with pytest.raises(ValueError, match="minilm"):
         build_text_encoder("bert")
 
