@@ -111,6 +111,11 @@ def test_bf16_autocast_cpu():
     assert torch.isfinite(v.float()).all()
     ref = net(zs, ts, ss, xs, token_mask=torch.tensor([[True] * 5 + [False]])).detach()
     assert (v.float() - ref).abs().max() < 0.1 * ref.abs().max() + 1e-3
+    net.train()
+    with torch.autocast("cpu", dtype=torch.bfloat16):  # training under autocast: finite fp32 grads
+        net(zs, ts, ss, xs).float().square().mean().backward()
+    assert all(p.grad is not None and p.grad.dtype == torch.float32 and torch.isfinite(p.grad).all()
+               for p in net.parameters())
 
 
 @pytest.mark.parametrize("ckpt", [False, True])
