@@ -13,8 +13,11 @@ Nothing is lost on a cluster (amm_lightning/cluster.py):
 - Checkpoints are written to a temp file next to the target and renamed (never a partial file).
 - metrics.csv continues across resumes; wandb resumes the same run id; the resolved config is
   logged to every logger as hyperparameters.
-Configuration errors (e.g. ``trainer.max_steps=abc``) and unusable checkpoints: one line
-naming the key or file, exit status 2.
+Configuration errors (e.g. ``trainer.max_steps=abc``, an unknown override, a constructor
+that refuses its arguments), unusable bundles/checkpoints and a data stream that cannot make a
+batch (StreamError): one line naming the key, file or filter, exit status 2, on every rank.
+``debug_traceback=true`` (or HYDRA_FULL_ERROR=1) shows the traceback instead. Any other
+exception prints its full traceback and exits 1.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from __future__ import annotations
 import os
 import signal
 import sys
+import traceback
 import typing
 from pathlib import Path
 
@@ -234,15 +238,50 @@ def monitored_metric(cfg: DictConfig, metrics: dict) -> float | None:
     return float(metrics[name])
 
 
+def user_error_types() -> tuple[type[BaseException], ...]:
+    """Errors a user fixes in the command line, the config or the data (reported in one line,
+    exit 2), as opposed to bugs (full traceback, exit 1)."""
+    from hydra.errors import CompactHydraException  # composition, overrides, instantiate
+    from omegaconf.errors import OmegaConfBaseException
+
+    from amm_lightning.data.pipeline import StreamError
+
+    return ConfigError, BundleError, StreamError, CompactHydraException, OmegaConfBaseException
+
+
+def one_line(e: BaseException) -> str:
+    """The message of e on one line. An exception re-raised from a DataLoader worker carries
+    the worker's traceback in its message: its last line is the original message."""
+    from omegaconf.errors import OmegaConfBaseException
+
+    text = str(e)
+    if "Original Traceback" in text:
+        last = [line for line in text.splitlines() if line.strip()][-1]
+        text = last.split(": ", 1)[1] if ": " in last and "Error" in last.split(": ", 1)[0] else last
+    cause = e.__cause__
+    if isinstance(cause, OmegaConfBaseException) and str(cause).strip() and str(cause) not in text:
+        # Hydra's override errors say what failed; OmegaConf's cause says why (its first line)
+        text = f"{text.strip()} ({str(cause).strip().splitlines()[0]})"
+    return " ".join(text.split())
+
+
+# the user's own HYDRA_FULL_ERROR (main() sets the variable so that errors reach it; DDP
+# child ranks inherit both variables)
+_USER_FULL_ERROR = "AMM_USER_HYDRA_FULL_ERROR"
+_traceback_requested = False  # debug_traceback=true of the composed config
+
+
+def _wants_traceback(argv: list[str]) -> bool:
+    return (_traceback_requested or os.environ.get(_USER_FULL_ERROR) == "1"
+            or bool(os.environ.get("AMM_DEBUG"))
+            or any(a.lstrip("+") in ("debug_traceback=true", "debug_traceback=True") for a in argv))
+
+
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="train")
 def _hydra_main(cfg: DictConfig) -> float | None:
-    try:
-        return monitored_metric(cfg, train(cfg))
-    except (ConfigError, BundleError) as e:
-        if os.environ.get("AMM_DEBUG"):
-            raise
-        print(f"{PROG}: error: {e}", file=sys.stderr, flush=True)
-        raise SystemExit(2) from None
+    global _traceback_requested
+    _traceback_requested = bool(cfg.get("debug_traceback", False))
+    return monitored_metric(cfg, train(cfg))
 
 
 def normalise_experiment_override(argv: list[str]) -> list[str]:
@@ -254,8 +293,20 @@ def normalise_experiment_override(argv: list[str]) -> list[str]:
 
 def main() -> None:
     sys.argv[1:] = normalise_experiment_override(sys.argv[1:])
-    _hydra_main()  # the task function returns monitored_metric(...) to Hydra's sweeper; main
-    # itself returns None (the amm-train console script exits with main()'s value)
+    os.environ.setdefault(_USER_FULL_ERROR, os.environ.get("HYDRA_FULL_ERROR", ""))
+    os.environ["HYDRA_FULL_ERROR"] = "1"  # Hydra re-raises instead of printing a trimmed trace
+    try:
+        _hydra_main()  # the task function returns monitored_metric(...) to Hydra's sweeper; main
+        # itself returns None (the amm-train console script exits with main()'s value)
+    except Exception as e:
+        if _wants_traceback(sys.argv[1:]):
+            raise
+        if isinstance(e, user_error_types()):
+            print(f"{PROG}: error: {one_line(e)}", file=sys.stderr, flush=True)
+            raise SystemExit(2) from None
+        traceback.print_exc()  # a bug: the whole traceback, not Hydra's trimmed one
+        sys.stderr.flush()
+        raise SystemExit(1) from None
 
 
 if __name__ == "__main__":

@@ -29,3 +29,6 @@ export: false
 # CPU runs on Linux: fix glibc's mmap threshold (MB) so freed activations go back to the
 # system instead of a fragmented heap (~17% lower peak RSS for ~8% step time); null = off
 malloc_mmap_threshold_mb: null
+# a config/data error ends with one line and exit status 2; true: show its traceback
+# (HYDRA_FULL_ERROR=1 does the same)
+debug_traceback: false
