@@ -236,9 +236,17 @@ class TopologyPlan:
 
         def make():
             B, N = self.B, self.N
-            vm = self.vertex_mask.to(table.device)
             far = torch.full((B, N, N), float(table[self.far_code].detach()), dtype=table.dtype, device=table.device)
-            far.masked_fill_(~(vm[:, :, None] & vm[:, None, :]), float("-inf"))
+            vm = self.vertex_mask.cpu()
+            nv = vm.sum(1)
+            if bool((vm == (torch.arange(N)[None] < nv[:, None])).all()):  # collate's layout: padding at the end
+                for b, n in enumerate(nv.tolist()):
+                    if n < N:
+                        far[b, n:] = float("-inf")
+                        far[b, :, n:] = float("-inf")
+            else:
+                vm = self.vertex_mask.to(table.device)
+                far.masked_fill_(~(vm[:, :, None] & vm[:, None, :]), float("-inf"))
             vals = table[self.dense_band.to(table.device).long()]
             if not table.requires_grad:
                 far.view(-1)[self.dense_flat.to(table.device)] = vals
@@ -320,15 +328,17 @@ def build_dense_plan(hop: HopBands, vertex_mask: torch.Tensor, skip_far: bool = 
                         dense_band=hop.band)
 
 
-# The "auto" policy, by measured time and a memory budget (bench/vae_bench.py and one PLTA
-# block fwd + bwd at width 256, CPU, 2 threads, interleaved runs): a block-sparse score
-# entry costs 6.5-11x a dense fused-SDPA entry (N = 4096 B = 2, sparse work 0.28 of dense:
-# dense 2.9 s vs sparse 5.3 s; N = 8192 B = 1, work 0.16: 4.6 s vs 8.0 s; N = 16384 B = 1,
-# work 0.08: dense 24 s vs sparse 15 s). Dense is chosen when the sparse work exceeds
-# DENSE_WORK_RATIO of dense and the (B, N, N) bias fits DENSE_MAX_ELEMS (fp32: 256 MiB,
-# N = 8192 at B = 1, 4096 at B = 4); larger batches and meshes stay sparse.
+# The "auto" policy, by measured time and a memory budget (CPU, 2 threads, paper width,
+# interleaved runs on one process). One PLTA block fwd + bwd: a block-sparse score entry
+# costs 6.5-11x a dense fused-SDPA entry (N = 4096 B = 2, sparse work 0.28 of dense: dense
+# 2.9 s vs sparse 5.3 s; N = 8192 B = 1, work 0.16: 4.6 s vs 8.0 s; N = 16384 B = 1, work
+# 0.08: 24 s vs 15 s). Whole train steps (bench/vae_bench.py): N = 4096 B = 2 13.7 s dense
+# vs 30.2 s sparse, but N = 8192 B = 1 35.9 s vs 34.9 s (the per-step dense plan and its
+# (B, N, N) bias eat the gain), so dense is chosen when the sparse work exceeds
+# DENSE_WORK_RATIO of dense and the bias fits DENSE_MAX_ELEMS (2^25: N = 4096 at B = 2,
+# 128 MiB fp32); larger batches and meshes stay sparse.
 DENSE_WORK_RATIO = 0.12
-DENSE_MAX_ELEMS = 1 << 26
+DENSE_MAX_ELEMS = 1 << 25
 
 
 def prefers_dense(B: int, N: int, sparse_work: int, dense_max_elems: int = DENSE_MAX_ELEMS,
@@ -338,23 +348,23 @@ def prefers_dense(B: int, N: int, sparse_work: int, dense_max_elems: int = DENSE
 
 
 def select_plan(vertex_mask: torch.Tensor, l_hop: int, mode: str, skip_far: bool, dense_max_elems: int,
-                sample_layouts, batch_hop, dense_work_ratio: float = DENSE_WORK_RATIO,
+                sample_layouts, dense_plan, dense_work_ratio: float = DENSE_WORK_RATIO,
                 dense_cheap: bool = True) -> TopologyPlan:
-    """The mode policy. ``sample_layouts()`` -> per-sample SampleLayouts, ``batch_hop()``
-    -> bands of the flattened batch; each is only called when needed. "auto": dense when
+    """The mode policy. ``sample_layouts()`` -> per-sample SampleLayouts, ``dense_plan()``
+    -> the batch's dense plan; each is only called when needed. "auto": dense when
     ``prefers_dense`` (always within the memory budget when far pairs are not skipped:
-    sparse then does dense work the slow way); ``dense_cheap=False`` (batch_hop would have
-    to run a BFS again) keeps "auto" sparse."""
+    sparse then does dense work the slow way); ``dense_cheap=False`` (dense_plan would
+    have to run a BFS again) keeps "auto" sparse."""
     B, N = vertex_mask.shape
     if mode not in MODES:
         raise ValueError(f"PLTA mode must be one of {MODES}, got {mode!r}")
     dense_ok = mode == "auto" and dense_cheap and B * N * N <= dense_max_elems
     if mode == "dense" or (dense_ok and not skip_far):
-        return build_dense_plan(batch_hop(), vertex_mask, skip_far)
-    plan = assemble_sparse(sample_layouts(), vertex_mask, l_hop, skip_far)
-    if dense_ok and prefers_dense(B, N, plan.work, dense_max_elems, dense_work_ratio):
-        return build_dense_plan(batch_hop(), vertex_mask, skip_far)
-    return plan
+        return dense_plan()
+    layouts = sample_layouts()
+    if dense_ok and prefers_dense(B, N, sum(lay.work for lay in layouts), dense_max_elems, dense_work_ratio):
+        return dense_plan()
+    return assemble_sparse(layouts, vertex_mask, l_hop, skip_far)
 
 
 def build_plan(hop: HopBands, vertex_mask: torch.Tensor, mode: str = "auto", block_size: int = 128,
@@ -370,7 +380,7 @@ def build_plan(hop: HopBands, vertex_mask: torch.Tensor, mode: str = "auto", blo
         return [build_sample_layout(h, vm[b], block_size, skip_far) for b, h in enumerate(split_hop(hop, B, N))]
 
     plan = select_plan(vertex_mask.cpu(), hop.l_hop, mode, skip_far, dense_max_elems, sample_layouts,
-                       lambda: hop, dense_work_ratio)
+                       lambda: build_dense_plan(hop, vertex_mask.cpu(), skip_far), dense_work_ratio)
     return plan.to(vertex_mask.device)
 
 
@@ -379,13 +389,45 @@ TOPOLOGY_CACHE = LRUCache(1 << 30, cost=lambda entry: entry.nbytes)
 
 
 @dataclass
+class DensePairs:
+    """Band pairs of one sample in COO form (local indices): what a dense plan needs."""
+
+    rows: torch.Tensor  # (P,) int32
+    cols: torch.Tensor  # (P,) int32
+    band: torch.Tensor  # (P,) uint8
+
+    @classmethod
+    def from_hop(cls, hop: HopBands) -> "DensePairs":
+        return cls(hop.rows().to(torch.int32), hop.indices.to(torch.int32), hop.band)
+
+    @property
+    def nbytes(self) -> int:
+        return 9 * self.band.numel()
+
+
+def dense_plan_from_pairs(pairs: list[DensePairs], vertex_mask: torch.Tensor, l_hop: int,
+                          skip_far: bool = True) -> TopologyPlan:
+    """Per-sample band pairs (sample b: slots 0..n_b-1 real) -> the batch's dense plan (CPU);
+    padding slots get their diagonal (band 0) only."""
+    B, N = vertex_mask.shape
+    flat, band = [], []
+    for b, pr in enumerate(pairs):
+        n = int(vertex_mask[b].sum())
+        pad = torch.arange(n, N, dtype=torch.long)
+        flat += [b * N * N + pr.rows.long() * N + pr.cols.long(), b * N * N + pad * (N + 1)]
+        band += [pr.band, torch.zeros(N - n, dtype=torch.uint8)]
+    return TopologyPlan("dense", B, N, l_hop, skip_far, vertex_mask.cpu(), dense_flat=torch.cat(flat),
+                        dense_band=torch.cat(band))
+
+
+@dataclass
 class _CacheEntry:
-    hop: HopBands | None  # kept only while a dense plan could still use it
+    pairs: DensePairs | None  # kept only while a dense plan could still use them
     layout: SampleLayout
 
     @property
     def nbytes(self) -> int:
-        return (self.hop.nbytes if self.hop is not None else 0) + self.layout.nbytes
+        return (self.pairs.nbytes if self.pairs is not None else 0) + self.layout.nbytes
 
 
 def edge_digest(edges: np.ndarray, num_nodes: int) -> str:
@@ -447,14 +489,15 @@ def plan_topology(edge_index, num_slots: int, l_hop: int, vertex_mask: torch.Ten
             # the bands are only needed again by a dense plan: keep them for meshes that
             # would be dense on their own
             keep = mode == "dense" or (mode == "auto" and prefers_dense(1, nv[b], lay.work, dense_max_elems))
-            ent = _CacheEntry(h if keep else None, lay)
+            ent = _CacheEntry(DensePairs.from_hop(h) if keep else None, lay)
             cache.put(key, ent)
         entries.append(ent)
 
-    def batch_hop():  # bands dropped from the cache are recomputed (an explicit "dense" only)
-        return concat_hops([e.hop if e.hop is not None else hop_bands(edges[b], nv[b], l_hop)
-                            for b, e in enumerate(entries)], N)
+    def dense_plan():  # pairs dropped from the cache are recomputed (an explicit "dense" only)
+        pairs = [e.pairs if e.pairs is not None else DensePairs.from_hop(hop_bands(edges[b], nv[b], l_hop))
+                 for b, e in enumerate(entries)]
+        return dense_plan_from_pairs(pairs, vm, l_hop, skip_far)
 
     plan = select_plan(vm, l_hop, mode, skip_far, dense_max_elems, lambda: [e.layout for e in entries],
-                       batch_hop, dense_cheap=all(e.hop is not None for e in entries))
+                       dense_plan, dense_cheap=all(e.pairs is not None for e in entries))
     return plan.to(vertex_mask.device)
