@@ -8,7 +8,8 @@ Per training step (flow convention of amm_lightning/flow: Z_t = (1 - t) Z + t ep
     Z         = mu + sigma * eps_z  (latent_sample="posterior", default: the VAE's latent
               statistics are those of posterior samples, and sampling must produce what the
               decoder saw in training) or mu ("mean")
-    normalise Z with the bundle's "traj" statistics, V0^n with its "vertex" statistics
+    normalise Z with the bundle's statistics of what is modelled ("traj" for posterior samples,
+              "traj_mu" for means), V0^n with its "vertex" statistics
     t         ~ logit-tan (timestep_schedule), eps ~ N(0, I)
     text      frozen encoder states (cached in the shards or computed here), replaced by the
               null condition with probability cfg_dropout (0.1)
@@ -59,6 +60,13 @@ def _randn(shape, generator: torch.Generator | None, device) -> torch.Tensor:
 # frozen text encoders are read-only: one per configuration and process (tests and tools
 # that build several modules load and hash the weights once)
 _TEXT_ENCODERS: dict[str, Any] = {}
+
+
+def _trim_text(tokens: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Drop the trailing columns that are padding in every sample (encoders pad to 77): the
+    keys are masked anyway, so the result is the same, and the joint attention is shorter."""
+    keep = int(mask.any(0).nonzero().max()) + 1 if mask.any() else 1
+    return tokens[:, :keep], mask[:, :keep]
 
 
 def build_text_encoder_from_config(cfg: Any):
@@ -160,7 +168,7 @@ class SGTTLitModule(BaseLitModule):
                 text_id["config"] = cfg if isinstance(cfg, str) else dict(cfg)
             self._frozen = {"vae": vae, "text": encoder, "device": torch.device("cpu"),
                             "conditioning": {"vae_bundle": self.vae_bundle, "vae_bundle_hash": vae.hash,
-                                             "text_encoder": text_id}}
+                                             "text_encoder": text_id, "latent_sample": self.latent_sample}}
             self.hparams["conditioning"] = self._frozen["conditioning"]
         if self._frozen["device"] != self.device:
             self._frozen["vae"].net.to(self.device)
@@ -186,8 +194,16 @@ class SGTTLitModule(BaseLitModule):
         super().setup(stage)
         self._load_frozen()  # a missing bundle or encoder fails here, before any step
 
+    @property
+    def latent_stats(self) -> dict[str, dict[str, torch.Tensor]]:
+        """{"vertex", "traj"} statistics as animate() takes them; "traj" is the statistics of
+        what this module models (posterior samples, or the means with latent_sample="mean")."""
+        stats = self.vae.latent_stats
+        key = "traj_mu" if self.latent_sample == "mean" and "traj_mu" in stats else "traj"
+        return {"vertex": stats["vertex"], "traj": stats[key]}
+
     def _stats(self, name: str) -> tuple[torch.Tensor, torch.Tensor]:
-        s = self.vae.latent_stats[name]
+        s = self.latent_stats[name]
         return s["mean"].to(self.device), s["std"].to(self.device)
 
     # ----------------------------------------------------------------- latents
@@ -217,13 +233,13 @@ class SGTTLitModule(BaseLitModule):
     def text_of(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
         """(tokens (B, L, D), mask (B, L)) of the captions: cached in the batch or encoded now."""
         if "text" in batch:
-            return batch["text"].float(), batch["text_mask"].bool()
+            return _trim_text(batch["text"].float(), batch["text_mask"].bool())
         enc = self.text_encoder
         if enc is None:
             raise ValueError("the batch has no cached text states and model.text_encoder is null")
         with torch.no_grad():
             states = enc(list(batch["captions"]))
-        return states.tokens.float().to(self.device), states.mask.bool().to(self.device)
+        return _trim_text(states.tokens.float().to(self.device), states.mask.bool().to(self.device))
 
     def null_text(self, batch_size: int) -> tuple[torch.Tensor, torch.Tensor]:
         enc = self.text_encoder
@@ -331,7 +347,7 @@ class SGTTLitModule(BaseLitModule):
                 faces = faces[(faces >= 0).all(-1)]
                 frames = int(batch["frame_mask"][b].sum())
             gen = animate(vae.net, self.net, self.text_encoder, rest, faces, [batch["captions"][b]], frames,
-                          latent_stats=vae.latent_stats, steps=self.sample_steps, guidance=self.sample_guidance,
+                          latent_stats=self.latent_stats, steps=self.sample_steps, guidance=self.sample_guidance,
                           sampler=self.sample_sampler, seed=self._batch_seed(batch) + b, device=self.device)
             # FPS depends on the rest pose only, so its encoding (in the shard's coordinates, as
             # in training) has this sample's tokens
@@ -424,10 +440,12 @@ def complete_sgtt_bundle(bundle_dir: str | Path, conditioning: dict | None, copy
     meta, name, kwargs = read_bundle_config(out)
     if name != "SGTT":
         raise BundleError(f"{out}: holds a {name}, not an SGTT")
-    rest = {k: v for k, v in meta.items() if k not in ("format_version", "net", "vae_bundle", "text_encoder")}
+    rest = {k: v for k, v in meta.items()
+            if k not in ("format_version", "net", "vae_bundle", "text_encoder", "latent_sample")}
     write_bundle_config(out, name, kwargs, **rest,
                         vae_bundle={"path": ref, "hash": conditioning["vae_bundle_hash"]},
-                        text_encoder=conditioning.get("text_encoder"))
+                        text_encoder=conditioning.get("text_encoder"),
+                        latent_sample=conditioning.get("latent_sample", "posterior"))
     return out
 
 
@@ -437,6 +455,13 @@ class SGTTBundle:
 
     def __init__(self, path: Path, sgtt: nn.Module, vae: FrozenVAE, text_id: dict | None, config: dict):
         self.path, self.sgtt, self.vae, self.text_id, self.config = path, sgtt, vae, text_id, config
+
+    @property
+    def latent_stats(self) -> dict:
+        """What animate(latent_stats=...) needs for this SGTT ("traj" = what it was trained on)."""
+        stats = self.vae.latent_stats
+        key = "traj_mu" if self.config.get("latent_sample") == "mean" and "traj_mu" in stats else "traj"
+        return {"vertex": stats["vertex"], "traj": stats[key]}
 
     def text_encoder(self, device: str | torch.device = "cpu"):
         from amm_lightning.bundle import BundleError
