@@ -328,16 +328,15 @@ def build_dense_plan(hop: HopBands, vertex_mask: torch.Tensor, skip_far: bool = 
                         dense_band=hop.band)
 
 
-# The "auto" policy, by measured time and a memory budget (CPU, 2 threads, paper width,
-# interleaved runs on one process). One PLTA block fwd + bwd: a block-sparse score entry
-# costs 6.5-11x a dense fused-SDPA entry (N = 4096 B = 2, sparse work 0.28 of dense: dense
-# 2.9 s vs sparse 5.3 s; N = 8192 B = 1, work 0.16: 4.6 s vs 8.0 s; N = 16384 B = 1, work
-# 0.08: 24 s vs 15 s). Whole train steps (bench/vae_bench.py): N = 4096 B = 2 13.7 s dense
-# vs 30.2 s sparse, but N = 8192 B = 1 35.9 s vs 34.9 s (the per-step dense plan and its
-# (B, N, N) bias eat the gain), so dense is chosen when the sparse work exceeds
-# DENSE_WORK_RATIO of dense and the bias fits DENSE_MAX_ELEMS (2^25: N = 4096 at B = 2,
-# 128 MiB fp32); larger batches and meshes stay sparse.
-DENSE_WORK_RATIO = 0.12
+# The "auto" policy, by measured time and a memory budget. One PLTA block fwd + bwd, width
+# 256, CPU, 2 threads, interleaved runs on a quiet VM (GEMM ~300 GFLOPS): N = 4096 B = 2
+# (sparse work 0.28 of dense): sparse 0.53 s, dense 0.71 s; N = 8192 B = 1 (work 0.16):
+# sparse 0.55 s, dense 1.10 s. A block-sparse score entry costs ~2.7-3.2 dense fused-SDPA
+# entries, so dense wins once the sparse work exceeds ~0.35 of dense. (Under heavy CPU
+# contention, load 6-12 on 2 cores, the many small sparse ops suffered more and dense was
+# ~1.8x faster at both sizes: do not tune this on a loaded machine.) The (B, N, N) bias
+# must also fit DENSE_MAX_ELEMS (2^25: N = 4096 at B = 2, 128 MiB fp32).
+DENSE_WORK_RATIO = 0.35
 DENSE_MAX_ELEMS = 1 << 25
 
 

@@ -120,12 +120,11 @@ def test_auto_policy_by_measured_cost():
     (B, N, N) bias fits the memory budget; sparse for large meshes / batches."""
     from amm_lightning.models.topology import DENSE_MAX_ELEMS, DENSE_WORK_RATIO, prefers_dense
 
-    assert prefers_dense(2, 4096, int(0.28 * 2 * 4096 ** 2))  # measured 2.2x faster train step
-    assert not prefers_dense(1, 8192, int(0.156 * 8192 ** 2))  # measured parity: over the budget
-    assert prefers_dense(1, 8192, int(0.156 * 8192 ** 2), dense_max_elems=8192 ** 2)
-    assert not prefers_dense(1, 16384, int(0.084 * 16384 ** 2), dense_max_elems=1 << 40)  # sparse-cheap
-    assert not prefers_dense(4, 4096, 4 * 4096 ** 2)  # 64M-entry bias: over the budget
-    assert not prefers_dense(1, 4096, int(0.5 * DENSE_WORK_RATIO * 4096 ** 2))
+    assert not prefers_dense(2, 4096, int(0.28 * 2 * 4096 ** 2))  # measured: sparse 0.53 s vs dense 0.71 s
+    assert prefers_dense(2, 4096, int(0.5 * 2 * 4096 ** 2))
+    assert not prefers_dense(1, 8192, 8192 ** 2)  # over the memory budget whatever the work
+    assert not prefers_dense(1, 4096, int(0.9 * DENSE_WORK_RATIO * 4096 ** 2))
+    assert prefers_dense(1, 4096, int(1.1 * DENSE_WORK_RATIO * 4096 ** 2))
     assert DENSE_MAX_ELEMS == 2 * 4096 ** 2
 
 
@@ -133,4 +132,6 @@ def test_auto_plan_on_real_mesh_is_dense(real_meshes):
     m = real_meshes["CesiumMan"]
     n = len(m["v"])
     plan = plan_topology(torch.from_numpy(m["edges"]), n, 4)
-    assert plan.mode == "dense"  # its 16-hop ball is a quarter of the mesh
+    assert plan.mode == "dense"  # sparse blocks would do 0.47 of the dense work
+    r = real_meshes["robot"]  # many small parts: sparse work 0.07 of dense
+    assert plan_topology(torch.from_numpy(r["edges"]), len(r["v"]), 4).mode == "sparse"
