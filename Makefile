@@ -28,16 +28,64 @@ test: venv
 
 # real sample files (when present) + procedural clips, 16/32-frame windows, <= 4096 vertices
 $(DEMO_DATA)/.done: | venv
+	$(call say,1/6,"prepare the bundled data -> $(DEMO_DATA)")
 	$(BIN)/python -m data_prep $(wildcard $(REAL_DATA)) --synthetic $(DEMO_CLIPS) --synthetic-seed 0 \
 	  --windows 16 32 --subsets 4096 -j 2 --out $(DEMO_DATA)
 	touch $@
 
 demo-data: $(DEMO_DATA)/.done
 
-demo: venv demo-data
+# The full demo, one stage per stamp file: a re-run skips the stages that finished.
+# data -> tiny VAE (train, export, eval) -> cached latents -> tiny SGTT (train, export) -> samples
+VAE_BUNDLE  ?= exports/vae_tiny
+SGTT_BUNDLE ?= exports/sgtt_tiny
+LATENTS     ?= data/latents/demo
+SAMPLES     ?= exports/samples
+SGTT_STEPS  ?= 300
+SAMPLE_STEPS ?= 32
+DEMO_MESH   ?= $(firstword $(wildcard $(REAL_DATA)/static/alien.glb) data/demo_mesh.obj)
+DEMO_PROMPTS ?= --prompt "it jumps up and down" --prompt "it spins around"
+say = @printf '\n\033[1m[demo %s] %s\033[0m\n' $(1) $(2)
+
+$(VAE_BUNDLE)/.done: $(DEMO_DATA)/.done
+	$(call say,2/6,"train the tiny VAE ($(DEMO_STEPS) steps) and export $(VAE_BUNDLE)")
 	$(BIN)/python -m amm_lightning.train +experiment=vae_tiny trainer.max_steps=$(DEMO_STEPS) export=true
-	$(BIN)/python -m amm_lightning.evaluate --bundle exports/vae_tiny --shards $(DEMO_DATA)/DM_4096v_16f_test \
-	  --json exports/vae_tiny/eval_DM_4096v_16f_test.json --write-glb exports/vae_tiny/glb --num-glb 2
+	touch $@
+
+$(VAE_BUNDLE)/eval_DM_4096v_16f_test.json: $(VAE_BUNDLE)/.done
+	$(call say,3/6,"evaluate the VAE on the test split (AVE next to the static baseline) + GLBs + previews")
+	$(BIN)/python -m amm_lightning.evaluate --bundle $(VAE_BUNDLE) --shards $(DEMO_DATA)/DM_4096v_16f_test \
+	  --json $@.tmp --write-glb $(VAE_BUNDLE)/glb --num-glb 2 --preview && mv $@.tmp $@
+
+$(LATENTS)/.done: $(VAE_BUNDLE)/.done
+	$(call say,4/6,"encode the demo shards once with the frozen VAE -> $(LATENTS)")
+	$(BIN)/python -m amm_lightning.encode_latents --bundle $(VAE_BUNDLE) --data-dir $(DEMO_DATA) \
+	  --shards DM_4096v_16f_train DM_4096v_16f_val DM_4096v_16f_test --text-encoder minilm --out $(LATENTS)
+	touch $@
+
+$(SGTT_BUNDLE)/.done: $(LATENTS)/.done
+	$(call say,5/6,"train the tiny SGTT on the cached latents ($(SGTT_STEPS) steps) and export $(SGTT_BUNDLE)")
+	$(BIN)/python -m amm_lightning.train +experiment=sgtt_tiny data=latents_demo trainer.max_steps=$(SGTT_STEPS) export=true
+	touch $@
+
+data/demo_mesh.obj: | venv
+	$(BIN)/python -c "import trimesh; trimesh.creation.icosphere(subdivisions=3).export('$@')"
+
+$(SAMPLES)/.done: $(SGTT_BUNDLE)/.done $(DEMO_MESH)
+	$(call say,6/6,"animate $(DEMO_MESH) with two prompts -> GLB + GIF preview + metrics")
+	$(BIN)/python -m amm_lightning.sample --bundle $(SGTT_BUNDLE) --mesh $(DEMO_MESH) $(DEMO_PROMPTS) \
+	  --frames 32 --steps $(SAMPLE_STEPS) --seed 0 --out $(SAMPLES)/demo.glb --preview $(SAMPLES)/demo.gif
+	touch $@
+
+demo: venv demo-data $(VAE_BUNDLE)/eval_DM_4096v_16f_test.json $(SAMPLES)/.done
+	@printf '\n\033[1mdemo finished\033[0m\n'
+	@echo "  shards:          $(DEMO_DATA)/DM_4096v_*  (manifest.json per subset)"
+	@echo "  VAE bundle:      $(VAE_BUNDLE)  (eval: $(VAE_BUNDLE)/eval_DM_4096v_16f_test.json, GLBs + GIFs: $(VAE_BUNDLE)/glb)"
+	@$(BIN)/python -c "import json;m=json.load(open('$(VAE_BUNDLE)/eval_DM_4096v_16f_test.json'))['metrics'];print(f\"  VAE test AVE:    {m['ave']:.4f}  (static rest-pose baseline {m['static_ave']:.4f}, ratio {m['ave']/m['static_ave']:.2f})\")"
+	@echo "  latents:         $(LATENTS)"
+	@echo "  SGTT bundle:     $(SGTT_BUNDLE)"
+	@echo "  animations:      $(SAMPLES)/  (*.glb, *.gif previews, *_sheet.png, *_metrics.json)"
+	@echo "  re-run 'make demo' to redo nothing; 'make clean-demo' to start over"
 
 clean-demo:
-	rm -rf $(DEMO_DATA) runs/vae_tiny exports/vae_tiny
+	rm -rf $(DEMO_DATA) $(LATENTS) runs/vae_tiny runs/sgtt_tiny $(VAE_BUNDLE) $(SGTT_BUNDLE) $(SAMPLES) data/demo_mesh.obj
