@@ -181,6 +181,7 @@ def run_learning_check(tmp_path, vae_steps: int = VAE_STEPS, sgtt_steps: int = S
     return rows, {"rec": rec, "static": static, "final_loss": final_loss}
 
 
+@pytest.mark.slow
 def test_generated_motion_follows_its_word(tmp_path):
     rows, info = run_learning_check(tmp_path)
     assert info["rec"] < 0.5 * info["static"], "the VAE did not learn to reconstruct the motions"
