@@ -15,6 +15,15 @@ Ablation switches (paper Tab. ablation_hybrid / plta / chunk / normal_pe):
     l_hop=0..5, gamma=0.3/0.5/0.7/1.0, gamma_learnable=True ........ Tab. plta
     normal_mode="enc2" | "enc1" | "enc3" | "none" ................... (c) V_nor
     tdgw=True | False ............................................. (d) TDGW
+
+Where the implementation adds to the paper, a switch gives the paper's form (defaults:
+what learned best, the additions on):
+    plta_mlp ............ MLP after each PLTA attention (paper: attention + residual only)
+    dec_cross_residual .. residual around the decoder's final cross-attention
+    kl_head_norm / v0_latent_norm / out_head_norm .. LayerNorm before the KL head (mu,
+                          logvar), the vertex-latent head and the output head
+    fps_count | min_tokens + fps_ratio .. token-count rule: a fixed count, or
+                          min(N, max(min_tokens, ratio N)) (paper: "1/8 of N"; min_tokens=0)
 """
 
 from __future__ import annotations
@@ -97,6 +106,11 @@ class DyMeshVAEFlex(nn.Module):
         normal_mode: str = "enc2",
         neighbourhood: str = "plta",
         plta_layers: int = 2,
+        plta_mlp: bool = True,
+        dec_cross_residual: bool = True,
+        kl_head_norm: bool = True,
+        v0_latent_norm: bool = True,
+        out_head_norm: bool = True,
         l_hop: int = 4,
         gamma: float = 0.5,
         gamma_learnable: bool = False,
@@ -122,6 +136,8 @@ class DyMeshVAEFlex(nn.Module):
                 size[k] = v
         if chunking not in ("chunk", "holistic"):
             raise ValueError(f"chunking must be 'chunk' or 'holistic', got {chunking!r}")
+        if not gamma > 0:
+            raise ValueError(f"gamma must be > 0 (band weight gamma^l), got {gamma!r}")
         if neighbourhood not in ("plta", "one_ring", "none"):
             raise ValueError(f"neighbourhood must be 'plta', 'one_ring' or 'none', got {neighbourhood!r}")
         for k in ("width", "num_heads", "plta_heads", "dec_blocks"):
@@ -156,23 +172,25 @@ class DyMeshVAEFlex(nn.Module):
         n_plta = plta_layers if neighbourhood != "none" else 0
         self.plta = nn.ModuleList([
             PLTABlock(C, size["mlp_ratio"], num_heads=size["plta_heads"], l_hop=self.l_hop, gamma=gamma,
-                      gamma_learnable=gamma_learnable, neighbourhood=neighbourhood, eps=eps)
+                      gamma_learnable=gamma_learnable, neighbourhood=neighbourhood, eps=eps, mlp=plta_mlp)
             for _ in range(n_plta)])
         self.sync_enc = SyncCrossAttention(C, size["num_heads"], size["mlp_ratio"], attn_max_elems)
-        self.v0_norm, self.traj_norm = nn.LayerNorm(C), nn.LayerNorm(C)
+        norm_or_id = lambda on: nn.LayerNorm(C) if on else nn.Identity()  # noqa: E731
+        self.v0_norm, self.traj_norm = norm_or_id(v0_latent_norm), norm_or_id(kl_head_norm)
         self.to_v0_latent = nn.Linear(C, latent_dim)
         self.to_moments = nn.Linear(C, 2 * latent_dim)
         # ---- decoder ----
         self.from_v0_latent, self.from_z = nn.Linear(latent_dim, C), nn.Linear(latent_dim, C)
         self.dec = nn.ModuleList([SyncSelfBlock(C, size["num_heads"], size["mlp_ratio"], attn_max_elems)
                                   for _ in range(size["dec_blocks"])])
-        self.dec_cross = SyncDecodeCross(C, size["num_heads"], attn_max_elems)
-        self.head_norm = nn.LayerNorm(C)
+        self.dec_cross = SyncDecodeCross(C, size["num_heads"], attn_max_elems, residual=dec_cross_residual)
+        self.head_norm = norm_or_id(out_head_norm)
         self.head = nn.Linear(C, self.L_C * 3)  # 24 x 3 offsets per chunk and vertex
         self.config = dict(preset=preset, **size, latent_dim=latent_dim, chunking=chunking, tdgw=tdgw,
                            normal_mode=normal_mode, neighbourhood=neighbourhood, l_hop=l_hop, gamma=gamma,
                            gamma_learnable=gamma_learnable, fps_ratio=fps_ratio, fps_count=fps_count,
-                           min_tokens=self.min_tokens)
+                           min_tokens=self.min_tokens, plta_mlp=plta_mlp, dec_cross_residual=dec_cross_residual,
+                           kl_head_norm=kl_head_norm, v0_latent_norm=v0_latent_norm, out_head_norm=out_head_norm)
         self.initialize_weights()
 
     def zero_init_layers(self) -> list[nn.Linear]:
@@ -187,7 +205,7 @@ class DyMeshVAEFlex(nn.Module):
         if self.zero_init == "head":
             return layers
         for blk in self.plta:
-            layers += [blk.attn.proj, blk.mlp.fc2]
+            layers += [blk.attn.proj] + ([blk.mlp.fc2] if blk.mlp is not None else [])
         se = self.sync_enc
         layers += [se.proj, se.proj_t, se.mlp.fc2, se.mlp_t.fc2]
         for blk in self.dec:
@@ -322,7 +340,8 @@ class DyMeshVAEFlex(nn.Module):
         for blk in self.dec:
             x, t = self._ckpt(blk, x, t, shape.token_mask, part="dec")
         o = self._ckpt(self.dec_cross, shape.v0_feat, x, t, shape.token_mask)  # (B, K, N, C)
-        out = norm_linear(self.head_norm, self.head, o).view(B, K, N, self.L_C, 3).permute(0, 1, 3, 2, 4)  # (B, K, L_C, N, 3)
+        h = self.head(o) if isinstance(self.head_norm, nn.Identity) else norm_linear(self.head_norm, self.head, o)
+        out = h.view(B, K, N, self.L_C, 3).permute(0, 1, 3, 2, 4)  # (B, K, L_C, N, 3)
         if self.chunking == "holistic":
             traj = blend_holistic(out, num_frames)
         else:

@@ -132,18 +132,35 @@ class PLTAAttention(nn.Module):
         self.proj = nn.Linear(width, width)
         self.gamma_learnable = gamma_learnable
         if gamma_learnable:
-            self.band_weight = nn.Parameter(torch.ones(l_hop + 1))  # paper: initialised to ones
+            # w_l = exp(theta_l): positive, and d log(w_l + eps) / d theta_l stays ~1, so no
+            # band can die (a clamp at 0 gives a weight driven negative zero gradient for good)
+            self.band_log_weight = nn.Parameter(torch.zeros(l_hop + 1))  # paper: w initialised to ones
         else:
             self.register_buffer("band_weight", gamma ** torch.arange(l_hop + 1, dtype=torch.float32),
                                  persistent=False)
 
+    def band_weights(self) -> torch.Tensor:
+        """(L_hop + 1,) w_l: gamma^l, or exp(theta_l) when learnable."""
+        return self.band_log_weight.exp() if self.gamma_learnable else self.band_weight
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # checkpoints from before the exp parameterisation hold the weights themselves
+        old, new = prefix + "band_weight", prefix + "band_log_weight"
+        if self.gamma_learnable and old in state_dict and new not in state_dict:
+            state_dict[new] = state_dict.pop(old).clamp(min=self.eps).log()
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
     def bias_table(self) -> torch.Tensor:
         """(L_hop + 3,) float: log(w_l + eps) for bands, log(eps) far, -inf forbidden."""
         if self.neighbourhood == "one_ring":
-            inside = torch.zeros(self.l_hop + 1, device=self.band_weight.device)
+            inside = torch.zeros(self.l_hop + 1, device=self.qkv.weight.device)
             far = torch.tensor([-math.inf], device=inside.device)
+        elif self.gamma_learnable:  # log(exp(theta) + eps), stable for any theta
+            inside = torch.logaddexp(self.band_log_weight, torch.tensor(math.log(self.eps),
+                                                                        device=self.band_log_weight.device))
+            far = torch.tensor([math.log(self.eps)], device=inside.device)
         else:
-            inside = torch.log(self.band_weight.clamp(min=0) + self.eps)
+            inside = torch.log(self.band_weight + self.eps)
             far = torch.tensor([math.log(self.eps)], device=inside.device)
         return torch.cat([inside, far, torch.tensor([-math.inf], device=inside.device)])
 
@@ -169,14 +186,18 @@ class PLTAAttention(nn.Module):
 
 
 class PLTABlock(nn.Module):
-    """PLTA attention + residual, then a pre-norm MLP + residual."""
+    """PLTA attention + residual, then (``mlp=True``, default) a pre-norm MLP + residual.
+    ``mlp=False`` is the paper's equation as written: attention + residual only."""
 
-    def __init__(self, width: int, mlp_ratio: float = 4.0, **attn_kw):
+    def __init__(self, width: int, mlp_ratio: float = 4.0, mlp: bool = True, **attn_kw):
         super().__init__()
         self.attn = PLTAAttention(width, **attn_kw)
-        self.norm2 = nn.LayerNorm(width)
-        self.mlp = MLP(width, mlp_ratio)
+        if mlp:
+            self.norm2 = nn.LayerNorm(width)
+            self.mlp = MLP(width, mlp_ratio)
+        else:
+            self.norm2 = self.mlp = None
 
     def forward(self, x: torch.Tensor, plan: TopologyPlan) -> torch.Tensor:
         x = self.attn(x, plan)  # (B, N, C)
-        return x + self.mlp(x, self.norm2)
+        return x if self.mlp is None else x + self.mlp(x, self.norm2)

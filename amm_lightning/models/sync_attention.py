@@ -95,11 +95,12 @@ class SyncSelfBlock(nn.Module):
 
 class SyncDecodeCross(nn.Module):
     """Final cross-attention: queries = all N encoder vertex features, keys = vertex
-    tokens, values = each chunk's trajectory tokens; residual = the query features."""
+    tokens, values = each chunk's trajectory tokens; residual = the query features
+    (``residual=False``: the attention output alone)."""
 
-    def __init__(self, width: int, num_heads: int = 8, max_elems: int = 1 << 26):
+    def __init__(self, width: int, num_heads: int = 8, max_elems: int = 1 << 26, residual: bool = True):
         super().__init__()
-        self.heads, self.max_elems = num_heads, max_elems
+        self.heads, self.max_elems, self.residual = num_heads, max_elems, residual
         self.norm_q, self.norm_k, self.norm_t = nn.LayerNorm(width), nn.LayerNorm(width), nn.LayerNorm(width)
         self.q, self.k, self.v_t = nn.Linear(width, width), nn.Linear(width, width), nn.Linear(width, width)
         self.proj_t = nn.Linear(width, width)
@@ -108,4 +109,5 @@ class SyncDecodeCross(nn.Module):
         # vert (B, N, C) queries, x (B, n, C) keys, t (B, K, n, C) values -> (B, K, N, C)
         _, o_t = _sync_sdpa(norm_linear(self.norm_q, self.q, vert), norm_linear(self.norm_k, self.k, x), None,
                             norm_linear(self.norm_t, self.v_t, t), self.heads, token_mask, self.max_elems)
-        return vert.unsqueeze(1) + self.proj_t(o_t)
+        o = self.proj_t(o_t)  # (B, K, N, C)
+        return vert.unsqueeze(1) + o if self.residual else o

@@ -174,10 +174,13 @@ def test_one_ring_mode_is_hard_mask(real_meshes):
 def test_learnable_gamma_gets_gradient(cesium_setup, mode):
     batch, x, hb = cesium_setup
     layer = PLTAAttention(32, l_hop=4, gamma_learnable=True)
-    assert torch.equal(layer.band_weight.detach(), torch.ones(5))  # paper: initialised to ones
+    assert torch.equal(layer.band_weights().detach(), torch.ones(5))  # paper: initialised to ones
+    with torch.no_grad():  # a band pushed far down (a clamped weight would sit at 0 with zero grad)
+        layer.band_log_weight[2] = -30.0
     layer(x, build_plan(hb, batch["vertex_mask"], mode)).square().sum().backward()
-    g = layer.band_weight.grad
-    assert g is not None and torch.isfinite(g).all() and g.abs().sum() > 0
+    g = layer.band_log_weight.grad
+    assert g is not None and torch.isfinite(g).all() and (g != 0).all()
+    assert layer.band_weights()[2] > 0
 
 
 @pytest.mark.parametrize("learnable", [False, True])
@@ -191,7 +194,7 @@ def test_sparse_gradients_match_dense(real_meshes, learnable):
     blk = PLTABlock(16, 2.0, num_heads=2, l_hop=4, gamma=0.5, gamma_learnable=learnable).double()
     if learnable:
         with torch.no_grad():
-            blk.attn.band_weight.copy_(torch.tensor([1.0, 0.6, 0.4, 0.3, 0.2]))
+            blk.attn.band_log_weight.copy_(torch.tensor([1.0, 0.6, 0.4, 0.3, 0.2]).log())
     x0 = torch.randn(B, N, 16, dtype=torch.float64)
     m = batch["vertex_mask"]
     w = torch.randn(B, N, 16, dtype=torch.float64) * m[..., None]

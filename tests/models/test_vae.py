@@ -305,3 +305,84 @@ def test_width_heads_mismatch_is_a_build_error(kw, msg):
     """Issue 10: caught when the network is built, naming the keywords (not deep in a view)."""
     with pytest.raises(ValueError, match=msg):
         DyMeshVAEFlex(**kw)
+
+
+def _paired(switch: dict, seed: int = 0):
+    """Default net and the switched one with the default's weights (where names match)."""
+    torch.manual_seed(seed)
+    ref = randomize_zero_init(DyMeshVAEFlex("tiny")).eval()
+    net = DyMeshVAEFlex("tiny", **switch).eval()
+    missing, unexpected = net.load_state_dict(ref.state_dict(), strict=False)
+    assert not missing  # the switch only ever removes parts
+    return ref, net, set(unexpected)
+
+
+def _capture(module, store, key, what="input"):
+    def hook(mod, args, out):
+        store[key] = (args[0] if what == "input" else out).detach().clone()
+    return module.register_forward_hook(hook)
+
+
+def test_switch_plta_mlp(mixed_batch):
+    """plta_mlp=False removes exactly the PLTA blocks' MLPs (paper: attention + residual)."""
+    ref, net, removed = _paired(dict(plta_mlp=False))
+    assert removed == {k for k in ref.state_dict() if k.startswith("plta.") and (".mlp." in k or ".norm2." in k)}
+    assert removed and all(b.mlp is None for b in net.plta)
+    with torch.no_grad():
+        assert (run(ref, mixed_batch, sample_posterior=False).traj_rec
+                - run(net, mixed_batch, sample_posterior=False).traj_rec).abs().max() > 1e-6
+        for blk in ref.plta:  # an MLP that adds nothing == no MLP
+            blk.mlp.fc2.weight.zero_()
+            blk.mlp.fc2.bias.zero_()
+        a, b = run(ref, mixed_batch, sample_posterior=False), run(net, mixed_batch, sample_posterior=False)
+    assert torch.allclose(a.traj_rec, b.traj_rec, atol=1e-6) and torch.allclose(a.mu, b.mu, atol=1e-6)
+
+
+def test_switch_dec_cross_residual(mixed_batch):
+    """dec_cross_residual=False drops exactly the query-feature residual of the final cross-attention."""
+    ref, net, removed = _paired(dict(dec_cross_residual=False))
+    assert not removed
+    got = {}
+    hooks = [_capture(ref.dec_cross, got, "ref", "output"), _capture(net.dec_cross, got, "net", "output"),
+             ref.dec_cross.register_forward_hook(lambda m, args, out: got.__setitem__("vert", args[0].detach()))]
+    with torch.no_grad():
+        a, b = run(ref, mixed_batch, sample_posterior=False), run(net, mixed_batch, sample_posterior=False)
+    for h in hooks:
+        h.remove()
+    assert torch.allclose(got["ref"] - got["net"], got["vert"].unsqueeze(1).expand_as(got["ref"]), atol=1e-5)
+    assert torch.equal(a.mu, b.mu) and not torch.allclose(a.traj_rec, b.traj_rec)
+
+
+@pytest.mark.parametrize("switch, norm, head, same, differs", [
+    ("kl_head_norm", "traj_norm", "to_moments", "v0_latent", "mu"),
+    ("v0_latent_norm", "v0_norm", "to_v0_latent", "mu", "v0_latent"),
+    ("out_head_norm", "head_norm", "head", "mu", "traj_rec"),
+])
+def test_switch_head_norms(mixed_batch, switch, norm, head, same, differs):
+    """Each LayerNorm switch removes exactly that norm: its head then sees the norm's input."""
+    ref, net, removed = _paired({switch: False})
+    assert removed == {f"{norm}.weight", f"{norm}.bias"}
+    assert isinstance(getattr(net, norm), torch.nn.Identity)
+    got = {}
+    hooks = [_capture(getattr(ref, norm), got, "norm_in"), _capture(getattr(net, head), got, "head_in")]
+    with torch.no_grad():
+        a, b = run(ref, mixed_batch, sample_posterior=False), run(net, mixed_batch, sample_posterior=False)
+    for h in hooks:
+        h.remove()
+    assert torch.allclose(got["norm_in"], got["head_in"], atol=1e-6)
+    assert torch.allclose(getattr(a, same), getattr(b, same), atol=1e-6)
+    assert not torch.allclose(getattr(a, differs), getattr(b, differs), atol=1e-4)
+
+
+def test_learnable_gamma_loads_old_weights():
+    """Checkpoints that stored the band weights themselves load into exp(theta)."""
+    net = DyMeshVAEFlex("tiny", gamma_learnable=True)
+    sd = net.state_dict()
+    w = torch.tensor([1.0, 0.6, 0.4, 0.3, 0.2])
+    for k in [k for k in sd if k.endswith("band_log_weight")]:
+        sd[k[:-len("band_log_weight")] + "band_weight"] = w
+        del sd[k]
+    net.load_state_dict(sd)
+    assert all(torch.allclose(b.attn.band_weights(), w) for b in net.plta)
+    with pytest.raises(ValueError, match="gamma must be > 0"):
+        DyMeshVAEFlex("tiny", gamma=-0.5)
