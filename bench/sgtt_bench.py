@@ -30,25 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from amm_lightning.flow import (cfg_dropout, flow_loss, guided_velocity, interpolate, sample_noise,
                                 sample_ode, sample_timesteps, velocity_target)
 from amm_lightning.models.sgtt import SGTT
-
-
-def peak_rss_mb() -> float:
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmHWM:"):
-            return int(line.split()[1]) / 1024.0
-    import resource
-
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
-
-def gemm_gflops() -> float:
-    """Calibration: fp32 2048^3 GEMM rate at the bench's thread count (the CPUs may be shared)."""
-    a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
-    a @ b
-    t0 = time.perf_counter()
-    for _ in range(5):
-        a @ b
-    return 5 * 2 * 2048 ** 3 / (time.perf_counter() - t0) / 1e9
+from bench_utils import gemm_gflops, peak_rss_mb  # noqa: E402  (bench/ is on sys.path)
 
 
 def build(preset: str, text_dim: int, **kw) -> SGTT:
@@ -148,7 +130,7 @@ def main() -> None:
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, fp32 GEMM {gemm_gflops():.0f} GFLOP/s",
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, fp32 GEMM {gemm_gflops(5):.0f} GFLOP/s",
           flush=True)
     if args.part in ("all", "train"):
         bench_train(args.train_preset, args.batch, args.tokens, args.train_frames, args.train_steps,

@@ -29,25 +29,7 @@ from amm_lightning.models.dymesh_vae import DyMeshVAEFlex
 from amm_lightning.models.topology import TOPOLOGY_CACHE
 from amm_lightning.models.hop_bands import hop_bands
 from amm_lightning.utils.cpu_memory import set_mmap_threshold
-
-
-def peak_rss_mb() -> float:
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmHWM:"):
-            return int(line.split()[1]) / 1024.0
-    import resource
-
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
-
-def gemm_gflops() -> float:
-    """Calibration: fp32 2048^3 GEMM rate at the bench's thread count."""
-    a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
-    a @ b
-    t0 = time.perf_counter()
-    for _ in range(10):
-        a @ b
-    return 10 * 2 * 2048 ** 3 / (time.perf_counter() - t0) / 1e9
+from bench_utils import gemm_gflops, peak_rss_mb  # noqa: E402  (bench/ is on sys.path)
 
 
 def grid_mesh(n: int):

@@ -1,0 +1,31 @@
+"""Helpers shared by the bench scripts (importable because a script's own folder is on sys.path)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import torch
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process in MB (VmHWM; ru_maxrss where /proc is absent)."""
+    status = Path("/proc/self/status")
+    if status.exists():
+        for line in status.read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def gemm_gflops(reps: int = 10) -> float:
+    """Calibration printed next to timings: the fp32 2048^3 GEMM rate at the current thread
+    count (the VM's CPUs may be shared, so figures are only comparable at similar rates)."""
+    a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
+    a @ b
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        a @ b
+    return reps * 2 * 2048 ** 3 / (time.perf_counter() - t0) / 1e9
