@@ -98,14 +98,16 @@ def _check_switches_reached_net(net, switches: dict) -> None:
             assert attn.neighbourhood == nb
             l_hop = 0 if nb == "one_ring" else switches["l_hop"]
             assert attn.l_hop == l_hop
+            params, buffers = dict(attn.named_parameters()), dict(attn.named_buffers())
             if switches["gamma_learnable"]:  # w_l = exp(theta_l), a trained parameter
-                theta = dict(attn.named_parameters())["band_log_weight"]
+                assert "band_log_weight" in params and "band_weight" not in buffers
+                theta = params["band_log_weight"]
                 assert theta.shape == (l_hop + 1,) and theta.requires_grad
-                assert "band_weight" not in dict(attn.named_buffers())
             else:  # fixed w_l = gamma^l, a buffer
-                assert "band_log_weight" not in dict(attn.named_parameters())
+                assert "band_weight" in buffers and "band_log_weight" not in params
                 expected = switches["gamma"] ** torch.arange(l_hop + 1, dtype=torch.float32)
-                torch.testing.assert_close(attn.band_weight.float().cpu(), expected)
+                assert buffers["band_weight"].shape == expected.shape
+                assert torch.allclose(buffers["band_weight"].float().cpu(), expected)
     # (c) V_nor: normals before the PE (enc1: 6 input channels), fused before (enc2) or after
     # (enc3) the neighbourhood layers, or none
     emb = net.vertex_embed
@@ -137,3 +139,17 @@ def test_row_runs_fast_dev_run(model, data_root, tmp_path):
         assert key in metrics, (key, sorted(metrics))
         assert torch.isfinite(metrics[key]), (key, metrics[key])
     assert all(torch.isfinite(p).all() for p in module.net.parameters())  # the step wrote finite weights
+
+
+def test_switch_check_tells_every_pair_of_rows_apart():
+    """The structural check above can fail: a network built with any other row's switches
+    is refused (each row passes only with its own)."""
+    from amm_lightning.models.dymesh_vae import DyMeshVAEFlex
+
+    nets = {m: DyMeshVAEFlex(preset="tiny", width=16, dec_blocks=1, latent_dim=8, **MODELS[m]) for m in ROW_MODELS}
+    for model, net in nets.items():
+        _check_switches_reached_net(net, MODELS[model])
+        for other in ROW_MODELS:
+            if other != model:
+                with pytest.raises(AssertionError):
+                    _check_switches_reached_net(net, MODELS[other])
