@@ -43,13 +43,21 @@ LATENTS     ?= data/latents/demo
 SAMPLES     ?= exports/samples
 SGTT_STEPS  ?= 300
 SAMPLE_STEPS ?= 32
-DEMO_MESH   ?= $(firstword $(wildcard $(REAL_DATA)/static/alien.glb) data/demo_mesh.obj)
 DEMO_PROMPTS ?= --prompt "it jumps up and down" --prompt "it spins around"
+# the icosphere written when the bundled static mesh is absent
+DEMO_MESH_FALLBACK ?= data/demo_mesh.obj
+DEMO_MESH   ?= $(firstword $(wildcard $(REAL_DATA)/static/alien.glb) $(DEMO_MESH_FALLBACK))
+# extra Hydra overrides for the two training stages (tests: e.g. trainer.limit_val_batches=0)
+VAE_ARGS    ?=
+SGTT_ARGS   ?=
+# a bundle is exported to paths.export_dir/task_name: both derived from the bundle variable
+bundle_args = paths.export_dir=$(patsubst %/,%,$(dir $(1))) task_name=$(notdir $(1))
 say = @printf '\n\033[1m[demo %s] %s\033[0m\n' $(1) $(2)
 
 $(VAE_BUNDLE)/.done: $(DEMO_DATA)/.done
 	$(call say,2/6,"train the tiny VAE ($(DEMO_STEPS) steps) and export $(VAE_BUNDLE)")
-	$(BIN)/python -m amm_lightning.train +experiment=vae_tiny trainer.max_steps=$(DEMO_STEPS) export=true
+	$(BIN)/python -m amm_lightning.train +experiment=vae_tiny trainer.max_steps=$(DEMO_STEPS) export=true \
+	  data.data_dir=$(DEMO_DATA) $(call bundle_args,$(VAE_BUNDLE)) $(VAE_ARGS)
 	touch $@
 
 $(VAE_BUNDLE)/eval_DM_4096v_16f_test.json: $(VAE_BUNDLE)/.done
@@ -65,10 +73,12 @@ $(LATENTS)/.done: $(VAE_BUNDLE)/.done
 
 $(SGTT_BUNDLE)/.done: $(LATENTS)/.done
 	$(call say,5/6,"train the tiny SGTT on the cached latents ($(SGTT_STEPS) steps) and export $(SGTT_BUNDLE)")
-	$(BIN)/python -m amm_lightning.train +experiment=sgtt_tiny data=latents_demo trainer.max_steps=$(SGTT_STEPS) export=true
+	$(BIN)/python -m amm_lightning.train +experiment=sgtt_tiny data=latents_demo trainer.max_steps=$(SGTT_STEPS) export=true \
+	  data.data_dir=$(LATENTS) model.vae_bundle=$(VAE_BUNDLE) $(call bundle_args,$(SGTT_BUNDLE)) $(SGTT_ARGS)
 	touch $@
 
-data/demo_mesh.obj: | venv
+$(DEMO_MESH_FALLBACK): | venv
+	@mkdir -p $(@D)
 	$(BIN)/python -c "import trimesh; trimesh.creation.icosphere(subdivisions=3).export('$@')"
 
 $(SAMPLES)/.done: $(SGTT_BUNDLE)/.done $(DEMO_MESH)
@@ -88,4 +98,4 @@ demo: venv demo-data $(VAE_BUNDLE)/eval_DM_4096v_16f_test.json $(SAMPLES)/.done
 	@echo "  re-run 'make demo' to redo nothing; 'make clean-demo' to start over"
 
 clean-demo:
-	rm -rf $(DEMO_DATA) $(LATENTS) runs/vae_tiny runs/sgtt_tiny $(VAE_BUNDLE) $(SGTT_BUNDLE) $(SAMPLES) data/demo_mesh.obj
+	rm -rf $(DEMO_DATA) $(LATENTS) runs/vae_tiny runs/sgtt_tiny $(VAE_BUNDLE) $(SGTT_BUNDLE) $(SAMPLES) $(DEMO_MESH_FALLBACK)
