@@ -25,6 +25,8 @@ import numpy as np
 import pytest
 import torch
 
+# module level on purpose: pytest's sys.modules['conftest'] is this folder's only while collecting it
+from conftest import export_vae_bundle, tiny_vae_kwargs
 from data_prep.synthetic import CAPTIONS, OBJECT_NAMES, animate as synth_motion, make_shape
 
 WORDS = ("jump", "spin")
@@ -77,7 +79,6 @@ def _training_batches(rng: np.random.Generator, copies: int = 4):
 def _train_vae(batches, steps: int):
     from amm_lightning.models.dymesh_vae import DyMeshVAEFlex
     from amm_lightning.modules.losses import reconstruction_loss
-    from conftest import tiny_vae_kwargs
 
     masked_mse = functools.partial(reconstruction_loss, kind="mse")
 
@@ -124,7 +125,6 @@ def run_learning_check(tmp_path, vae_steps: int = VAE_STEPS, sgtt_steps: int = S
     from amm_lightning.models.sgtt import SGTT
     from amm_lightning.modules.optim import warmup_cosine
     from amm_lightning.modules.sgtt_module import SGTTLitModule
-    from conftest import export_vae_bundle
 
     t0 = time.time()
     rng = np.random.default_rng(0)

@@ -1,0 +1,72 @@
+"""amm_lightning's import graph has no cycle (module-level imports: the ones that decide
+import order; a lazy import inside a function is how a module reaches a later stage on demand,
+e.g. the CLI of an earlier stage), and the one-way data flow holds: data_prep never imports
+amm_lightning, and nothing under amm_lightning/models or amm_lightning/flow imports Lightning."""
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _modules(package: str) -> dict[str, Path]:
+    out = {}
+    for p in sorted((ROOT / package).rglob("*.py")):
+        parts = p.relative_to(ROOT).with_suffix("").parts
+        out[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = p
+    return out
+
+
+MODULES = _modules("amm_lightning")
+
+
+def _imports(name: str, path: Path, top_level_only: bool) -> set[str]:
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    tree = ast.parse(path.read_text())
+    nodes = tree.body if top_level_only else list(ast.walk(tree))
+    found = set()
+    for node in nodes:
+        if isinstance(node, ast.Import):
+            targets = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                anchor = package.rsplit(".", node.level - 1)[0] if node.level > 1 else package
+                base = f"{anchor}.{base}" if base else anchor
+            targets = [f"{base}.{a.name}" if f"{base}.{a.name}" in MODULES else base for a in node.names]
+        else:
+            continue
+        found |= {t for t in targets if t != name}
+    return found
+
+
+def test_no_module_level_import_cycle():
+    graph = {n: {t for t in _imports(n, p, True) if t in MODULES} for n, p in MODULES.items()}
+    assert graph["amm_lightning.train"]  # the parser sees imports at all
+    state: dict[str, int] = {}
+
+    def visit(node, path):
+        state[node] = 1
+        for nxt in sorted(graph[node]):
+            if state.get(nxt) == 1:
+                pytest.fail("import cycle: " + " -> ".join(path[path.index(nxt):] + [nxt]))
+            if nxt not in state:
+                visit(nxt, path + [nxt])
+        state[node] = 2
+
+    for n in sorted(graph):
+        if n not in state:
+            visit(n, [n])
+
+
+def test_one_way_data_flow():
+    for name, path in _modules("data_prep").items():
+        bad = {t for t in _imports(name, path, False) if t.split(".")[0] == "amm_lightning"}
+        assert not bad, f"{name} imports {bad}: data_prep is upstream of amm_lightning"
+    for name, path in MODULES.items():
+        if name.startswith(("amm_lightning.models", "amm_lightning.flow")):
+            bad = {t for t in _imports(name, path, False)
+                   if t.split(".")[0] in ("lightning", "pytorch_lightning") or t.startswith("amm_lightning.modules")}
+            assert not bad, f"{name} imports {bad}: networks and the flow stay plain torch"
