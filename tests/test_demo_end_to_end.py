@@ -35,12 +35,12 @@ def demo_vars(tmp: Path) -> dict[str, str]:
         "SGTT_BUNDLE": str(tmp / "exports" / "sgtt_tiny"),
         "SAMPLES": str(tmp / "exports" / "samples"),
         "DEMO_MESH_FALLBACK": str(tmp / "demo_mesh.obj"),
-        "DEMO_CLIPS": "6",
+        "DEMO_CLIPS": "3",  # one clip per split (data_prep keeps val and test non-empty)
         "DEMO_STEPS": "2",
         "SGTT_STEPS": "2",
         "SAMPLE_STEPS": "2",
         # no validation pass in the 2-step runs (the eval stage measures the VAE)
-        "VAE_ARGS": "trainer.limit_val_batches=0",
+        "VAE_ARGS": "trainer.limit_val_batches=0 data.batch_size=2",
         "SGTT_ARGS": "trainer.limit_val_batches=0",
     }
 
