@@ -9,7 +9,7 @@ TORCH  ?= torch==2.13.0
 CONSTRAINTS ?= -c constraints.txt
 REAL_DATA ?= ../shared/data/real
 DEMO_DATA ?= data/demo
-DEMO_STEPS ?= 300
+DEMO_STEPS ?= 800
 DEMO_CLIPS ?= 120
 
 .PHONY: venv test demo demo-data clean-demo
