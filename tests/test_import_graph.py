@@ -1,7 +1,8 @@
-"""amm_lightning's import graph has no cycle (module-level imports: the ones that decide
-import order; a lazy import inside a function is how a module reaches a later stage on demand,
-e.g. the CLI of an earlier stage), and the one-way data flow holds: data_prep never imports
-amm_lightning, and nothing under amm_lightning/models or amm_lightning/flow imports Lightning."""
+"""The import graphs have no cycle: data_prep counting every import (a lazy import still ties two
+modules together), amm_lightning counting module-level imports (the ones that decide import
+order; a lazy import inside a function is how a module reaches a later stage on demand). The
+one-way data flow holds: data_prep never imports amm_lightning, and nothing under
+amm_lightning/models or amm_lightning/flow imports Lightning."""
 
 import ast
 from pathlib import Path
@@ -20,9 +21,10 @@ def _modules(package: str) -> dict[str, Path]:
 
 
 MODULES = _modules("amm_lightning")
+PREP_MODULES = _modules("data_prep")
 
 
-def _imports(name: str, path: Path, top_level_only: bool) -> set[str]:
+def _imports(name: str, path: Path, top_level_only: bool, modules: dict[str, Path] = MODULES) -> set[str]:
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
     tree = ast.parse(path.read_text())
     nodes = tree.body if top_level_only else list(ast.walk(tree))
@@ -35,17 +37,16 @@ def _imports(name: str, path: Path, top_level_only: bool) -> set[str]:
             if node.level:
                 anchor = package.rsplit(".", node.level - 1)[0] if node.level > 1 else package
                 base = f"{anchor}.{base}" if base else anchor
-            targets = [f"{base}.{a.name}" if f"{base}.{a.name}" in MODULES else base for a in node.names]
+            # `from pkg import mod` imports the module pkg.mod when it exists
+            targets = [f"{base}.{a.name}" if f"{base}.{a.name}" in modules else base for a in node.names]
         else:
             continue
         found |= {t for t in targets if t != name}
     return found
 
 
-def test_no_module_level_import_cycle():
-    graph = {n: {t for t in _imports(n, p, True) if t in MODULES} for n, p in MODULES.items()}
-    assert graph["amm_lightning.train"]  # the parser sees imports at all
-    state: dict[str, int] = {}
+def _assert_acyclic(graph: dict[str, set[str]]) -> None:
+    state: dict[str, int] = {}  # 1 = on the current path, 2 = done
 
     def visit(node, path):
         state[node] = 1
@@ -61,9 +62,27 @@ def test_no_module_level_import_cycle():
             visit(n, [n])
 
 
+def test_no_module_level_import_cycle():
+    graph = {n: {t for t in _imports(n, p, True) if t in MODULES} for n, p in MODULES.items()}
+    assert graph["amm_lightning.train"]  # the parser sees imports at all
+    _assert_acyclic(graph)
+
+
+def test_no_import_cycle_among_data_prep_modules():
+    graph = {n: {t for t in _imports(n, p, False, PREP_MODULES) if t in PREP_MODULES}
+             for n, p in PREP_MODULES.items()}
+    assert graph["data_prep.cli"]
+    _assert_acyclic(graph)
+
+
+def test_cycle_check_can_fail():
+    with pytest.raises(pytest.fail.Exception, match="a -> b -> a"):
+        _assert_acyclic({"a": {"b"}, "b": {"a"}})
+
+
 def test_one_way_data_flow():
-    for name, path in _modules("data_prep").items():
-        bad = {t for t in _imports(name, path, False) if t.split(".")[0] == "amm_lightning"}
+    for name, path in PREP_MODULES.items():
+        bad = {t for t in _imports(name, path, False, PREP_MODULES) if t.split(".")[0] == "amm_lightning"}
         assert not bad, f"{name} imports {bad}: data_prep is upstream of amm_lightning"
     for name, path in MODULES.items():
         if name.startswith(("amm_lightning.models", "amm_lightning.flow")):
