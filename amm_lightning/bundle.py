@@ -196,22 +196,13 @@ def network_name_for_target(target: str, where: str = "config") -> str:
 # ----------------------------------------------------------------------------- JSON checks
 
 
+# bool before int: True is an int in Python but not a JSON number
+_JSON_TYPES = ((type(None), "null"), (bool, "bool"), (int, "int"), (float, "float"), (str, "str"),
+               (list, "list"), (dict, "dict"))
+
+
 def _json_kind(value: Any) -> str:
-    if value is None:
-        return "null"
-    if isinstance(value, bool):
-        return "bool"
-    if isinstance(value, int):
-        return "int"
-    if isinstance(value, float):
-        return "float"
-    if isinstance(value, str):
-        return "str"
-    if isinstance(value, list):
-        return "list"
-    if isinstance(value, dict):
-        return "dict"
-    return type(value).__name__
+    return next((kind for t, kind in _JSON_TYPES if isinstance(value, t)), type(value).__name__)
 
 
 def _is_reserved_key(key: str) -> bool:
