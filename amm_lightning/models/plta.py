@@ -86,6 +86,67 @@ class _BlockSparseAttention(torch.autograd.Function):
         return dq, dk, dv, gtab, None
 
 
+_FLASH_CPU = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu
+_FLASH_CPU_BACKWARD = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu_backward
+
+
+class _GroupedFlashAttention(torch.autograd.Function):
+    """CPU kernel of the same sparse attention: the blocks, in groups padded to one shape
+    (plan.block_groups), are the batch items of ATen's fused CPU flash kernels, forward and
+    backward (its backward parallelises over batch x heads only, so one block per call
+    would leave all threads but one idle). Measured 2-3x faster than _BlockSparseAttention
+    for fwd + bwd at N = 4,096 and 8,160 (README). Constant bias tables only: the kernel
+    gives no gradient for the bias."""
+
+    @staticmethod
+    def forward(ctx, q, k, v, table, plan: TopologyPlan):
+        H, M, d = q.shape
+        out = torch.empty_like(v)
+        groups = plan.block_groups()
+        biases = plan.cached(None if table_key(table) is None else ("group_bias",) + table_key(table),
+                             lambda: [table[g.codes.long()][:, None] for g in groups])  # (G, 1, R, U) each
+        lses = []
+        for g, bias in zip(groups, biases):
+            G, R = g.rows.shape
+            o, lse = _FLASH_CPU(q[:, g.rows].transpose(0, 1), k[:, g.keys].transpose(0, 1),
+                                v[:, g.keys].transpose(0, 1), attn_mask=bias.to(q.dtype))  # (G, H, R, d), (G, H, R)
+            out[:, g.real_rows] = o.transpose(0, 1).reshape(H, G * R, d)[:, g.real]
+            lses.append(lse)
+        out[:, plan.self_start:] = v[:, plan.self_start:]  # softmax over the row's only key
+        ctx.save_for_backward(q, k, v, out, *lses)
+        ctx.plan, ctx.biases = plan, biases
+        return out
+
+    @staticmethod
+    def backward(ctx, dout):
+        q, k, v, out, *lses = ctx.saved_tensors
+        plan = ctx.plan
+        H, M, d = q.shape
+        dout = dout.contiguous()
+        dq, dk, dv = torch.zeros_like(q), torch.zeros_like(k), torch.zeros_like(v)
+        for g, bias, lse in zip(plan.block_groups(), ctx.biases, lses):
+            G, R = g.rows.shape
+            grad_o = (dout[:, g.rows] * g.row_mask[None, :, :, None].to(dout.dtype)).transpose(0, 1)  # padded rows: 0
+            gq, gk, gv = _FLASH_CPU_BACKWARD(
+                grad_o, q[:, g.rows].transpose(0, 1), k[:, g.keys].transpose(0, 1), v[:, g.keys].transpose(0, 1),
+                out[:, g.rows].transpose(0, 1), lse, 0.0, False, attn_mask=bias.to(q.dtype))
+            dq[:, g.real_rows] = gq.transpose(0, 1).reshape(H, G * R, d)[:, g.real]
+            keys = g.keys.reshape(-1)  # padded keys have weight 0: zero gradient
+            dk.index_add_(1, keys, gk.transpose(0, 1).reshape(H, -1, d))
+            dv.index_add_(1, keys, gv.transpose(0, 1).reshape(H, -1, d))
+        dv[:, plan.self_start:] += dout[:, plan.self_start:]
+        return dq, dk, dv, None, None
+
+
+def sparse_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, table: torch.Tensor,
+                     plan: TopologyPlan) -> torch.Tensor:
+    """q, k, v (H, M, d) in plan order -> (H, M, d): the grouped flash kernel on CPU with a
+    constant bias table, else the block loop (any device; gives the table's gradient)."""
+    if q.device.type == "cpu" and not table.requires_grad and q.dtype in (torch.float32, torch.bfloat16):
+        return _GroupedFlashAttention.apply(q, k, v, table, plan)
+    return _BlockSparseAttention.apply(q, k, v, table, plan)
+
+
 # ------------------------------------------------------------------ dense kernel
 def dense_sdpa(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, bias: torch.Tensor,
                splits: int | None = None) -> torch.Tensor:
@@ -177,8 +238,8 @@ class PLTAAttention(nn.Module):
         # one gather into plan order for q, k and v together, heads first: (3, H, M, d)
         x = qkv.reshape(B * N, 3, H, C // H)[plan.perm].permute(1, 2, 0, 3)
         with torch.autocast(qkv.device.type, enabled=False):
-            o = _BlockSparseAttention.apply(x[0].contiguous(), x[1].contiguous(), x[2].contiguous(),
-                                            table.to(torch.promote_types(x.dtype, torch.float32)), plan)  # (H, M, d)
+            o = sparse_attention(x[0].contiguous(), x[1].contiguous(), x[2].contiguous(),
+                                 table.to(torch.promote_types(x.dtype, torch.float32)), plan)  # (H, M, d)
         return o.permute(1, 0, 2).reshape(B * N, C)[plan.inv_perm].view(B, N, C)
 
     def forward(self, x: torch.Tensor, plan: TopologyPlan) -> torch.Tensor:

@@ -222,10 +222,18 @@ class TopologyPlan:
             return make()
         cache = self.__dict__.setdefault("_derived", {})
         if key not in cache:
-            if len(cache) >= 4:  # one entry per distinct table (per layer at most)
+            if len(cache) >= 8:  # a few entries per distinct table (per layer at most)
                 cache.clear()
             cache[key] = make()
         return cache[key]
+
+    def block_groups(self, max_blocks: int = 16, max_elems: int = 1 << 24) -> list["BlockGroup"]:
+        """The sparse blocks as a few uniform batches (CPU flash kernel, plta.py): blocks
+        sorted by key count and packed, at most ``max_blocks`` per group and about
+        ``max_elems`` entries of bias + gathered keys/values, each padded to one
+        (G, R, U) shape. Padded rows repeat their block's first row (same scores, output
+        dropped); padded keys repeat its first key with the forbidden code (weight 0)."""
+        return self.cached(("groups", max_blocks, max_elems), lambda: _block_groups(self, max_blocks, max_elems))
 
     def __getstate__(self):  # derived tensors are not part of the plan
         return {k: v for k, v in self.__dict__.items() if k != "_derived"}
@@ -260,6 +268,59 @@ class TopologyPlan:
         code_ptr[i]:code_ptr[i+1] viewed (rows_i, U_i))."""
         return self.cached(None if key is None else ("sparse",) + key,
                            lambda: table[self.codes.to(table.device).long()])
+
+
+@dataclass
+class BlockGroup:
+    """G sparse blocks padded to one shape (TopologyPlan.block_groups)."""
+
+    rows: torch.Tensor  # (G, R) long attention positions (padding repeats the block's first row)
+    keys: torch.Tensor  # (G, U) long key positions (padding repeats the block's first key)
+    codes: torch.Tensor  # (G, R, U) uint8 band codes; padded keys get the forbidden code
+    row_mask: torch.Tensor  # (G, R) bool, real rows
+    real: torch.Tensor  # (n,) long, flat indices into G * R of the real rows
+    real_rows: torch.Tensor  # (n,) long, their attention positions
+
+
+def _block_groups(plan: "TopologyPlan", max_blocks: int, max_elems: int) -> list[BlockGroup]:
+    if plan.mode != "sparse" or plan.num_blocks == 0:
+        return []
+    rp, kp, cp = (np.asarray(plan.row_ptr, np.int64), np.asarray(plan.key_ptr, np.int64),
+                  np.asarray(plan.code_ptr, np.int64))
+    rows, nkeys = np.diff(rp), np.diff(kp)
+    keys, codes = plan.keys.cpu().numpy(), plan.codes.cpu().numpy()
+    forbidden = plan.l_hop + 2  # bias table: bands 0..L_hop, FAR, then -inf
+    groups, cur = [], []
+    for i in np.argsort(nkeys, kind="stable"):  # similar key counts share a group: little padding
+        if cur:
+            G, R, U = len(cur) + 1, max(int(rows[cur].max()), int(rows[i])), int(nkeys[i])
+            # bias (G, R, U) + gathered keys and values (G, U, 2 x 256) at PLTA's width
+            if G > max_blocks or G * U * (R + 512) > max_elems:
+                groups.append(cur)
+                cur = []
+        cur.append(int(i))
+    if cur:
+        groups.append(cur)
+    out = []
+    for g in groups:
+        G, R, U = len(g), int(rows[g].max()), int(nkeys[g].max())
+        ridx, kidx = np.empty((G, R), np.int64), np.empty((G, U), np.int64)
+        cg = np.full((G, R, U), forbidden, np.uint8)
+        real = np.zeros((G, R), bool)
+        for j, i in enumerate(g):
+            r, u = int(rows[i]), int(nkeys[i])
+            ridx[j, :r], ridx[j, r:] = np.arange(rp[i], rp[i + 1]), rp[i]
+            kidx[j, :u], kidx[j, u:] = keys[kp[i]:kp[i + 1]], keys[kp[i]]
+            c = codes[cp[i]:cp[i + 1]].reshape(r, u)
+            cg[j, :r, :u], cg[j, r:, :u] = c, c[0]
+            real[j, :r] = True
+        flat = real.reshape(-1)
+        out.append(BlockGroup(torch.from_numpy(ridx), torch.from_numpy(kidx), torch.from_numpy(cg),
+                              torch.from_numpy(real), torch.from_numpy(np.flatnonzero(flat)),
+                              torch.from_numpy(ridx.reshape(-1)[flat])))
+    if plan.device.type != "cpu":
+        out = [BlockGroup(*(getattr(bg, f.name).to(plan.device) for f in fields(bg))) for bg in out]
+    return out
 
 
 def _batch_mask_check(vertex_mask: torch.Tensor, num_slots: int) -> None:

@@ -218,3 +218,55 @@ def test_sparse_blocks_are_compact(real_meshes):
     plan = build_plan(hb, torch.ones(1, n, dtype=torch.bool), "sparse", block_size=128)
     assert plan.work < 0.5 * n * n
     assert sorted(plan.perm.tolist()) == list(range(n))
+
+
+@pytest.mark.parametrize("heads,kw", [(1, dict(block_size=50)), (2, dict(block_size=70, skip_far=False)),
+                                      (2, dict(block_size=33))])
+def test_grouped_flash_kernel_matches_block_loop(real_meshes, heads, kw):
+    """The CPU kernel (blocks grouped into padded batches of the fused flash kernel, forward
+    and backward) equals the block loop, in fp32 on a padded 3-mesh batch: outputs and the
+    gradients of q, k and v; padding rows and self-only rows included."""
+    from amm_lightning.models.plta import _BlockSparseAttention, _GroupedFlashAttention
+
+    batch = make_batch([real_meshes["RiggedFigure"], real_meshes["robot"], real_meshes["greenman"]])
+    B, _, N, _ = batch["vertices"].shape
+    plan = build_plan(hop_bands(batch["edge_index"], B * N, 4), batch["vertex_mask"], "sparse", **kw)
+    groups = plan.block_groups(max_blocks=3)  # several groups, uneven sizes
+    assert len(groups) > 1 and sum(g.real.numel() for g in groups) == plan.self_start
+    table = PLTAAttention(8, l_hop=4, gamma=0.5).bias_table()
+    torch.manual_seed(5)
+    q, k, v = (torch.randn(heads, B * N, 16, requires_grad=True) for _ in range(3))
+    g_out = torch.randn(heads, B * N, 16)
+    res = []
+    for fn in (_BlockSparseAttention, _GroupedFlashAttention):
+        out = fn.apply(q, k, v, table, plan)
+        res.append([out.detach()] + list(torch.autograd.grad(out, [q, k, v], g_out)))
+    for a, b in zip(*res):
+        assert torch.isfinite(b).all()
+        assert (a - b).abs().max() <= 2e-5 * max(1.0, a.abs().max().item())
+
+
+def test_grouped_flash_kernel_is_the_cpu_path_and_runs_bf16(cesium_setup):
+    """sparse_attention picks the grouped kernel on CPU for a constant table (the block loop
+    for a learnable one), and bf16 inputs stay within bf16 rounding of fp32."""
+    from amm_lightning.models import plta
+
+    batch, x, hb = cesium_setup
+    plan = build_plan(hb, batch["vertex_mask"], "sparse", block_size=64)
+    layer = PLTAAttention(32, l_hop=4, gamma=0.5)
+    calls = []
+    orig = plta._GroupedFlashAttention.apply
+    try:
+        plta._GroupedFlashAttention.apply = lambda *a: calls.append(a[0].dtype) or orig(*a)
+        with torch.no_grad():
+            ref = layer(x, plan)
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                low = layer(x, plan)
+        assert calls == [torch.float32, torch.bfloat16]
+        learn = PLTAAttention(32, l_hop=4, gamma_learnable=True)
+        learn(x, plan).sum().backward()
+        assert len(calls) == 2 and learn.band_log_weight.grad is not None
+    finally:
+        plta._GroupedFlashAttention.apply = orig
+    assert torch.isfinite(low).all()
+    assert (low.float() - ref).abs().max() <= 0.05 * ref.abs().max()
