@@ -18,9 +18,10 @@ shared by the layers) comes from topology.py:
   * "dense": (B, N, N) bias, one fused SDPA call; the paper formula verbatim.
   * "sparse": clustered query blocks, each attending to its rows' neighbourhoods only.
     Rows that only have themselves (padding, isolated vertices) are not attended at all:
-    their output is their own value. Forward and backward are one autograd Function that
-    recomputes each block's scores in backward (flash-style), so memory is O(M x d)
-    instead of O(pairs).
+    their output is their own value. Blocks of similar key counts are padded into a few
+    groups and run as batched GEMMs; forward and backward are one autograd Function that
+    recomputes the scores in backward from the saved log-sum-exp, so memory is O(M x d)
+    plus one group's scores instead of O(pairs).
 """
 
 from __future__ import annotations
@@ -42,109 +43,102 @@ def table_key(table: torch.Tensor) -> tuple | None:
     return None if table.requires_grad else (table.dtype, table.device, tuple(table.tolist()))
 
 
-class _BlockSparseAttention(torch.autograd.Function):
-    """q, k, v (H, M, d) in plan order -> (H, M, d). Scores are recomputed per block in
-    backward (nothing of size pairs is kept)."""
+class _GroupedSparseAttention(torch.autograd.Function):
+    """q, k, v (H, M, d) in plan order -> (H, M, d).
+
+    The plan's blocks, in groups padded to one (G, R, U) shape (plan.block_groups: blocks of
+    similar key counts together), run as batched GEMMs: S = Q K^T / sqrt(d) + bias, P =
+    exp(S - lse), O = P V. Backward recomputes S from the saved log-sum-exp (no softmax
+    pass, nothing of size pairs is kept between passes: memory O(M x d) + one group's
+    scores). One code path for every device, dtype and for learnable band weights. On an
+    idle 2-core CPU it runs as fast as one SDPA call per block (N = 4,096 x 2 and 8,160 x 1:
+    0.29-0.31 s vs 0.30 s and 0.48-0.54 s vs 0.49 s per layer fwd + bwd, width 256) and
+    2-3x faster when the cores are shared (fewer, larger ops); ATen's fused CPU flash
+    kernel was slower (its backward at d = 256) and gives no bias gradient. Groups of
+    <= 4 blocks (max_blocks) keep the key padding small. Softmax statistics are fp32 for
+    half-precision inputs."""
 
     @staticmethod
-    def forward(ctx, q, k, v, table, plan: TopologyPlan):
-        out = torch.empty_like(v)
-        bias_all = plan.sparse_bias(table, table_key(table)).to(q.dtype)  # (sum b x U,)
-        for (r0, r1, keys, codes), c0 in zip(plan.blocks(), plan.code_ptr):
-            bias = bias_all[c0:c0 + codes.numel()].view(codes.shape)  # (b, U)
-            out[:, r0:r1] = F.scaled_dot_product_attention(
-                q[None, :, r0:r1], k[None][:, :, keys], v[None][:, :, keys], attn_mask=bias[None, None])[0]
-        out[:, plan.self_start:] = v[:, plan.self_start:]  # softmax over the row's only key
-        ctx.save_for_backward(q, k, v, out, table)
-        ctx.plan = plan
-        return out
-
-    @staticmethod
-    def backward(ctx, dout):
-        q, k, v, out, table = ctx.saved_tensors
-        plan = ctx.plan
-        scale = 1.0 / math.sqrt(q.shape[-1])
-        dout = dout.contiguous()
-        dq, dk, dv = torch.zeros_like(q), torch.zeros_like(k), torch.zeros_like(v)
-        gtab = torch.zeros_like(table) if ctx.needs_input_grad[3] else None
-        delta = (dout * out).sum(-1, keepdim=True)  # (H, M, 1) rowsum(dO * O)
-        tab = table.detach()
-        bias_all = plan.sparse_bias(tab, table_key(tab)).to(q.dtype)
-        for (r0, r1, keys, codes), c0 in zip(plan.blocks(), plan.code_ptr):
-            bias = bias_all[c0:c0 + codes.numel()].view(codes.shape)  # (b, U)
-            qb, dob = q[:, r0:r1], dout[:, r0:r1]  # (H, b, d)
-            kb, vb = k[:, keys], v[:, keys]  # (H, U, d)
-            s = torch.baddbmm(bias.expand(q.shape[0], -1, -1), qb, kb.transpose(1, 2), alpha=scale)
-            p = torch.softmax(s, dim=-1)  # (H, b, U)
-            dv.index_add_(1, keys, torch.bmm(p.transpose(1, 2), dob))
-            ds = p * (torch.bmm(dob, vb.transpose(1, 2)) - delta[:, r0:r1])  # dL/ds
-            dq[:, r0:r1] = torch.bmm(ds, kb) * scale
-            dk.index_add_(1, keys, torch.bmm(ds.transpose(1, 2), qb) * scale)
-            if gtab is not None:  # bias shared by heads: dL/dtable[c] = sum of ds over pairs with code c
-                gtab.index_add_(0, codes.long().reshape(-1), ds.sum(0).reshape(-1).to(gtab.dtype))
-        dv[:, plan.self_start:] += dout[:, plan.self_start:]
-        return dq, dk, dv, gtab, None
-
-
-_FLASH_CPU = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu
-_FLASH_CPU_BACKWARD = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu_backward
-
-
-class _GroupedFlashAttention(torch.autograd.Function):
-    """CPU kernel of the same sparse attention: the blocks, in groups padded to one shape
-    (plan.block_groups), are the batch items of ATen's fused CPU flash kernels, forward and
-    backward (its backward parallelises over batch x heads only, so one block per call
-    would leave all threads but one idle). Measured 2-3x faster than _BlockSparseAttention
-    for fwd + bwd at N = 4,096 and 8,160 (README). Constant bias tables only: the kernel
-    gives no gradient for the bias."""
-
-    @staticmethod
-    def forward(ctx, q, k, v, table, plan: TopologyPlan):
+    def forward(ctx, q, k, v, table, plan: TopologyPlan, max_blocks: int = 4):
         H, M, d = q.shape
+        scale = 1.0 / math.sqrt(d)
+        groups = plan.block_groups(max_blocks)
+        key = table_key(table)
+        biases = plan.cached(None if key is None else ("group_bias", max_blocks) + key,
+                             lambda: [table[g.codes.long()] for g in groups])  # (G, R, U) each
         out = torch.empty_like(v)
-        groups = plan.block_groups()
-        biases = plan.cached(None if table_key(table) is None else ("group_bias",) + table_key(table),
-                             lambda: [table[g.codes.long()][:, None] for g in groups])  # (G, 1, R, U) each
         lses = []
         for g, bias in zip(groups, biases):
             G, R = g.rows.shape
-            o, lse = _FLASH_CPU(q[:, g.rows].transpose(0, 1), k[:, g.keys].transpose(0, 1),
-                                v[:, g.keys].transpose(0, 1), attn_mask=bias.to(q.dtype))  # (G, H, R, d), (G, H, R)
-            out[:, g.real_rows] = o.transpose(0, 1).reshape(H, G * R, d)[:, g.real]
+            s = _scores(q, k, g, bias, scale)  # (G*H, R, U), fp32 for half inputs
+            lse = torch.logsumexp(s, dim=-1, keepdim=True)  # (G*H, R, 1)
+            p = s.sub_(lse).exp_().to(v.dtype)
+            vg = v[:, g.keys].transpose(0, 1).reshape(G * H, -1, d)  # (G*H, U, d)
+            o = torch.bmm(p, vg).view(G, H, R, d).transpose(0, 1).reshape(H, G * R, d)
+            out[:, g.real_rows] = o[:, g.real]
             lses.append(lse)
         out[:, plan.self_start:] = v[:, plan.self_start:]  # softmax over the row's only key
-        ctx.save_for_backward(q, k, v, out, *lses)
-        ctx.plan, ctx.biases = plan, biases
+        ctx.save_for_backward(q, k, v, out, table, *lses)
+        ctx.plan, ctx.biases, ctx.max_blocks = plan, biases, max_blocks
         return out
 
     @staticmethod
     def backward(ctx, dout):
-        q, k, v, out, *lses = ctx.saved_tensors
+        q, k, v, out, table, *lses = ctx.saved_tensors
         plan = ctx.plan
         H, M, d = q.shape
+        scale = 1.0 / math.sqrt(d)
         dout = dout.contiguous()
         dq, dk, dv = torch.zeros_like(q), torch.zeros_like(k), torch.zeros_like(v)
-        for g, bias, lse in zip(plan.block_groups(), ctx.biases, lses):
+        acc = _acc_dtype(q.dtype)
+        gtab = torch.zeros(table.shape, dtype=acc, device=table.device) if ctx.needs_input_grad[3] else None
+        for g, bias, lse in zip(plan.block_groups(ctx.max_blocks), ctx.biases, lses):
             G, R = g.rows.shape
-            grad_o = (dout[:, g.rows] * g.row_mask[None, :, :, None].to(dout.dtype)).transpose(0, 1)  # padded rows: 0
-            gq, gk, gv = _FLASH_CPU_BACKWARD(
-                grad_o, q[:, g.rows].transpose(0, 1), k[:, g.keys].transpose(0, 1), v[:, g.keys].transpose(0, 1),
-                out[:, g.rows].transpose(0, 1), lse, 0.0, False, attn_mask=bias.to(q.dtype))
-            dq[:, g.real_rows] = gq.transpose(0, 1).reshape(H, G * R, d)[:, g.real]
-            keys = g.keys.reshape(-1)  # padded keys have weight 0: zero gradient
-            dk.index_add_(1, keys, gk.transpose(0, 1).reshape(H, -1, d))
-            dv.index_add_(1, keys, gv.transpose(0, 1).reshape(H, -1, d))
+            U = g.keys.shape[1]
+            bh = lambda t, L: t.transpose(0, 1).reshape(G * H, L, d)  # noqa: E731  (H, G, L, d) -> (G*H, L, d)
+            p = _scores(q, k, g, bias.detach(), scale).sub_(lse).exp_()  # (G*H, R, U) in acc
+            do = bh(dout[:, g.rows] * g.row_mask[None, :, :, None].to(dout.dtype), R)  # padded rows: 0
+            delta = (do.to(acc) * bh(out[:, g.rows], R).to(acc)).sum(-1, keepdim=True)  # rowsum(dO * O)
+            kg, vg, qg = bh(k[:, g.keys], U), bh(v[:, g.keys], U), bh(q[:, g.rows], R)
+            dv_g = torch.bmm(p.to(do.dtype).transpose(1, 2), do)  # (G*H, U, d)
+            ds = p.mul_(torch.bmm(do, vg.transpose(1, 2)).to(acc).sub_(delta))  # dL/dS (G*H, R, U)
+            if gtab is not None:  # bias shared by heads: dL/dtable[c] = sum of dS over pairs with code c
+                gtab.index_add_(0, g.codes.reshape(-1).long().to(ds.device),
+                                ds.view(G, H, R, U).sum(1).reshape(-1))
+            ds = ds.to(q.dtype)
+            dq_g = (torch.bmm(ds, kg) * scale).view(G, H, R, d).transpose(0, 1).reshape(H, G * R, d)
+            dq[:, g.real_rows] = dq_g[:, g.real]
+            keys = g.keys.reshape(-1)  # padded keys have P = 0: zero gradient
+            dk.index_add_(1, keys, (torch.bmm(ds.transpose(1, 2), qg) * scale).view(G, H, U, d).transpose(0, 1)
+                          .reshape(H, G * U, d))
+            dv.index_add_(1, keys, dv_g.view(G, H, U, d).transpose(0, 1).reshape(H, G * U, d))
         dv[:, plan.self_start:] += dout[:, plan.self_start:]
-        return dq, dk, dv, None, None
+        return dq, dk, dv, None if gtab is None else gtab.to(table.dtype), None, None
+
+
+def _scores(q, k, g, bias, scale: float) -> torch.Tensor:
+    """(G*H, R, U) scores Q K^T * scale + bias of one block group, in _acc_dtype."""
+    H, _, d = q.shape
+    G, R = g.rows.shape
+    U = g.keys.shape[1]
+    qg = q[:, g.rows].transpose(0, 1).reshape(G * H, R, d)
+    kg = k[:, g.keys].transpose(0, 1).reshape(G * H, U, d)
+    b = bias.unsqueeze(1).expand(G, H, R, U).reshape(G * H, R, U)  # a view when H = 1
+    acc = _acc_dtype(q.dtype)
+    if q.dtype == acc:
+        return torch.baddbmm(b.to(acc), qg, kg.transpose(1, 2), alpha=scale)
+    return torch.bmm(qg, kg.transpose(1, 2)).to(acc).mul_(scale).add_(b.to(acc))
+
+
+def _acc_dtype(dtype: torch.dtype) -> torch.dtype:
+    """Softmax statistics dtype: fp32 for half types, else the input's (fp32, fp64)."""
+    return torch.promote_types(dtype, torch.float32)
 
 
 def sparse_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, table: torch.Tensor,
-                     plan: TopologyPlan) -> torch.Tensor:
-    """q, k, v (H, M, d) in plan order -> (H, M, d): the grouped flash kernel on CPU with a
-    constant bias table, else the block loop (any device; gives the table's gradient)."""
-    if q.device.type == "cpu" and not table.requires_grad and q.dtype in (torch.float32, torch.bfloat16):
-        return _GroupedFlashAttention.apply(q, k, v, table, plan)
-    return _BlockSparseAttention.apply(q, k, v, table, plan)
+                     plan: TopologyPlan, max_blocks: int = 4) -> torch.Tensor:
+    """q, k, v (H, M, d) in plan order -> (H, M, d), table (L_hop + 3,) (gradient if it needs one)."""
+    return _GroupedSparseAttention.apply(q, k, v, table, plan, max_blocks)
 
 
 # ------------------------------------------------------------------ dense kernel

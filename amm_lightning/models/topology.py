@@ -190,13 +190,6 @@ class TopologyPlan:
     def device(self) -> torch.device:
         return self.vertex_mask.device
 
-    def blocks(self):
-        """Yields (r0, r1, keys (U,) long, codes (r1 - r0, U) uint8) of every sparse block."""
-        for i in range(self.num_blocks):
-            r0, r1 = self.row_ptr[i], self.row_ptr[i + 1]
-            yield (r0, r1, self.keys[self.key_ptr[i]:self.key_ptr[i + 1]],
-                   self.codes[self.code_ptr[i]:self.code_ptr[i + 1]].view(r1 - r0, -1))
-
     def to(self, device, non_blocking: bool = False) -> "TopologyPlan":
         device = torch.device(device)
         if self.vertex_mask.device == device:
@@ -227,7 +220,7 @@ class TopologyPlan:
             cache[key] = make()
         return cache[key]
 
-    def block_groups(self, max_blocks: int = 16, max_elems: int = 1 << 24) -> list["BlockGroup"]:
+    def block_groups(self, max_blocks: int = 4, max_elems: int = 1 << 24) -> list["BlockGroup"]:
         """The sparse blocks as a few uniform batches (CPU flash kernel, plta.py): blocks
         sorted by key count and packed, at most ``max_blocks`` per group and about
         ``max_elems`` entries of bias + gathered keys/values, each padded to one
@@ -262,12 +255,6 @@ class TopologyPlan:
             return far.view(-1).index_put((self.dense_flat.to(table.device),), vals).view(B, N, N)
 
         return self.cached(None if key is None else ("dense",) + key, make)
-
-    def sparse_bias(self, table: torch.Tensor, key=None) -> torch.Tensor:
-        """(sum rows_i x U_i,) table[codes] of every block, one gather (block i's slice
-        code_ptr[i]:code_ptr[i+1] viewed (rows_i, U_i))."""
-        return self.cached(None if key is None else ("sparse",) + key,
-                           lambda: table[self.codes.to(table.device).long()])
 
 
 @dataclass

@@ -222,51 +222,49 @@ def test_sparse_blocks_are_compact(real_meshes):
 
 @pytest.mark.parametrize("heads,kw", [(1, dict(block_size=50)), (2, dict(block_size=70, skip_far=False)),
                                       (2, dict(block_size=33))])
-def test_grouped_flash_kernel_matches_block_loop(real_meshes, heads, kw):
-    """The CPU kernel (blocks grouped into padded batches of the fused flash kernel, forward
-    and backward) equals the block loop, in fp32 on a padded 3-mesh batch: outputs and the
-    gradients of q, k and v; padding rows and self-only rows included."""
-    from amm_lightning.models.plta import _BlockSparseAttention, _GroupedFlashAttention
+def test_grouped_kernel_is_exact_for_any_grouping_fp32(real_meshes, heads, kw):
+    """The sparse kernel batches blocks into padded groups; any grouping (one block per
+    group = the plain block loop, the default 4, 16) gives the same outputs and q/k/v
+    gradients in fp32 on a padded 3-mesh batch, and they match the fp64 computation."""
+    from amm_lightning.models.plta import sparse_attention
 
     batch = make_batch([real_meshes["RiggedFigure"], real_meshes["robot"], real_meshes["greenman"]])
     B, _, N, _ = batch["vertices"].shape
     plan = build_plan(hop_bands(batch["edge_index"], B * N, 4), batch["vertex_mask"], "sparse", **kw)
-    groups = plan.block_groups(max_blocks=3)  # several groups, uneven sizes
-    assert len(groups) > 1 and sum(g.real.numel() for g in groups) == plan.self_start
+    assert len(plan.block_groups(3)) > 1 and sum(g.real.numel() for g in plan.block_groups(3)) == plan.self_start
     table = PLTAAttention(8, l_hop=4, gamma=0.5).bias_table()
     torch.manual_seed(5)
-    q, k, v = (torch.randn(heads, B * N, 16, requires_grad=True) for _ in range(3))
-    g_out = torch.randn(heads, B * N, 16)
+    q0, k0, v0 = (torch.randn(heads, B * N, 16, dtype=torch.float64) for _ in range(3))
+    g_out = torch.randn(heads, B * N, 16, dtype=torch.float64)
     res = []
-    for fn in (_BlockSparseAttention, _GroupedFlashAttention):
-        out = fn.apply(q, k, v, table, plan)
-        res.append([out.detach()] + list(torch.autograd.grad(out, [q, k, v], g_out)))
-    for a, b in zip(*res):
-        assert torch.isfinite(b).all()
-        assert (a - b).abs().max() <= 2e-5 * max(1.0, a.abs().max().item())
+    for dtype, max_blocks in ((torch.float64, 4), (torch.float32, 1), (torch.float32, 4), (torch.float32, 16)):
+        q, k, v = (t.to(dtype).requires_grad_(True) for t in (q0, k0, v0))
+        out = sparse_attention(q, k, v, table.to(dtype), plan, max_blocks)
+        res.append([out.detach().double()] + [t.double() for t in torch.autograd.grad(out, [q, k, v], g_out.to(dtype))])
+    for other in res[1:]:
+        for a, b in zip(res[0], other):
+            assert torch.isfinite(b).all()
+            assert (a - b).abs().max() <= 1e-5 * max(1.0, a.abs().max().item())
 
 
-def test_grouped_flash_kernel_is_the_cpu_path_and_runs_bf16(cesium_setup):
-    """sparse_attention picks the grouped kernel on CPU for a constant table (the block loop
-    for a learnable one), and bf16 inputs stay within bf16 rounding of fp32."""
+def test_sparse_kernel_bf16_close_to_fp32(cesium_setup):
+    """Under bf16 autocast the sparse kernel runs on bf16 q/k/v (fp32 softmax statistics)
+    and stays within bf16 rounding of the fp32 layer."""
     from amm_lightning.models import plta
 
     batch, x, hb = cesium_setup
     plan = build_plan(hb, batch["vertex_mask"], "sparse", block_size=64)
     layer = PLTAAttention(32, l_hop=4, gamma=0.5)
-    calls = []
-    orig = plta._GroupedFlashAttention.apply
+    dtypes = []
+    orig = plta._GroupedSparseAttention.apply
     try:
-        plta._GroupedFlashAttention.apply = lambda *a: calls.append(a[0].dtype) or orig(*a)
+        plta._GroupedSparseAttention.apply = lambda *a: dtypes.append(a[0].dtype) or orig(*a)
         with torch.no_grad():
             ref = layer(x, plan)
             with torch.autocast("cpu", dtype=torch.bfloat16):
                 low = layer(x, plan)
-        assert calls == [torch.float32, torch.bfloat16]
-        learn = PLTAAttention(32, l_hop=4, gamma_learnable=True)
-        learn(x, plan).sum().backward()
-        assert len(calls) == 2 and learn.band_log_weight.grad is not None
     finally:
-        plta._GroupedFlashAttention.apply = orig
+        plta._GroupedSparseAttention.apply = orig
+    assert dtypes == [torch.float32, torch.bfloat16]
     assert torch.isfinite(low).all()
     assert (low.float() - ref).abs().max() <= 0.05 * ref.abs().max()
