@@ -33,24 +33,24 @@ class _GeluLinear(torch.autograd.Function):
 
 
 class _LayerNormLinear(torch.autograd.Function):
-    """linear(layer_norm(x)) that saves x only (not the normalised copy) and recomputes the
-    normalisation in backward: one (tokens x width) activation less per norm -> linear."""
+    """linear(layer_norm(x)) that saves x and the per-token mean / rstd (not the normalised
+    copy) and rebuilds the normalisation in backward: one (tokens x width) activation less
+    per norm -> linear, for one elementwise pass."""
 
     @staticmethod
     def forward(ctx, x, g, beta, w, b, eps):
-        ctx.eps = eps
-        ctx.save_for_backward(x, g, beta, w)
-        return F.linear(F.layer_norm(x, x.shape[-1:], g, beta, eps), w, b)
+        y, mean, rstd = torch.native_layer_norm(x, x.shape[-1:], g, beta, eps)  # mean/rstd (..., 1)
+        ctx.save_for_backward(x, g, beta, w, mean, rstd)
+        return F.linear(y, w, b)
 
     @staticmethod
     def backward(ctx, dy):
-        x, g, beta, w = ctx.saved_tensors
+        x, g, beta, w, mean, rstd = ctx.saved_tensors
         C = x.shape[-1]
         x2 = x.reshape(-1, C)
         dy2 = dy.reshape(-1, dy.shape[-1])  # (tokens, out)
-        mean = x2.mean(-1, keepdim=True)
-        rstd = torch.rsqrt(x2.var(-1, unbiased=False, keepdim=True) + ctx.eps)
-        xhat = (x2 - mean) * rstd  # (tokens, C)
+        rstd = rstd.reshape(-1, 1)
+        xhat = (x2 - mean.reshape(-1, 1)) * rstd  # (tokens, C)
         need = ctx.needs_input_grad
         dw = dy2.t() @ torch.addcmul(beta, xhat, g) if need[3] else None
         db = dy2.sum(0) if need[4] else None

@@ -26,6 +26,9 @@ def num_tokens(num_valid: torch.Tensor, ratio: float = 0.125, count: int | None 
     return n.clamp(min=1).minimum(nv)
 
 
+FPS_MATRIX_MAX = 1 << 25  # Gram-matrix entries (128 MiB fp32) for the one-GEMM path
+
+
 @torch.no_grad()
 def farthest_point_sampling(feat: torch.Tensor, mask: torch.Tensor, ratio: float = 0.125,
                             count: int | None = None, min_tokens: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -41,11 +44,16 @@ def farthest_point_sampling(feat: torch.Tensor, mask: torch.Tensor, ratio: float
     dist = torch.where(mask, torch.full_like(norms, float("inf")), neg)  # (B, N)
     ar = torch.arange(B, device=x.device)
     sq = x.square().sum(-1)  # (B, N)
+    # |x - c|^2 = |x|^2 + |c|^2 - 2 x.c. Small batches: every x.c at once with one GEMM
+    # (B, N, N), then each step reads one row; else one batched GEMV per step (each step
+    # then streams all of x: memory-bound, ~4x slower at N = 4096)
+    gram = torch.bmm(x, x.transpose(1, 2)) if B * N * N <= FPS_MATRIX_MAX else None  # (B, N, N)
     for s in range(n):
         idx[:, s] = cur
-        c = x[ar, cur]  # (B, C)
-        # |x - c|^2 = |x|^2 + |c|^2 - 2 x.c : one batched GEMV per sample
-        dot = torch.bmm(x, c[:, :, None]).squeeze(-1)  # (B, N)
+        if gram is not None:
+            dot = gram[ar, cur]  # (B, N)
+        else:
+            dot = torch.bmm(x, x[ar, cur][:, :, None]).squeeze(-1)  # (B, N)
         d = sq + sq[ar, cur, None] - 2.0 * dot
         dist = torch.minimum(dist, d)  # padding stays -inf
         cur = dist.argmax(dim=1)

@@ -58,3 +58,17 @@ def test_num_tokens_floor():
     assert num_tokens(nv, min_tokens=512).tolist() == [1024, 512, 512, 512, 8, 1, 1]
     assert num_tokens(nv, min_tokens=64).tolist() == [1024, 512, 292, 75, 8, 1, 1]
     assert num_tokens(nv, count=16, min_tokens=512).tolist() == [16, 16, 16, 16, 8, 1, 1]
+
+
+def test_pairwise_matrix_path_picks_as_the_gemv_path(monkeypatch):
+    """Small batches take every pairwise distance from one GEMM; large ones run a GEMV per
+    step. Both pick the same tokens (padded batch, uneven lengths)."""
+    from amm_lightning.models import fps
+
+    torch.manual_seed(0)
+    feat = torch.randn(3, 700, 64)
+    mask = torch.arange(700)[None] < torch.tensor([700, 512, 333])[:, None]
+    a = fps.farthest_point_sampling(feat, mask, ratio=0.25)
+    monkeypatch.setattr(fps, "FPS_MATRIX_MAX", 0)
+    b = fps.farthest_point_sampling(feat, mask, ratio=0.25)
+    assert torch.equal(a[1], b[1]) and torch.equal(a[0], b[0])
