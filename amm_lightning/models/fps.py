@@ -26,7 +26,7 @@ def num_tokens(num_valid: torch.Tensor, ratio: float = 0.125, count: int | None 
     return n.clamp(min=1).minimum(nv)
 
 
-FPS_MATRIX_MAX = 1 << 25  # Gram-matrix entries (128 MiB fp32) for the one-GEMM path
+FPS_MATRIX_MAX = 1 << 26  # Gram-matrix entries (256 MiB fp32: N = 8192 at B = 1) for the one-GEMM path
 
 
 @torch.no_grad()
