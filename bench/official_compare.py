@@ -5,7 +5,8 @@
     python bench/official_compare.py --official-repo /path/to/AnimateAnyMesh
     python bench/official_compare.py --official-repo ... --cases grid4096x2   # one case
 
-Both models train on the same mesh and motion, fp32, AdamW (lr 2e-4), 16 frames, one
+Both models train on the same mesh and motion, fp32 (``--dtype bf16``: both under CPU
+bf16 autocast), AdamW (lr 2e-4), 16 frames, one
 process per (model, case) so that peak RSS (VmHWM) is the model's own. Timed: forward +
 loss + backward + optimizer step, after one warm-up step; what depends on the mesh only is
 built once before timing for both (ours: the topology plan that the loader workers build;
@@ -64,7 +65,7 @@ def _fps_stub() -> types.ModuleType:
     return pkg
 
 
-def worker(model: str, case: str, steps: int, threads: int, official_repo: str | None) -> dict:
+def worker(model: str, case: str, steps: int, threads: int, official_repo: str | None, dtype: str) -> dict:
     import numpy as np
     import torch
 
@@ -80,7 +81,7 @@ def worker(model: str, case: str, steps: int, threads: int, official_repo: str |
     verts, vm = batch["vertices"], batch["vertex_mask"]
 
     def l2_loss(rec):  # mean L2 distance per vertex and frame (every vertex is real here)
-        return (rec - verts).norm(dim=-1).mean()
+        return (rec.float() - verts).norm(dim=-1).mean()
 
     if model == "ours":
         from amm_lightning.models.dymesh_vae import DyMeshVAEFlex
@@ -130,7 +131,8 @@ def worker(model: str, case: str, steps: int, threads: int, official_repo: str |
     times = []
     for i in range(steps + 1):  # step 0 is the warm-up
         t0 = time.perf_counter()
-        loss = step_loss()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=dtype == "bf16"):
+            loss = step_loss()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -148,10 +150,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cases", nargs="*", default=list(CASES), help=f"of {list(CASES)}")
     p.add_argument("--steps", type=int, default=3, help="timed steps per model and case")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--dtype", default="fp32", choices=["fp32", "bf16"],
+                   help="bf16: both models under torch.autocast(cpu, bfloat16) (weights and AdamW stay fp32)")
     p.add_argument("--worker", nargs=2, metavar=("MODEL", "CASE"), help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     if a.worker:
-        print("RESULT " + json.dumps(worker(a.worker[0], a.worker[1], a.steps, a.threads, a.official_repo)))
+        print("RESULT " + json.dumps(worker(a.worker[0], a.worker[1], a.steps, a.threads, a.official_repo, a.dtype)))
         return 0
     if not a.official_repo or not (Path(a.official_repo) / "networks" / "dymeshvae.py").is_file():
         print(f"official_compare: error: --official-repo {a.official_repo!r} has no networks/dymeshvae.py "
@@ -160,12 +164,12 @@ def main(argv: list[str] | None = None) -> int:
     unknown = [c for c in a.cases if c not in CASES]
     if unknown:
         p.error(f"unknown cases {unknown}; choose from {list(CASES)}")
-    print(f"load average {open('/proc/loadavg').read().split()[0]}, {a.threads} threads, fp32, AdamW", flush=True)
+    print(f"load average {open('/proc/loadavg').read().split()[0]}, {a.threads} threads, {a.dtype}, AdamW", flush=True)
     rows = []
     for case in a.cases:
         for model in ("ours", "official"):
             cmd = [sys.executable, __file__, "--worker", model, case, "--steps", str(a.steps),
-                   "--threads", str(a.threads), "--official-repo", str(Path(a.official_repo).resolve())]
+                   "--threads", str(a.threads), "--dtype", a.dtype, "--official-repo", str(Path(a.official_repo).resolve())]
             proc = subprocess.run(cmd, capture_output=True, text=True)
             lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
             if proc.returncode or not lines:
