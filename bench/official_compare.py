@@ -1,7 +1,7 @@
 """DyMeshVAE-Flex vs the official conference DyMeshVAE: train-step time and peak RSS, one run.
 
     git clone https://github.com/JarrentWu1031/AnimateAnyMesh /path/to/AnimateAnyMesh
-    pip install einops                                   # the official model imports it
+    pip install -e ".[compare]"                         # einops: the official model imports it
     python bench/official_compare.py --official-repo /path/to/AnimateAnyMesh
     python bench/official_compare.py --official-repo ... --cases grid4096x2   # one case
 
