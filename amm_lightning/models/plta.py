@@ -16,6 +16,8 @@ masked: padding vertices attend to themselves only, and are never keys of real v
 This file holds the kernels; the ``TopologyPlan`` they run on (built once per batch,
 shared by the layers) comes from topology.py:
   * "dense": (B, N, N) bias, one fused SDPA call; the paper formula verbatim.
+  * "flex": the same pairs as (B, N, N) uint8 codes through FlexAttention (score_mod looks
+    up the band weight, a block mask skips empty tiles): opt-in, meant for CUDA.
   * "sparse": clustered query blocks, each attending to its rows' neighbourhoods only.
     Rows that only have themselves (padding, isolated vertices) are not attended at all:
     their output is their own value. Blocks of similar key counts are padded into a few
@@ -174,6 +176,50 @@ def dense_sdpa(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, bias: torch.Te
     return o
 
 
+# ------------------------------------------------------------------ FlexAttention kernel
+_COMPILED_FLEX = None
+
+
+def _compiled_flex_attention():
+    """torch.compile(flex_attention), built on first use (eager FlexAttention materialises
+    every score; compiling needs Triton on CUDA, a C++ compiler on CPU). Default dynamic
+    handling: ``dynamic=True`` from the start hit an Inductor C++ codegen error on CPU
+    (torch 2.13); automatic dynamic shapes take over after the first new vertex count."""
+    global _COMPILED_FLEX
+    if _COMPILED_FLEX is None:
+        from torch.nn.attention.flex_attention import flex_attention
+
+        _COMPILED_FLEX = torch.compile(flex_attention)
+    return _COMPILED_FLEX
+
+
+def flex_plta(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, table: torch.Tensor,
+              plan: TopologyPlan) -> torch.Tensor:
+    """The PLTA formula through FlexAttention (``plta_impl="flex"``, meant for CUDA):
+    q, k, v (B, H, N, d) -> (B, H, N, d). A score_mod adds table[code] of each pair from the
+    plan's (B, N, N) uint8 codes; the block mask skips 128 x 128 tiles with no band pair (far
+    pairs too when the plan skips them, as the sparse kernel does) and pairs with a padding
+    end. Tested against the dense formula: compiled forward on CPU (FlexAttention has no CPU
+    backward), forward + backward on CUDA (``gpu`` tests); not timed on a GPU yet."""
+    from torch.nn.attention.flex_attention import create_block_mask
+
+    if q.device.type == "cpu" and torch.is_grad_enabled() and (q.requires_grad or table.requires_grad):
+        raise NotImplementedError("plta_impl='flex' has no backward on CPU (FlexAttention trains on CUDA only); "
+                                  "train on CPU with plta_impl='auto' | 'sparse' | 'dense' (same formula)")
+    codes = plan.dense_codes()  # (B, N, N) uint8
+    limit = plan.l_hop if plan.skip_far else plan.far_code  # highest code that attends
+
+    def mask_mod(b, h, qi, ki):
+        return codes[b, qi, ki] <= limit
+
+    def score_mod(score, b, h, qi, ki):
+        return score + table[codes[b, qi, ki].long()]
+
+    block_mask = plan.cached(("flex_block_mask", limit, q.device.type), lambda: create_block_mask(
+        mask_mod, plan.B, None, plan.N, plan.N, device=q.device))
+    return _compiled_flex_attention()(q, k, v, score_mod=score_mod, block_mask=block_mask)
+
+
 class PLTAAttention(nn.Module):
     """x (B, N, C) -> x + PLTA(LN(x)). ``neighbourhood="one_ring"`` turns the layer into
     the conference DyMeshVAE's hard 1-ring-masked attention (bias 0 inside, -inf outside)."""
@@ -224,6 +270,9 @@ class PLTAAttention(nn.Module):
         B, N, C3 = qkv.shape
         C, H = C3 // 3, self.heads
         table = self.bias_table()
+        if plan.mode == "flex":
+            q, k, v = (split_heads(t, H) for t in qkv.chunk(3, dim=-1))  # (B, H, N, d)
+            return merge_heads(flex_plta(q, k, v, table.to(q.dtype), plan))
         if plan.mode == "dense":
             q, k, v = (split_heads(t, H) for t in qkv.chunk(3, dim=-1))  # (B, H, N, d)
             table = table.to(q.dtype)

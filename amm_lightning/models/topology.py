@@ -43,7 +43,7 @@ from scipy.sparse.csgraph import reverse_cuthill_mckee
 from ..utils.lru import LRUCache
 from .hop_bands import HopBands, hop_bands
 
-MODES = ("auto", "dense", "sparse")
+MODES = ("auto", "dense", "sparse", "flex")
 
 
 # ------------------------------------------------------------------ per-sample layout
@@ -156,7 +156,7 @@ class TopologyPlan:
     grouped into blocks (same layout as SampleLayout, positions global); positions >=
     self_start attend to themselves only."""
 
-    mode: str  # "dense" | "sparse"
+    mode: str  # "dense" | "sparse" | "flex" (the dense pair list, run by FlexAttention)
     B: int
     N: int
     l_hop: int
@@ -184,7 +184,7 @@ class TopologyPlan:
     @property
     def work(self) -> int:
         """Score entries per head: sparse sum of block rows x keys, dense B N^2."""
-        return self.B * self.N * self.N if self.mode == "dense" else int(self.codes.numel())
+        return int(self.codes.numel()) if self.mode == "sparse" else self.B * self.N * self.N
 
     @property
     def device(self) -> torch.device:
@@ -255,6 +255,21 @@ class TopologyPlan:
             return far.view(-1).index_put((self.dense_flat.to(table.device),), vals).view(B, N, N)
 
         return self.cached(None if key is None else ("dense",) + key, make)
+
+    def dense_codes(self) -> torch.Tensor:
+        """(B, N, N) uint8 band code of every pair (dense / flex plans): band l <= L_hop, FAR
+        for the other pairs of a sample, FORBIDDEN (L_hop + 2) for pairs with a padding end;
+        padding rows keep their diagonal (band 0). 1 byte per pair, 4x less than the bias."""
+
+        def make():
+            B, N = self.B, self.N
+            vm = self.vertex_mask
+            codes = torch.full((B, N, N), self.far_code, dtype=torch.uint8, device=vm.device)
+            codes.masked_fill_(~(vm[:, :, None] & vm[:, None, :]), self.far_code + 1)
+            codes.view(-1)[self.dense_flat.to(vm.device)] = self.dense_band.to(vm.device)
+            return codes
+
+        return self.cached(("codes",), make)
 
 
 @dataclass
@@ -406,6 +421,8 @@ def select_plan(vertex_mask: torch.Tensor, l_hop: int, mode: str, skip_far: bool
     if mode not in MODES:
         raise ValueError(f"PLTA mode must be one of {MODES}, got {mode!r}")
     dense_ok = mode == "auto" and dense_cheap and B * N * N <= dense_max_elems
+    if mode == "flex":  # the dense pair list; FlexAttention skips the empty tiles itself
+        return replace(dense_plan(), mode="flex")
     if mode == "dense" or (dense_ok and not skip_far):
         return dense_plan()
     layouts = sample_layouts()
@@ -535,7 +552,7 @@ def plan_topology(edge_index, num_slots: int, l_hop: int, vertex_mask: torch.Ten
             lay = build_sample_layout(h, None, block_size, skip_far)
             # the bands are only needed again by a dense plan: keep them for meshes that
             # would be dense on their own
-            keep = mode == "dense" or (mode == "auto" and prefers_dense(1, nv[b], lay.work, dense_max_elems))
+            keep = mode in ("dense", "flex") or (mode == "auto" and prefers_dense(1, nv[b], lay.work, dense_max_elems))
             ent = _CacheEntry(DensePairs.from_hop(h) if keep else None, lay)
             cache.put(key, ent)
         entries.append(ent)

@@ -268,3 +268,54 @@ def test_sparse_kernel_bf16_close_to_fp32(cesium_setup):
     assert dtypes == [torch.float32, torch.bfloat16]
     assert torch.isfinite(low).all()
     assert (low.float() - ref).abs().max() <= 0.05 * ref.abs().max()
+
+
+def _has_cpp_compiler() -> bool:
+    import shutil
+
+    return any(shutil.which(c) for c in ("g++", "c++", "clang++"))
+
+
+def _flex_case(real_meshes, device):
+    torch.manual_seed(6)
+    batch = make_batch([real_meshes["RiggedFigure"], real_meshes["greenman"]])
+    B, _, N, _ = batch["vertices"].shape
+    hb = hop_bands(batch["edge_index"], B * N, 4)
+    m = batch["vertex_mask"].to(device)
+    blk = PLTABlock(16, 2.0, num_heads=2, l_hop=4, gamma=0.5).to(device)
+    x = torch.randn(B, N, 16, device=device)
+    return blk, x, m, lambda mode, **kw: build_plan(hb, batch["vertex_mask"], mode, **kw).to(device)
+
+
+@pytest.mark.skipif(not _has_cpp_compiler(), reason="torch.compile on CPU needs a C++ compiler")
+def test_flex_forward_matches_dense_formula_cpu(real_meshes):
+    """plta_impl="flex" (FlexAttention: score_mod looks up the band weight, block mask skips
+    empty tiles and padding), compiled on CPU: the forward equals the dense formula on a
+    padded batch, exactly with far pairs kept and within the far field's 1e-9 weights when
+    skipped; on CPU a forward that needs gradients fails with a message."""
+    blk, x, m, plan = _flex_case(real_meshes, "cpu")
+    with torch.no_grad():
+        dense = blk(x, plan("dense"))
+        flex_all = blk(x, plan("flex", skip_far=False))
+        flex = blk(x, plan("flex"))
+    assert plan("flex").mode == "flex" and plan("flex").dense_codes().dtype == torch.uint8
+    assert (flex_all[m] - dense[m]).abs().max() <= 1e-5
+    assert (flex[m] - dense[m]).abs().max() <= 1e-4
+    assert torch.allclose(flex[~m], dense[~m], atol=1e-5)  # padding rows: themselves only
+    with pytest.raises(NotImplementedError, match="no backward on CPU"):
+        blk(x.requires_grad_(True), plan("flex"))
+
+
+@pytest.mark.gpu
+def test_flex_forward_backward_match_dense_cuda(real_meshes):
+    blk, x, m, plan = _flex_case(real_meshes, "cuda")
+    w = torch.randn_like(x) * m[..., None]
+    grads = []
+    for p in (plan("dense"), plan("flex", skip_far=False)):
+        blk.zero_grad()
+        xi = x.clone().requires_grad_(True)
+        out = blk(xi, p)
+        (out * w).sum().backward()
+        grads.append([out.detach(), xi.grad] + [q.grad.clone() for q in blk.parameters()])
+    for a, b in zip(*grads):
+        assert (a - b).abs().max() <= 1e-4 * max(1.0, a.abs().max().item())
