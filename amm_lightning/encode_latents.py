@@ -190,8 +190,11 @@ def _text_states(encoder, captions: list[str]) -> list[torch.Tensor]:
 def encode_shards(bundle: str | Path, shards: Sequence[str], out_dir: str | Path, data_dir: str | None = None,
                   batch_size: int = 8, device: str = "cpu", text_encoder: str | None = None,
                   max_vertices: int | None = None, num_workers: int = 0, shard_samples: int = 1000,
-                  progress: bool = False) -> list[dict]:
+                  progress: bool = False, normalise: str = "rest") -> list[dict]:
     """Stream ``shards`` (any spec resolve_shards takes) through the frozen VAE once.
+    ``normalise``: "rest" (default) re-scales each clip by its rest pose first, as animate()
+    normalises a mesh at sampling (pipeline.rest_normalise; the stored rest pose, center and
+    scale are the re-scaled ones), "prep" keeps data_prep's coordinates.
     Returns the manifests written, one per output folder."""
     from torch.utils.data import DataLoader
 
@@ -201,6 +204,8 @@ def encode_shards(bundle: str | Path, shards: Sequence[str], out_dir: str | Path
 
     if batch_size < 1:
         raise EncodeError(f"--batch-size must be >= 1, got {batch_size}")
+    if normalise not in ("rest", "prep"):
+        raise EncodeError(f"--normalise must be 'rest' or 'prep', got {normalise!r}")
     vae = load_frozen_vae(bundle, device)
     urls: list[str] = []
     for spec in shards:
@@ -221,7 +226,7 @@ def encode_shards(bundle: str | Path, shards: Sequence[str], out_dir: str | Path
     for name, group_urls in groups.items():
         stream = MeshStream(StreamSpec(urls=group_urls, frames=1 << 20, vertex_buckets=DEFAULT_VERTEX_BUCKETS,
                                        batch_size=batch_size, train=False, max_vertices=max_vertices,
-                                       compute_normals=True))
+                                       compute_normals=True, normalise=normalise))
         loader = DataLoader(stream, batch_size=None, num_workers=num_workers)
         writer = LatentFolderWriter(out_root, name, shard_samples)
         skipped, t0 = 0, time.time()
@@ -255,6 +260,7 @@ def encode_shards(bundle: str | Path, shards: Sequence[str], out_dir: str | Path
             "vae_bundle": str(bundle), "vae_bundle_hash": vae.hash,
             "latent_dim": int(getattr(vae.net, "latent_dim", 32)),
             "text_encoder": encoder_id, "source_shards": group_urls, "skipped": skipped,
+            "normalise": normalise,
         }))
     return manifests
 
@@ -272,12 +278,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-vertices", type=int, default=None)
     p.add_argument("--num-workers", type=int, default=0)
     p.add_argument("--shard-samples", type=int, default=1000, help="samples per output shard")
+    p.add_argument("--normalise", default="rest", choices=["rest", "prep"],
+                   help="rest (default): scale each clip by its rest pose, as sampling does; prep: as data_prep wrote it")
     p.add_argument("-q", "--quiet", action="store_true")
     args = p.parse_args(argv)
     try:
         manifests = encode_shards(args.bundle, args.shards, args.out, args.data_dir, args.batch_size, args.device,
                                   args.text_encoder, args.max_vertices, args.num_workers, args.shard_samples,
-                                  progress=not args.quiet and sys.stderr.isatty())
+                                  progress=not args.quiet and sys.stderr.isatty(), normalise=args.normalise)
     except (EncodeError, FileNotFoundError, ValueError) as e:
         print(f"encode_latents: error: {e}", file=sys.stderr)
         return 2

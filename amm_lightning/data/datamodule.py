@@ -33,7 +33,7 @@ import lightning.pytorch as pl
 from torch.utils.data import DataLoader
 
 from amm_lightning.data.curriculum import Stage, StagePosition, parse_stages, stage_at, total_steps
-from amm_lightning.data.pipeline import MeshStream, StreamSpec
+from amm_lightning.data.pipeline import NORMALISE_MODES, MeshStream, StreamSpec
 from amm_lightning.data.sources import manifest_sample_counts, resolve_shards
 
 # sqrt(2)-spaced edges: on the demo data a batch pads 6-10% of its vertex slots, where
@@ -97,6 +97,10 @@ class MeshDataModule(pl.LightningDataModule):
             that has ``plan_options()`` (DyMeshVAEFlex; none found: off); a dict: the
             keyword arguments of ``models.topology.plan_topology`` (l_hop, mode, ...);
             null: off (the network plans, with its own per-process cache).
+        normalise: "prep" (default: the coordinates data_prep wrote, each clip scaled by
+            the extent of all its frames) or "rest" (each cropped clip re-scaled by its first
+            frame, as a sampler normalises the static mesh it is given; the generator's
+            default: otherwise the rest pose's size tells SGTT how far the clip moves).
         seed: base seed; training streams are seeded by (seed, stage, the global step and
             epoch at which they were built, rank, worker).
         rank / world_size: override the trainer's (tests, tools).
@@ -125,11 +129,15 @@ class MeshDataModule(pl.LightningDataModule):
         pin_memory: bool = False,
         prefetch_factor: int | None = 2,
         plan_topology: str | dict | None = None,
+        normalise: str = "prep",
         seed: int = 0,
         rank: int | None = None,
         world_size: int | None = None,
     ):
         super().__init__()
+        if normalise not in NORMALISE_MODES:
+            raise ValueError(f"data.normalise must be one of {NORMALISE_MODES}, got {normalise!r}")
+        self.normalise = normalise
         self.data_dir = None if data_dir is None else str(data_dir)
         self.stages: list[Stage] = parse_stages(_plain(stages), batch_size, max_tokens,
                                                   steps_per_stage)
@@ -268,6 +276,7 @@ class MeshDataModule(pl.LightningDataModule):
             rank=r, world_size=w, min_frames=self.min_frames, max_vertices=self.max_vertices,
             compute_normals=self.compute_normals, topology_cache=self.topology_cache,
             expected_samples=self._expected(st.train), topology_plan=self.topology_plan_options(),
+            normalise=self.normalise,
         ))
 
     def eval_stream(self, split: str, stage_index: int | None = None, rank: int | None = None,
@@ -289,7 +298,7 @@ class MeshDataModule(pl.LightningDataModule):
             min_frames=self.min_frames, max_vertices=self.max_vertices,
             compute_normals=self.compute_normals, topology_cache=self.topology_cache,
             stage_name=st.name, expected_samples=self._expected(spec),
-            topology_plan=self.topology_plan_options(),
+            topology_plan=self.topology_plan_options(), normalise=self.normalise,
         ))
 
     def loader(self, stream: MeshStream, num_workers: int, persistent: bool = False) -> DataLoader:

@@ -135,6 +135,8 @@ class SGTTDataModule(MeshDataModule):
     def __init__(self, *args, source: str = "raw", vae_bundle: str | None = None,
                  token_buckets: Sequence[int] = DEFAULT_TOKEN_BUCKETS,
                  text_encoder_id: dict | None = None, **kwargs):
+        # generator data is normalised as at sampling (by the rest pose): see MeshDataModule
+        kwargs.setdefault("normalise", "rest")
         super().__init__(*args, **kwargs)
         if source not in ("raw", "latents"):
             raise ValueError(f"data.source must be 'raw' or 'latents', got {source!r}")

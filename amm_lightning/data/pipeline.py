@@ -218,6 +218,26 @@ class StreamSpec:
     # keyword arguments of models.topology.plan_topology (a network's plan_options()):
     # each batch then carries its PLTA plan as batch["topology_plan"]; None: no plan
     topology_plan: dict | None = None
+    # "prep": coordinates as data_prep wrote them (the clip scaled by the extent of all its
+    # frames); "rest": each (cropped) clip re-scaled so its first frame fills [-0.5, 0.5]^3
+    # about its centroid, as animate() normalises the one mesh a sampler has (generator data)
+    normalise: str = "prep"
+
+
+NORMALISE_MODES = ("prep", "rest")
+
+
+def rest_normalise(vertices: np.ndarray, center: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """(T, N, 3) clip in data_prep coordinates (original = v * scale + center) -> the clip
+    centred on its first frame's centroid and scaled so that frame spans 1 (max |v - c| =
+    0.5, animate.normalise_rest's rule), with the composed (center, scale) that still map
+    back to the original coordinates. A first frame of zero extent is left as it is."""
+    v = vertices.astype(np.float64)
+    c = v[0].mean(axis=0)
+    ext = 2.0 * float(np.abs(v[0] - c).max())
+    if not ext > 0:
+        return vertices, center, scale
+    return ((v - c) / ext).astype(np.float32), center + scale * c, scale * ext
 
 
 class MeshStream(IterableDataset):
@@ -299,6 +319,10 @@ class MeshStream(IterableDataset):
         start = int(rng.integers(T - length + 1)) if (s.train and T > length) else 0
         vertices = np.ascontiguousarray(sample.vertices[start:start + length])
         meta = sample.meta
+        center = np.asarray(meta["center"], dtype=np.float64).reshape(3)
+        scale = float(meta["scale"])
+        if s.normalise == "rest":
+            vertices, center, scale = rest_normalise(vertices, center, scale)
         if self.topologies is None:
             self.topologies = TopologyCache(s.topology_cache)
         topo = self.topologies.get(topology_key, sample.faces, vertices.shape[1])
@@ -309,8 +333,8 @@ class MeshStream(IterableDataset):
             edges=topo.edges,
             normals=topo.normals(vertices[0]) if s.compute_normals else None,
             caption=str(meta.get("caption", "")),
-            center=np.asarray(meta["center"], dtype=np.float32).reshape(3),
-            scale=float(meta["scale"]),
+            center=center.astype(np.float32),
+            scale=float(scale),
             num_chunks=schema.num_chunks(length),
         )
 

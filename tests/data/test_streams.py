@@ -222,3 +222,35 @@ def test_max_vertices_filter(shard_root):
     dm = _dm(shard_root, frames=16, max_vertices=1000)
     for b in dm.loader(dm.train_stream(0), 0):
         assert int(b["num_vertices"].max()) <= 1000
+
+
+def test_rest_normalise_scales_by_the_first_frame_and_maps_back(shard_root):
+    """normalise="rest" (the generator's data): every clip's first frame is centred on its
+    centroid with max |v| = 0.5, later frames may leave the cube, and (center, scale) still
+    map each vertex back to the same original position as data_prep's coordinates do."""
+    from amm_lightning.data.pipeline import rest_normalise
+
+    def stream(mode):
+        urls = resolve_shards("DM_4096v_32f_val", str(shard_root))
+        return MeshStream(StreamSpec(urls=urls, frames=32, vertex_buckets=BUCKETS, batch_size=4, train=False,
+                                     normalise=mode))
+
+    seen = 0
+    for prep, rest in zip(stream("prep"), stream("rest")):
+        assert prep["keys"] == rest["keys"]
+        for b in range(len(prep["keys"])):
+            n, t = int(prep["num_vertices"][b]), int(prep["frame_mask"][b].sum())
+            vp, vr = prep["vertices"][b, :t, :n].double(), rest["vertices"][b, :t, :n].double()
+            v0 = vr[0]
+            assert v0.mean(0).abs().max() < 1e-5 and abs(v0.abs().max().item() - 0.5) < 1e-5
+            orig_p = vp * prep["scale"][b].double() + prep["center"][b].double()
+            orig_r = vr * rest["scale"][b].double() + rest["center"][b].double()
+            assert (orig_p - orig_r).abs().max() <= 1e-5 * max(1.0, orig_p.abs().max().item())
+            assert torch.allclose(prep["normals"][b, :n], rest["normals"][b, :n], atol=1e-5)  # scale-free
+            seen += 1
+    assert seen >= 10
+    flat = np.zeros((2, 5, 3), np.float32)  # zero extent: left as it is
+    v, c, s = rest_normalise(flat, np.ones(3), 2.0)
+    assert v is flat and s == 2.0
+    with pytest.raises(ValueError, match="data.normalise"):
+        _dm(shard_root, normalise="bbox")

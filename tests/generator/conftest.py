@@ -21,14 +21,16 @@ def tiny_vae_kwargs() -> dict:
     return kwargs
 
 
-def mesh_batches(data_dir: Path, subset: str, batch_size: int = 4, frames: int = 64):
+def mesh_batches(data_dir: Path, subset: str, batch_size: int = 4, frames: int = 64, normalise: str = "rest"):
+    """Mesh batches as the generator sees them (SGTTDataModule / encode_latents default:
+    clips re-scaled by their rest pose)."""
     from amm_lightning.data.datamodule import DEFAULT_VERTEX_BUCKETS
     from amm_lightning.data.pipeline import MeshStream, StreamSpec
     from amm_lightning.data.sources import resolve_shards
 
     urls = resolve_shards(subset, str(data_dir))
     return MeshStream(StreamSpec(urls=urls, frames=frames, vertex_buckets=DEFAULT_VERTEX_BUCKETS,
-                                 batch_size=batch_size, train=False))
+                                 batch_size=batch_size, train=False, normalise=normalise))
 
 
 def export_vae_bundle(net: torch.nn.Module, kwargs: dict, out: Path, batches) -> Path:

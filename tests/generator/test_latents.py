@@ -117,3 +117,23 @@ def test_cached_and_on_the_fly_give_the_same_loss(gen_data_root, tiny_vae_bundle
     assert "text" in text_batch and text_batch["text_mask"].any(1).all()
     with torch.no_grad():
         torch.testing.assert_close(loss(text_batch, 7), on_the_fly, rtol=1e-2, atol=1e-4)
+
+
+def test_latents_are_of_rest_normalised_clips(latent_root, gen_data_root):
+    """encode_latents re-scales each clip by its rest pose (as animate() normalises the mesh
+    it is given): the stored rest pose spans [-0.5, 0.5] about its centroid, the manifest
+    says so, and (center, scale) map it back onto the shard's original coordinates."""
+    folder = latent_root / "latents" / "demo" / "DM_4096v_16f_val"
+    assert json.loads((folder / "manifest.json").read_text())["normalise"] == "rest"
+    prep = {}
+    for batch in mesh_batches(gen_data_root / "demo", "DM_4096v_16f_val", batch_size=4, normalise="prep"):
+        for b, key in enumerate(batch["keys"]):
+            n = int(batch["num_vertices"][b])
+            prep[key] = batch["vertices"][b, 0, :n].double() * batch["scale"][b].double() + batch["center"][b].double()
+    samples = _latent_samples(folder)
+    assert samples and set(samples) <= set(prep)
+    for key, s in samples.items():
+        rest = torch.from_numpy(s.rest).double()
+        assert rest.mean(0).abs().max() < 1e-5 and abs(rest.abs().max().item() - 0.5) < 1e-5
+        orig = rest * float(s.meta["scale"]) + torch.tensor(s.meta["center"], dtype=torch.float64)
+        assert (orig - prep[key]).abs().max() <= 1e-5 * max(1.0, prep[key].abs().max().item())
