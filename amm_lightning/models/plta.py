@@ -53,9 +53,9 @@ class _GroupedSparseAttention(torch.autograd.Function):
     exp(S - lse), O = P V. Backward recomputes S from the saved log-sum-exp (no softmax
     pass, nothing of size pairs is kept between passes: memory O(M x d) + one group's
     scores). One code path for every device, dtype and for learnable band weights. On an
-    idle 2-core CPU it runs as fast as one SDPA call per block (N = 4,096 x 2 and 8,160 x 1:
-    0.29-0.31 s vs 0.30 s and 0.48-0.54 s vs 0.49 s per layer fwd + bwd, width 256) and
-    2-3x faster when the cores are shared (fewer, larger ops); ATen's fused CPU flash
+    idle 2-core CPU it is about as fast as one SDPA call per block (per layer fwd + bwd,
+    width 256: 0.25-0.27 s vs 0.26 s at N = 4,096 x 2; 0.48-0.49 s vs 0.45 s for the
+    8,160-vertex dragon) and 2-3x faster when the cores are shared (fewer, larger ops); ATen's fused CPU flash
     kernel was slower (its backward at d = 256) and gives no bias gradient. Groups of
     <= 4 blocks (max_blocks) keep the key padding small. Softmax statistics are fp32 for
     half-precision inputs."""
@@ -72,10 +72,10 @@ class _GroupedSparseAttention(torch.autograd.Function):
         lses = []
         for g, bias in zip(groups, biases):
             G, R = g.rows.shape
-            s = _scores(q, k, g, bias, scale)  # (G*H, R, U), fp32 for half inputs
+            s = _scores(_gather(q, g.rows), _gather(k, g.keys), bias, scale)  # (G*H, R, U), fp32 for half inputs
             lse = torch.logsumexp(s, dim=-1, keepdim=True)  # (G*H, R, 1)
             p = s.sub_(lse).exp_().to(v.dtype)
-            vg = v[:, g.keys].transpose(0, 1).reshape(G * H, -1, d)  # (G*H, U, d)
+            vg = _gather(v, g.keys)  # (G*H, U, d)
             o = torch.bmm(p, vg).view(G, H, R, d).transpose(0, 1).reshape(H, G * R, d)
             out[:, g.real_rows] = o[:, g.real]
             lses.append(lse)
@@ -97,11 +97,10 @@ class _GroupedSparseAttention(torch.autograd.Function):
         for g, bias, lse in zip(plan.block_groups(ctx.max_blocks), ctx.biases, lses):
             G, R = g.rows.shape
             U = g.keys.shape[1]
-            bh = lambda t, L: t.transpose(0, 1).reshape(G * H, L, d)  # noqa: E731  (H, G, L, d) -> (G*H, L, d)
-            p = _scores(q, k, g, bias.detach(), scale).sub_(lse).exp_()  # (G*H, R, U) in acc
-            do = bh(dout[:, g.rows] * g.row_mask[None, :, :, None].to(dout.dtype), R)  # padded rows: 0
-            delta = (do.to(acc) * bh(out[:, g.rows], R).to(acc)).sum(-1, keepdim=True)  # rowsum(dO * O)
-            kg, vg, qg = bh(k[:, g.keys], U), bh(v[:, g.keys], U), bh(q[:, g.rows], R)
+            qg, kg, vg = _gather(q, g.rows), _gather(k, g.keys), _gather(v, g.keys)  # (G*H, R | U, d)
+            p = _scores(qg, kg, bias.detach(), scale).sub_(lse).exp_()  # (G*H, R, U) in acc
+            do = _gather(dout, g.rows) * g.row_mask.repeat_interleave(H, 0)[:, :, None].to(dout.dtype)  # pad rows: 0
+            delta = (do.to(acc) * _gather(out, g.rows).to(acc)).sum(-1, keepdim=True)  # rowsum(dO * O)
             dv_g = torch.bmm(p.to(do.dtype).transpose(1, 2), do)  # (G*H, U, d)
             ds = p.mul_(torch.bmm(do, vg.transpose(1, 2)).to(acc).sub_(delta))  # dL/dS (G*H, R, U)
             if gtab is not None:  # bias shared by heads: dL/dtable[c] = sum of dS over pairs with code c
@@ -118,16 +117,20 @@ class _GroupedSparseAttention(torch.autograd.Function):
         return dq, dk, dv, None if gtab is None else gtab.to(table.dtype), None, None
 
 
-def _scores(q, k, g, bias, scale: float) -> torch.Tensor:
-    """(G*H, R, U) scores Q K^T * scale + bias of one block group, in _acc_dtype."""
-    H, _, d = q.shape
-    G, R = g.rows.shape
-    U = g.keys.shape[1]
-    qg = q[:, g.rows].transpose(0, 1).reshape(G * H, R, d)
-    kg = k[:, g.keys].transpose(0, 1).reshape(G * H, U, d)
+def _gather(t: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """t (H, M, d), idx (G, L) positions -> (G*H, L, d), group-major (the bmm batch)."""
+    G, L = idx.shape
+    return t[:, idx].transpose(0, 1).reshape(G * t.shape[0], L, t.shape[-1])
+
+
+def _scores(qg: torch.Tensor, kg: torch.Tensor, bias: torch.Tensor, scale: float) -> torch.Tensor:
+    """(G*H, R, U) scores Q K^T * scale + bias of one block group (qg (G*H, R, d), kg
+    (G*H, U, d), bias (G, R, U) shared by the heads), in _acc_dtype."""
+    G, R, U = bias.shape
+    H = qg.shape[0] // G
     b = bias.unsqueeze(1).expand(G, H, R, U).reshape(G * H, R, U)  # a view when H = 1
-    acc = _acc_dtype(q.dtype)
-    if q.dtype == acc:
+    acc = _acc_dtype(qg.dtype)
+    if qg.dtype == acc:
         return torch.baddbmm(b.to(acc), qg, kg.transpose(1, 2), alpha=scale)
     return torch.bmm(qg, kg.transpose(1, 2)).to(acc).mul_(scale).add_(b.to(acc))
 
