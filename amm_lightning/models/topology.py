@@ -221,7 +221,7 @@ class TopologyPlan:
         return cache[key]
 
     def block_groups(self, max_blocks: int = 4, max_elems: int = 1 << 24) -> list["BlockGroup"]:
-        """The sparse blocks as a few uniform batches (CPU flash kernel, plta.py): blocks
+        """The sparse blocks as a few uniform batches (the sparse kernel, plta.py): blocks
         sorted by key count and packed, at most ``max_blocks`` per group and about
         ``max_elems`` entries of bias + gathered keys/values, each padded to one
         (G, R, U) shape. Padded rows repeat their block's first row (same scores, output
