@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from amm_lightning.flow import guided_velocity, sample_noise, sample_ode
-from amm_lightning.geometry import one_ring_edges
+from amm_lightning.geometry import one_ring_edges, rest_pose_frame
 
 
 def _as_stats(latent_stats: dict) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
@@ -45,8 +45,7 @@ def _as_stats(latent_stats: dict) -> dict[str, tuple[torch.Tensor, torch.Tensor]
 def normalise_rest(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     """As data_prep.process.normalise for one frame: (normalised (N, 3), center (3,), scale)."""
     v = np.asarray(vertices, dtype=np.float64)
-    center = v.mean(axis=0)
-    scale = 2.0 * float(np.abs(v - center).max())
+    center, scale = rest_pose_frame(v)
     if not scale > 0:
         raise ValueError("mesh has zero extent (all vertices coincide)")
     return ((v - center) / scale).astype(np.float32), center, scale

@@ -70,3 +70,14 @@ def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
         vn.scatter_add_(1, f[..., k:k + 1].expand(-1, -1, 3), fn)
     norm = vn.norm(dim=-1, keepdim=True)
     return torch.where(norm > 1e-20, vn / norm.clamp(min=1e-20), torch.zeros_like(vn))
+
+
+def rest_pose_frame(rest: np.ndarray) -> tuple[np.ndarray, float]:
+    """(center (3,) float64, scale) of a rest pose (N, 3): its centroid and twice its largest
+    coordinate offset, so (v - center) / scale spans [-0.5, 0.5] on its widest axis. The
+    rule sampling uses on the one mesh it has (animate.normalise_rest) and the generator's
+    data uses on each clip's first frame (data.pipeline.rest_normalise). scale is 0 for a
+    rest pose of zero extent."""
+    v = np.asarray(rest, dtype=np.float64)
+    center = v.mean(axis=0)
+    return center, 2.0 * float(np.abs(v - center).max())
