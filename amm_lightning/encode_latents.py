@@ -204,8 +204,10 @@ def encode_shards(bundle: str | Path, shards: Sequence[str], out_dir: str | Path
 
     if batch_size < 1:
         raise EncodeError(f"--batch-size must be >= 1, got {batch_size}")
-    if normalise not in ("rest", "prep"):
-        raise EncodeError(f"--normalise must be 'rest' or 'prep', got {normalise!r}")
+    from amm_lightning.data.pipeline import NORMALISE_MODES
+
+    if normalise not in NORMALISE_MODES:
+        raise EncodeError(f"--normalise must be one of {NORMALISE_MODES}, got {normalise!r}")
     vae = load_frozen_vae(bundle, device)
     urls: list[str] = []
     for spec in shards:
@@ -266,6 +268,8 @@ def encode_shards(bundle: str | Path, shards: Sequence[str], out_dir: str | Path
 
 
 def main(argv: list[str] | None = None) -> int:
+    from amm_lightning.data.pipeline import NORMALISE_MODES
+
     p = argparse.ArgumentParser(prog="python -m amm_lightning.encode_latents", description=__doc__.split("\n\n")[0])
     p.add_argument("--bundle", required=True, help="VAE bundle folder (amm_lightning.export output)")
     p.add_argument("--shards", required=True, nargs="+", help="shard specs: subset names, paths, globs, URLs")
@@ -278,7 +282,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-vertices", type=int, default=None)
     p.add_argument("--num-workers", type=int, default=0)
     p.add_argument("--shard-samples", type=int, default=1000, help="samples per output shard")
-    p.add_argument("--normalise", default="rest", choices=["rest", "prep"],
+    p.add_argument("--normalise", default="rest", choices=list(NORMALISE_MODES),
                    help="rest (default): scale each clip by its rest pose, as sampling does; prep: as data_prep wrote it")
     p.add_argument("-q", "--quiet", action="store_true")
     args = p.parse_args(argv)

@@ -116,11 +116,9 @@ def worker(model: str, case: str, steps: int, threads: int, official_repo: str |
         net = DyMeshVAE(T=16, output_dim=48)
         # dense 1-ring adjacency with self loops, (B, N, N) float (log(adj + 1e-9) inside)
         e = batch["edge_index"]
-        adj = torch.zeros(B * N, B * N)
-        adj[e[0], e[1]] = 1.0
-        adj = torch.stack([adj[b * N:(b + 1) * N, b * N:(b + 1) * N] for b in range(B)])
-        adj += torch.eye(N)[None]
-        adj.clamp_(max=1.0)
+        adj = torch.zeros(B, N, N)  # built in place: no (B N)^2 temporary in the measured peak RSS
+        adj[e[0] // N, e[0] % N, e[1] % N] = 1.0  # collate's edges never cross samples
+        adj[:, torch.arange(N), torch.arange(N)] = 1.0
 
         def step_loss():
             out = net(verts, verts[:, 0], valid_mask=vm, adj_matrix=adj)

@@ -249,6 +249,8 @@ class MeshStream(IterableDataset):
             raise ValueError("no shard URLs")
         if spec.train and spec.num_batches is None:
             raise ValueError("a training stream needs num_batches (its epoch length)")
+        if spec.normalise not in NORMALISE_MODES:
+            raise ValueError(f"normalise must be one of {NORMALISE_MODES}, got {spec.normalise!r}")
         self.spec = spec
         self.counter: SkipCounter | None = None
         self.topologies: TopologyCache | None = None
