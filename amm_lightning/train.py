@@ -119,10 +119,25 @@ def check_config(cfg: DictConfig) -> None:
             continue
         raise ConfigError(f"trainer.{key}={value!r} is a {kind}; it must be "
                           f"{' or '.join(sorted(kinds))}")
+    check_vae_bundle(cfg)
     for key, kinds in (("seed", ("int",)), ("train", ("bool",)), ("test", ("bool",)),
                        ("export", ("bool",)), ("ckpt_path", ("str", "null"))):
         if key in cfg and _json_kind(cfg[key]) not in kinds:
             raise ConfigError(f"{key}={cfg[key]!r} must be {' or '.join(kinds)}")
+
+
+def check_vae_bundle(cfg: DictConfig) -> None:
+    """SGTT training needs an exported VAE bundle (model.vae_bundle): refuse a missing one
+    before anything is built, and say how to make it."""
+    bundle = (cfg.get("model") or {}).get("vae_bundle")
+    if bundle is None:
+        return
+    missing = [n for n in ("config.json", "model.safetensors") if not (Path(bundle) / n).is_file()]
+    if missing:
+        problem = "no such folder" if not Path(bundle).is_dir() else f"not a VAE bundle (no {' or '.join(missing)})"
+        raise ConfigError(f"{bundle}: {problem}; train and export the VAE first: python -m amm_lightning.train "
+                          f"+experiment=vae_tiny data.data_dir=SHARDS export=true (writes exports/vae_tiny), "
+                          f"or python -m amm_lightning.export CKPT --out {bundle}; then pass model.vae_bundle=")
 
 
 # ------------------------------------------------------------------------------ run
@@ -245,8 +260,10 @@ def user_error_types() -> tuple[type[BaseException], ...]:
     from omegaconf.errors import OmegaConfBaseException
 
     from amm_lightning.data.pipeline import StreamError
+    from amm_lightning.data.sources import DataFolderError  # missing/empty data folder or subset
 
-    return ConfigError, BundleError, StreamError, CompactHydraException, OmegaConfBaseException
+    return (ConfigError, BundleError, StreamError, CompactHydraException, OmegaConfBaseException,
+            DataFolderError)
 
 
 def one_line(e: BaseException) -> str:

@@ -34,7 +34,7 @@ from torch.utils.data import DataLoader
 
 from amm_lightning.data.curriculum import Stage, StagePosition, parse_stages, stage_at, total_steps
 from amm_lightning.data.pipeline import NORMALISE_MODES, MeshStream, StreamSpec
-from amm_lightning.data.sources import manifest_sample_counts, resolve_shards
+from amm_lightning.data.sources import DataFolderError, manifest_sample_counts, resolve_shards, what_to_run
 
 # sqrt(2)-spaced edges: on the demo data a batch pads 6-10% of its vertex slots, where
 # octave edges (512/1024/...) padded 23-30% (bench/loader_bench.py)
@@ -176,7 +176,11 @@ class MeshDataModule(pl.LightningDataModule):
     def _resolve(self, spec: Any) -> list[str]:
         key = repr(spec)
         if key not in self._urls:
-            self._urls[key] = resolve_shards(spec, self.data_dir)
+            try:
+                self._urls[key] = resolve_shards(spec, self.data_dir)
+            except DataFolderError as e:  # say what makes the missing subsets
+                latents = getattr(self, "source", "raw") == "latents"
+                raise DataFolderError(f"{e}; {what_to_run(spec, self.data_dir, latents, e.empty)}") from None
             self._counts[key] = manifest_sample_counts(self._urls[key])
         return self._urls[key]
 

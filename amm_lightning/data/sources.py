@@ -56,6 +56,47 @@ def _read_manifest(folder: str) -> dict | None:
         raise FileNotFoundError(f"{path}: not a readable manifest ({type(e).__name__}: {e})") from None
 
 
+class DataFolderError(FileNotFoundError):
+    """The data folder, or a subset in it, is missing or empty; the message is one line,
+    ``<path>: <problem>`` (the data module adds what to run instead, see what_to_run).
+    amm-train reports it as a user error (one line, exit 2)."""
+
+    def __init__(self, message: str, empty: bool = False):
+        super().__init__(message)
+        self.empty = empty  # the subset exists but holds no samples
+
+
+def missing_subset_problem(name: str, data_dir: str) -> str:
+    """What is wrong when ``data_dir/name/manifest.json`` does not exist: the folder itself
+    is missing, holds no subset at all, or holds others (named)."""
+    if not os.path.isdir(data_dir):
+        return f"{data_dir}: no such folder"
+    held = sorted(d for d in os.listdir(data_dir)
+                  if _is_subset_name(d) and os.path.isfile(os.path.join(data_dir, d, schema.MANIFEST_NAME)))
+    if not held:
+        return f"{data_dir}: holds no shard subsets (no DM_*/{schema.MANIFEST_NAME})"
+    shown = ", ".join(held[:6]) + (f", ... ({len(held)} in all)" if len(held) > 6 else "")
+    return f"{os.path.join(data_dir, name)}: no such subset (the folder holds {shown})"
+
+
+def what_to_run(spec, data_dir: str | None, latents: bool, empty: bool = False) -> str:
+    """The command that makes the subsets a spec names, for a DataFolderError's message."""
+    parts = [p.strip() for item in ([spec] if isinstance(spec, str) else list(spec))
+             for p in str(item).split("::")]
+    names = [p for p in parts if _is_subset_name(p)]
+    if empty:
+        return ("data_prep splits by source file: give it more files (or name them with --val-sources / "
+                "--test-sources), or point data.val / data.test at another subset")
+    if latents:
+        return (f"encode them with: python -m amm_lightning.encode_latents --bundle VAE_BUNDLE --data-dir SHARDS "
+                f"--shards {' '.join(names) or 'SUBSETS'} --out {data_dir}, or set data.data_dir to the latent folder")
+    frames = sorted({schema.parse_subset_name(n)[1] for n in names})
+    maxv = sorted({schema.parse_subset_name(n)[0] for n in names})
+    return (f"make them with: python -m data_prep YOUR_FILES --out {data_dir} --windows "
+            f"{' '.join(map(str, frames)) or 16} --subsets {' '.join(map(str, maxv)) or 4096}, "
+            "or set data.data_dir to the folder that holds the DM_* subsets")
+
+
 def _resolve_subset(name: str, data_dir: str | None) -> list[str]:
     """Shards of a subset folder, from its manifest only: data_prep publishes a subset
     together with its manifest, so a folder without one is unfinished (a killed or running
@@ -68,13 +109,16 @@ def _resolve_subset(name: str, data_dir: str | None) -> list[str]:
         hint = ("; its *.tar without a manifest are an unfinished data_prep run (rerun it, or name "
                 "the tar files as a path/glob to read them anyway)"
                 if not is_remote(folder) and glob.glob(os.path.join(glob.escape(folder), "*.tar")) else "")
+        if not hint and not is_remote(folder):
+            raise DataFolderError(missing_subset_problem(name, data_dir))
         raise FileNotFoundError(f"subset {name!r}: no {schema.MANIFEST_NAME} under {folder}{hint}")
     if not isinstance(manifest, dict) or not isinstance(manifest.get("shards", []), list):
         raise FileNotFoundError(f"subset {name!r}: {_join(folder, schema.MANIFEST_NAME)} is not a "
                                 f"subset manifest (no 'shards' list)")
     shards = [_join(folder, s) for s in manifest.get("shards", [])]
     if not shards:
-        raise FileNotFoundError(f"subset {name!r}: {folder}/{schema.MANIFEST_NAME} lists no shards")
+        raise DataFolderError(f"{folder}: subset {name} holds no samples ({schema.MANIFEST_NAME} lists "
+                              "no shards; data_prep found no source for this split)", empty=True)
     if not is_remote(folder):
         missing = [s for s in shards if not os.path.isfile(s)]
         if missing:
