@@ -41,6 +41,7 @@ from amm_lightning.cluster import (SIGTERM_EXIT_CODE, AppendingCSVLogger, Atomic
                                    record_run_id, remove_stale_temp_files, run_id_for)
 from amm_lightning.utils.cpu_memory import set_mmap_threshold
 from amm_lightning.utils.instantiate import instantiate_callbacks, instantiate_loggers
+from amm_lightning.utils.quiet import quiet_lightning
 from amm_lightning.utils.seeding import RankSeedCallback
 
 CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
@@ -50,6 +51,7 @@ PROG = "amm-train"
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 os.environ.setdefault("WANDB_MODE", "offline")
+quiet_lightning()  # only messages a user can act on (utils/quiet.py)
 
 # ${amm_run_id:${paths.output_dir}}: the logger run id of a run folder (conf/logger/wandb.yaml)
 if not OmegaConf.has_resolver("amm_run_id"):
@@ -175,6 +177,18 @@ def _report(trainer: pl.Trainer, output_dir: str, metrics: dict) -> None:
         print(f"[amm_lightning] final metrics: {shown}")
 
 
+def _hparams_with_metrics(trainer: pl.Trainer, hparams: dict, metrics: dict) -> None:
+    """TensorBoard's HParams tab shows a run only once hyperparameters come with metrics:
+    at the end, the config with the final val/test metrics (as hp/<name>, so the metric
+    curves get no extra point)."""
+    from lightning.pytorch.loggers import TensorBoardLogger
+
+    final = {f"hp/{k}": float(v) for k, v in metrics.items() if k.startswith(("val/", "test/"))}
+    for lg in trainer.loggers:
+        if final and isinstance(lg, TensorBoardLogger):
+            lg.log_hyperparams(hparams, metrics=final, step=trainer.global_step)
+
+
 def _kill_other_ranks(trainer: pl.Trainer | None) -> None:
     """After a failure on the launching rank, its child ranks must not wait in a collective."""
     launcher = getattr(getattr(trainer, "strategy", None), "launcher", None)
@@ -225,6 +239,7 @@ def train(cfg: DictConfig) -> dict:
     except BaseException:
         _kill_other_ranks(trainer)
         raise
+    _hparams_with_metrics(trainer, hparams, metrics)
     if trainer.received_sigterm:  # arrived after the loops' last check (e.g. in on_train_end)
         _say(f"SIGTERM received at step {trainer.global_step}; exit {SIGTERM_EXIT_CODE}")
         raise SystemExit(SIGTERM_EXIT_CODE)

@@ -58,12 +58,13 @@ def run_make(tmp: Path, target: str, variables: dict[str, str]) -> tuple[subproc
     return proc, time.perf_counter() - t0
 
 
-def check_samples(samples: Path, n_vertices: int) -> None:
-    """Two prompts -> two GLBs that reload with morph targets on every primitive, and GIFs."""
+def check_samples(samples: Path, n_vertices: int, stem: str = "demo") -> None:
+    """Two prompts -> two GLBs (STEM_p{0,1}_s0.glb) that reload with morph targets on every
+    primitive, and GIFs."""
     import pygltflib
 
-    glbs = sorted(samples.glob("demo_p*_s0.glb"))
-    assert [g.name for g in glbs] == ["demo_p0_s0.glb", "demo_p1_s0.glb"]
+    glbs = sorted(samples.glob(f"{stem}_p*_s0.glb"))
+    assert [g.name for g in glbs] == [f"{stem}_p0_s0.glb", f"{stem}_p1_s0.glb"]
     for glb in glbs:
         g = pygltflib.GLTF2().load(str(glb))
         prims = [p for m in g.meshes for p in m.primitives]
@@ -72,7 +73,7 @@ def check_samples(samples: Path, n_vertices: int) -> None:
         assert g.animations, f"{glb}: no weights animation"
         gif = glb.with_suffix(".gif")
         assert gif.is_file() and gif.read_bytes()[:3] == b"GIF", f"{gif}: missing or not a GIF"
-    metrics = json.loads((samples / "demo_metrics.json").read_text())
+    metrics = json.loads((samples / f"{stem}_metrics.json").read_text())
     assert metrics, "empty sample metrics"
 
 

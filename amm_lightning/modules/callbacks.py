@@ -2,6 +2,8 @@
 
 LatentStatsCallback: the latent statistics pass at the end of fit, written next to the
 checkpoints for SGTT (see latent_stats.py for the maths).
+FinalValidation: a validation pass after the last step of a run that does not end on an
+epoch boundary (a short run would otherwise end with no val metrics and no previews).
 """
 
 from __future__ import annotations
@@ -75,3 +77,22 @@ class LatentStatsCallback(pl.Callback):
             self.last_written = write_latent_stats(stats, self._out_dir(trainer), meta, self.filename)
             rank_zero_info(f"[latent_stats] wrote {self.last_written[0]}")
         trainer.strategy.barrier("latent_stats")
+
+
+class FinalValidation(pl.Callback):
+    """Validate after the last training step (trainer.max_steps), also when it falls inside
+    an epoch: ``trainer.max_steps=20`` with 50-step epochs otherwise never validates.
+
+    Lightning's training loop validates in the step where ``trainer.should_stop`` is set
+    (the early-stopping path), so setting it at the last step is enough; when that step is
+    a validation step anyway, it still validates once. fast_dev_run and runs without
+    validation (limit_val_batches=0) are left alone."""
+
+    def on_train_batch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule, outputs, batch,
+                           batch_idx: int) -> None:
+        max_steps = trainer.max_steps
+        if max_steps is None or max_steps < 0 or trainer.global_step < max_steps:
+            return
+        if trainer.fast_dev_run or trainer.sanity_checking or not trainer.enable_validation:
+            return
+        trainer.should_stop = True

@@ -5,4 +5,5 @@ defaults:
   - progress_bar
   - curriculum
   - latent_stats
+  - final_validation
   - _self_
