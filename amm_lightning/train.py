@@ -207,6 +207,8 @@ def train(cfg: DictConfig) -> dict:
     _prepare_run_folder(cfg, output_dir)
 
     datamodule: pl.LightningDataModule = hydra.utils.instantiate(cfg.data, _convert_="object")
+    if cfg.get("train", True) and cfg.get("test", False):
+        datamodule.setup("test")  # a missing test subset fails now, not after the training
     model: pl.LightningModule = hydra.utils.instantiate(cfg.model, _convert_="object")
     callbacks = instantiate_callbacks(cfg.get("callbacks")) + [RankSeedCallback(cfg.seed),
                                                                SigtermCheckpoint()]

@@ -16,6 +16,8 @@ from pathlib import Path
 
 import pytest
 
+import amm_lightning.train  # noqa: F401  imported here: lightning's log handlers bind stderr at import
+from inprocess_train import run_main
 from test_demo_end_to_end import REAL_DATA, REPO, check_samples
 
 SECTION = "## Train on your own animations"
@@ -104,20 +106,19 @@ def test_readme_own_data_recipe_runs_as_written(tmp_path):
 # ------------------------------------------------------------------------ one-line errors
 
 
-def _last_line(proc) -> str:
-    lines = [line for line in proc.stderr.splitlines() if line.strip()]
-    return lines[-1] if lines else ""
+@pytest.fixture
+def train_error(monkeypatch, capsys, tmp_path):
+    """amm-train in this process (the errors come before the first step); asserts exit 2 and
+    no traceback, returns the error line."""
+    def run(*overrides: str) -> str:
+        code = run_main(monkeypatch, *overrides, f"hydra.run.dir={tmp_path / 'run'}", "trainer.max_steps=1")
+        err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+        assert code == 2, err[-20:]
+        assert err and not any("Traceback" in line for line in err), err[-20:]
+        assert err[-1].startswith("amm-train: error: "), err[-1]
+        return err[-1]
 
-
-def _train_error(tmp_path: Path, *overrides: str) -> str:
-    cmd = [sys.executable, "-m", "amm_lightning.train", *overrides, f"hydra.run.dir={tmp_path / 'run'}",
-           "trainer.max_steps=1"]
-    proc = _run(cmd, REPO, timeout=120)
-    assert proc.returncode == 2, proc.log[-3000:]
-    assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
-    last = _last_line(proc)
-    assert last.startswith("amm-train: error: "), last
-    return last
+    return run
 
 
 @pytest.fixture(scope="module")
@@ -133,45 +134,46 @@ def small_shards(tmp_path_factory) -> Path:
     return root
 
 
-def test_missing_data_folder_is_one_line(tmp_path):
+def test_missing_data_folder_is_one_line(train_error, tmp_path):
     missing = tmp_path / "no_such_shards"
-    last = _train_error(tmp_path, "+experiment=vae_tiny", f"data.data_dir={missing}")
+    last = train_error("+experiment=vae_tiny", f"data.data_dir={missing}")
     assert f"{missing}: no such folder; make them with: python -m data_prep" in last, last
     assert f"--out {missing} --windows 16 --subsets 4096" in last, last
 
 
-def test_empty_data_folder_is_one_line(tmp_path):
+def test_empty_data_folder_is_one_line(train_error, tmp_path):
     empty = tmp_path / "empty"
     empty.mkdir()
-    last = _train_error(tmp_path, "+experiment=vae_tiny", f"data.data_dir={empty}")
+    last = train_error("+experiment=vae_tiny", f"data.data_dir={empty}")
     assert f"{empty}: holds no shard subsets" in last and "python -m data_prep" in last, last
 
 
-def test_missing_and_empty_subsets_are_one_line(tmp_path, small_shards):
-    last = _train_error(tmp_path, "+experiment=vae_tiny", f"data.data_dir={small_shards}",
+def test_missing_and_empty_subsets_are_one_line(train_error, tmp_path, small_shards):
+    last = train_error("+experiment=vae_tiny", f"data.data_dir={small_shards}",
                         "data.stages.0.train=DM_4096v_32f_train")
     assert f"{small_shards / 'DM_4096v_32f_train'}: no such subset (the folder holds DM_4096v_16f_" in last, last
     assert "--windows 32 --subsets 4096" in last, last
-    last = _train_error(tmp_path, "+experiment=vae_tiny", f"data.data_dir={small_shards}", "test=true")
+    last = train_error("+experiment=vae_tiny", f"data.data_dir={small_shards}", "test=true")
     assert f"{small_shards / 'DM_4096v_16f_test'}: subset DM_4096v_16f_test holds no samples" in last, last
+    assert not list(tmp_path.glob("run/checkpoints/*.ckpt")), "the empty test subset must fail before training"
 
 
-def test_missing_latent_folder_names_encode_latents(tmp_path, small_shards):
+def test_missing_latent_folder_names_encode_latents(train_error, tmp_path):
     bundle = tmp_path / "vae"  # only needs to look like a bundle: the data folder fails first
     bundle.mkdir()
     (bundle / "config.json").write_text("{}")
     (bundle / "model.safetensors").write_bytes(b"")
-    last = _train_error(tmp_path, "+experiment=sgtt_tiny", "data=latents_demo",
+    last = train_error("+experiment=sgtt_tiny", "data=latents_demo",
                         f"data.data_dir={tmp_path / 'no_latents'}", f"model.vae_bundle={bundle}")
     assert "no such folder; encode them with: python -m amm_lightning.encode_latents" in last, last
 
 
 @pytest.mark.parametrize("make", ["none", "empty_folder"])
-def test_missing_vae_bundle_is_one_line(tmp_path, small_shards, make):
+def test_missing_vae_bundle_is_one_line(train_error, tmp_path, small_shards, make):
     bundle = tmp_path / "my_vae"
     if make == "empty_folder":
         bundle.mkdir()
-    last = _train_error(tmp_path, "+experiment=sgtt_tiny", f"data.data_dir={small_shards}",
+    last = train_error("+experiment=sgtt_tiny", f"data.data_dir={small_shards}",
                         f"model.vae_bundle={bundle}")
     problem = "no such folder" if make == "none" else "not a VAE bundle (no config.json or model.safetensors)"
     assert f"amm-train: error: {bundle}: {problem}; train and export the VAE first" in last, last

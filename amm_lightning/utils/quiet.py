@@ -1,7 +1,7 @@
 """Silence the messages of a training run that no user can act on, each by its own text
-(never a blanket filter): a torch deprecation inside Lightning's own code, Lightning's note
-on IterableDatasets with a length, its advertisement for a hosted logger, and the note that
-it keeps our RichModelSummary. Anything else Lightning or torch says still shows."""
+(never a blanket filter): a torch deprecation inside Lightning's own code, Lightning's notes
+on IterableDatasets with a length and on shuffling under overfit_batches, its advertisement
+for a hosted logger, and the note that it keeps our RichModelSummary. Anything else Lightning or torch says still shows."""
 
 from __future__ import annotations
 
@@ -14,6 +14,8 @@ _WARNINGS = (
     (r"`isinstance\(treespec, LeafSpec\)` is deprecated", FutureWarning),
     # our streams define __len__ (= data.epoch_steps) on purpose and split shards per worker
     (r"Your `IterableDataset` has `__len__` defined", UserWarning),
+    # debug=overfit: our streams repeat the same batches themselves; there is no sampler to turn off
+    (r"You requested to overfit but enabled (train|val) dataloader shuffling", UserWarning),
 )
 # info lines on the lightning loggers
 _LOG_PREFIXES = ("💡 Tip: For seamless cloud logging",
