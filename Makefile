@@ -56,7 +56,7 @@ say = @printf '\n\033[1m[demo %s] %s\033[0m\n' $(1) $(2)
 
 $(VAE_BUNDLE)/.done: $(DEMO_DATA)/.done
 	$(call say,2/6,"train the tiny VAE ($(DEMO_STEPS) steps) and export $(VAE_BUNDLE)")
-	$(BIN)/python -m amm_lightning.train +experiment=vae_tiny trainer.max_steps=$(DEMO_STEPS) export=true \
+	$(BIN)/python -m amm_lightning.train +experiment=vae_tiny trainer.max_steps=$(DEMO_STEPS) export=true export_overwrite=true \
 	  data.data_dir=$(DEMO_DATA) $(call bundle_args,$(VAE_BUNDLE)) $(VAE_ARGS)
 	touch $@
 
@@ -73,7 +73,7 @@ $(LATENTS)/.done: $(VAE_BUNDLE)/.done
 
 $(SGTT_BUNDLE)/.done: $(LATENTS)/.done
 	$(call say,5/6,"train the tiny SGTT on the cached latents ($(SGTT_STEPS) steps) and export $(SGTT_BUNDLE)")
-	$(BIN)/python -m amm_lightning.train +experiment=sgtt_tiny data=latents_demo trainer.max_steps=$(SGTT_STEPS) export=true \
+	$(BIN)/python -m amm_lightning.train +experiment=sgtt_tiny data=latents_demo trainer.max_steps=$(SGTT_STEPS) export=true export_overwrite=true \
 	  data.data_dir=$(LATENTS) model.vae_bundle=$(VAE_BUNDLE) $(call bundle_args,$(SGTT_BUNDLE)) $(SGTT_ARGS)
 	touch $@
 

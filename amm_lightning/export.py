@@ -12,6 +12,7 @@ Bundle layout (format_version 2, read back by amm_lightning.bundle.load_bundle):
 
 The network config comes from the run folder's ``config_resolved.yaml`` (written by train.py):
 the checkpoint's own folder, or the run folder when the checkpoint sits in ``checkpoints/``;
+an --out folder that already holds files is refused unless ``--overwrite``;
 no folder above the run folder is searched (pass --config otherwise). The checkpoint is read
 with ``torch.load(weights_only=True)`` only. Refusals are one line and exit status 2
 (``--debug`` shows the traceback).
@@ -99,11 +100,27 @@ def _replace_atomically(write, path: Path) -> None:
         tmp.unlink(missing_ok=True)
 
 
+def check_export_target(out_dir: str | Path, overwrite: bool, how: str = "pass --overwrite") -> None:
+    """Refuse to write into a folder that already holds something (a bundle that cached latents
+    or an SGTT were made with, or anything else) unless told to overwrite: BundleError naming
+    the folder and ``how`` to overwrite."""
+    out = Path(out_dir)
+    if overwrite or not out.exists():
+        return
+    if not out.is_dir():
+        raise BundleError(f"{out}: exists and is not a folder; choose another bundle folder")
+    if any(out.iterdir()):
+        what = "a bundle" if (out / CONFIG_NAME).is_file() or (out / WEIGHTS_NAME).is_file() else "files"
+        raise BundleError(f"{out}: already holds {what}; {how} to replace it, or choose another folder")
+
+
 def export_bundle(ckpt_path: str | Path, out_dir: str | Path, config_path: str | Path | None = None,
-                  use_ema: bool = True) -> Path:
-    """Write the bundle, then load it back the way users will (checks kwargs, names, shapes)."""
+                  use_ema: bool = True, overwrite: bool = False) -> Path:
+    """Write the bundle, then load it back the way users will (checks kwargs, names, shapes).
+    An out_dir that already holds files is refused unless ``overwrite``."""
     from safetensors.torch import save_file
 
+    check_export_target(out_dir, overwrite)
     ckpt_path = Path(ckpt_path)
     checkpoint = read_checkpoint(ckpt_path)  # refuses missing / empty / truncated / pickles
     name, kwargs = read_net_config(Path(config_path) if config_path else find_run_config(ckpt_path))
@@ -137,6 +154,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", default=None,
                    help=f"run config (default: {RUN_CONFIG_NAME} next to the checkpoint or in its run folder)")
     p.add_argument("--no-ema", action="store_true", help="export the raw weights, not the EMA")
+    p.add_argument("--overwrite", action="store_true", help="replace what --out already holds")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     return p
 
@@ -144,7 +162,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     with cli_errors("amm-export", args.debug):
-        out = export_bundle(args.checkpoint, args.out, args.config, use_ema=not args.no_ema)
+        out = export_bundle(args.checkpoint, args.out, args.config, use_ema=not args.no_ema,
+                            overwrite=args.overwrite)
     print(f"bundle written to {out}")
     return 0
 

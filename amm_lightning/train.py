@@ -104,7 +104,9 @@ def _say(msg: str) -> None:
 
 def check_config(cfg: DictConfig) -> None:
     """Type-check the values that Lightning would otherwise reject deep inside (or misuse):
-    every plain value of cfg.trainer against the Trainer's annotations, and a few top keys."""
+    every plain value of cfg.trainer against the Trainer's annotations, and a few top keys;
+    then what must exist (or must not) before a run starts: the SGTT's VAE bundle, and an
+    export folder that would be overwritten."""
     try:
         trainer_cfg = OmegaConf.to_container(cfg.trainer, resolve=True)
     except Exception as e:
@@ -121,11 +123,16 @@ def check_config(cfg: DictConfig) -> None:
             continue
         raise ConfigError(f"trainer.{key}={value!r} is a {kind}; it must be "
                           f"{' or '.join(sorted(kinds))}")
-    check_vae_bundle(cfg)
     for key, kinds in (("seed", ("int",)), ("train", ("bool",)), ("test", ("bool",)),
-                       ("export", ("bool",)), ("ckpt_path", ("str", "null"))):
+                       ("export", ("bool",)), ("export_overwrite", ("bool",)), ("ckpt_path", ("str", "null"))):
         if key in cfg and _json_kind(cfg[key]) not in kinds:
             raise ConfigError(f"{key}={cfg[key]!r} must be {' or '.join(kinds)}")
+    check_vae_bundle(cfg)
+    if cfg.get("export", False) is True:  # refused now, not after the training
+        from amm_lightning.export import check_export_target
+
+        check_export_target(Path(cfg.paths.export_dir) / cfg.task_name, bool(cfg.get("export_overwrite", False)),
+                            "pass export_overwrite=true")
 
 
 def check_vae_bundle(cfg: DictConfig) -> None:
@@ -250,7 +257,8 @@ def train(cfg: DictConfig) -> dict:
 
         ckpt = trainer.checkpoint_callback.last_model_path if trainer.checkpoint_callback else ""
         if ckpt:
-            bundle = export_bundle(ckpt, Path(cfg.paths.export_dir) / cfg.task_name)
+            bundle = export_bundle(ckpt, Path(cfg.paths.export_dir) / cfg.task_name,
+                                   overwrite=bool(cfg.get("export_overwrite", False)))
             print(f"[amm_lightning] exported bundle: {bundle}")
     _report(trainer, output_dir, metrics)
     return {k: float(v) for k, v in metrics.items()}

@@ -78,7 +78,7 @@ def train_and_eval(name: str, fixes_on: list[str], args, env: dict) -> dict:
     task = f"bench_{name.replace('+', 'with_')}"
     train_cmd = [
         sys.executable, "-m", "amm_lightning.train", "+experiment=vae_tiny",
-        f"trainer.max_steps={args.steps}", f"seed={args.seed}", "export=true", f"task_name={task}",
+        f"trainer.max_steps={args.steps}", f"seed={args.seed}", "export=true", "export_overwrite=true", f"task_name={task}",
         f"hydra.run.dir={out / 'run'}", f"paths.export_dir={out / 'export'}",
         f"data.data_dir={args.data_dir.resolve()}",
         # one checkpoint at the last step (export reads last.ckpt); validation off unless asked

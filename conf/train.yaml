@@ -24,8 +24,10 @@ test: false
 # highest step (checkpoints/*.ckpt and SIGUSR1's hpc_ckpt_*.ckpt); null = fresh, except under
 # SLURM where null behaves like "last" (a requeued job resumes by itself)
 ckpt_path: null
-# write the (EMA) weights as a safetensors bundle under paths.export_dir after fit
+# write the (EMA) weights as a safetensors bundle to paths.export_dir/task_name after fit;
+# a folder that already holds files is refused at the start unless export_overwrite=true
 export: false
+export_overwrite: false
 # CPU runs on Linux: fix glibc's mmap threshold (MB) so freed activations go back to the
 # system instead of a fragmented heap (~17% lower peak RSS for ~8% step time); null = off
 malloc_mmap_threshold_mb: null

@@ -119,7 +119,7 @@ def assemble(out_dir: Path, records: list[SourceRecord], cfg: PrepConfig,
         manifests[name] = writer.close(prep_config, rejected, {"captions": captions.to_json()})
         writers.append(writer)
         state.done += len(refs)
-        state.item = name
+        state.item, state.item_done = name, len(refs)
         on_progress(state)
     for writer in writers:  # only now, so a failed run replaces no subset at all
         writer.publish()

@@ -281,8 +281,9 @@ class LineReport:
             self._print(f"staged {p.done}/{p.total} sources ({pct}%): {_stats(p)}; "
                         f"{rate:.2f} sources/s, {_duration(elapsed)}{eta}")
         else:
-            self._print(f"wrote {p.item}: {p.done}/{p.total} samples ({pct}%), "
-                        f"{_duration(elapsed)}")
+            empty = " (empty: no source in this split)" if p.item_done == 0 else ""
+            self._print(f"wrote {p.item}: {p.item_done} samples{empty}; {p.done}/{p.total} of all "
+                        f"written ({pct}%), {_duration(elapsed)}")
 
     def close(self) -> None:
         pass

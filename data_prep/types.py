@@ -83,3 +83,4 @@ class Progress:
     rejected: int = 0
     windows: int = 0
     item: str = ""  # the source or subset just finished ("" at the start of the phase)
+    item_done: int = 0  # assemble: samples in the subset just written (done counts all subsets)

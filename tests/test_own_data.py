@@ -177,3 +177,14 @@ def test_missing_vae_bundle_is_one_line(train_error, tmp_path, small_shards, mak
                         f"model.vae_bundle={bundle}")
     problem = "no such folder" if make == "none" else "not a VAE bundle (no config.json or model.safetensors)"
     assert f"amm-train: error: {bundle}: {problem}; train and export the VAE first" in last, last
+
+
+def test_export_into_a_bundle_folder_is_refused_before_training(train_error, tmp_path, small_shards):
+    bundle = tmp_path / "exports" / "my_vae"
+    bundle.mkdir(parents=True)
+    (bundle / "config.json").write_text("{}")
+    last = train_error("+experiment=vae_tiny", f"data.data_dir={small_shards}", "export=true", "task_name=my_vae",
+                       f"paths.export_dir={tmp_path / 'exports'}")
+    assert last == (f"amm-train: error: {bundle}: already holds a bundle; pass export_overwrite=true to replace it, "
+                    "or choose another folder"), last
+    assert not (tmp_path / "run" / "checkpoints").exists()

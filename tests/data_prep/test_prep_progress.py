@@ -38,15 +38,21 @@ def test_line_report_every_n_sources_or_s_seconds(capsys):
         p.windows += 4
         report(p)
     report(Progress("assemble", 0, 40))
-    report(Progress("assemble", 40, 40, item="DM_4096v_16f_train"))
+    report(Progress("assemble", 30, 40, item="DM_4096v_16f_train", item_done=30))
+    report(Progress("assemble", 40, 40, item="DM_4096v_16f_val", item_done=10))
+    report(Progress("assemble", 40, 40, item="DM_4096v_16f_test", item_done=0))
     lines = capsys.readouterr().out.splitlines()
     assert lines[0] == "amm-prep: staging 12 sources (2 finished before)"
     staged = [int(re.search(r"staged (\d+)/12", x).group(1)) for x in lines if "staged" in x]
     # every 3 sources while fast (5, 8), then every 20 s > 10 s, and the end
     assert staged == [5, 8, 9, 10, 11, 12]
     assert "accepted 3  rejected 0  windows 12; 1.00 sources/s, 3s, eta 7s" in lines[1]
-    assert lines[-2:] == ["amm-prep: writing 40 samples",
-                          "amm-prep: wrote DM_4096v_16f_train: 40/40 samples (100%), 0s"]
+    # each subset's own count; an empty one says so instead of the running total's 100%
+    assert lines[-4:] == ["amm-prep: writing 40 samples",
+                          "amm-prep: wrote DM_4096v_16f_train: 30 samples; 30/40 of all written (75%), 0s",
+                          "amm-prep: wrote DM_4096v_16f_val: 10 samples; 40/40 of all written (100%), 0s",
+                          "amm-prep: wrote DM_4096v_16f_test: 0 samples (empty: no source in this split); "
+                          "40/40 of all written (100%), 0s"]
 
 
 def test_cli_prints_progress_lines_when_stdout_is_not_a_terminal(tmp_path):

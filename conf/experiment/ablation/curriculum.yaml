@@ -5,7 +5,7 @@
 # (conf/model/ablation/<row>.yaml; default: the baseline). One row:
 #   python -m amm_lightning.train +experiment=ablation/curriculum model=ablation/plta_only
 # A whole table (sequential locally; on SLURM add hydra/launcher=submitit_slurm):
-#   python -m amm_lightning.ablation sweep hybrid [--run] [overrides]
+#   python -m amm_lightning.ablation sweep hybrid [--print] [overrides]
 # The row -> config mapping and the L_hop numbering: docs/ABLATIONS.md.
 defaults:
   - /experiment/vae_curriculum

@@ -2,8 +2,8 @@
 # One ablation row at the vae_tiny scale on the demo shards (CPU, minutes): the row's
 # switches (conf/model/ablation/<row>.yaml) on the tiny widths of conf/model/vae_tiny.yaml,
 # then a test pass on the demo test split. A whole table (docs/ABLATIONS.md):
-#   python -m amm_lightning.ablation sweep hybrid --tiny            # prints the command
-#   python -m amm_lightning.ablation sweep hybrid --tiny --run      # runs it (sequentially)
+#   python -m amm_lightning.ablation sweep hybrid --tiny --print    # prints the command
+#   python -m amm_lightning.ablation sweep hybrid --tiny            # runs it (sequentially)
 #   python -m amm_lightning.ablation report runs/ablation_tiny/hybrid_<time> --table hybrid
 defaults:
   - /experiment/vae_tiny

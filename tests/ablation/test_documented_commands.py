@@ -1,0 +1,35 @@
+"""Every `python -m amm_lightning.ablation ...` line written in the configs, docs and README
+uses only options the command has (issue 22: a config named a `--run` flag that never existed)."""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+from amm_lightning.ablation.__main__ import build_parser
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def documented_commands() -> list[tuple[str, list[str]]]:
+    found = []
+    files = [*REPO.glob("conf/**/*.yaml"), *REPO.glob("docs/*.md"), REPO / "README.md",
+             *REPO.glob("amm_lightning/ablation/*.py")]
+    for path in files:
+        text = path.read_text().replace("\\\n", " ")
+        for m in re.finditer(r"python -m amm_lightning\.ablation ([^\n`#]*)", text):
+            words = [w for w in m.group(1).replace("[", " ").replace("]", " ").split() if w != "|"]
+            words = ["hybrid" if w == "TABLE" else w for w in words]  # the placeholder of the prose
+            found.append((f"{path.relative_to(REPO)}: {m.group(0)}", words))
+    return found
+
+
+def test_documented_ablation_commands_use_existing_options():
+    commands = documented_commands()
+    assert len(commands) >= 5, commands
+    parser = build_parser()
+    for where, words in commands:
+        if not words or words[0] not in ("tables", "sweep", "report"):
+            continue  # prose such as "python -m amm_lightning.ablation {tables,sweep,report}"
+        _, extra = parser.parse_known_args(words)
+        unknown = [w for w in extra if w.startswith("-")]
+        assert not unknown, f"{where}: unknown option(s) {unknown}"
