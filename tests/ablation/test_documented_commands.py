@@ -18,7 +18,6 @@ def documented_commands() -> list[tuple[str, list[str]]]:
         text = path.read_text().replace("\\\n", " ")
         for m in re.finditer(r"python -m amm_lightning\.ablation ([^\n`#]*)", text):
             words = [w for w in m.group(1).replace("[", " ").replace("]", " ").split() if w != "|"]
-            words = ["hybrid" if w == "TABLE" else w for w in words]  # the placeholder of the prose
             found.append((f"{path.relative_to(REPO)}: {m.group(0)}", words))
     return found
 
@@ -27,9 +26,13 @@ def test_documented_ablation_commands_use_existing_options():
     commands = documented_commands()
     assert len(commands) >= 5, commands
     parser = build_parser()
+    subcommands = parser._subparsers._group_actions[0].choices  # name -> sub-parser
+    checked = 0
     for where, words in commands:
-        if not words or words[0] not in ("tables", "sweep", "report"):
+        if not words or words[0] not in subcommands:
             continue  # prose such as "python -m amm_lightning.ablation {tables,sweep,report}"
-        _, extra = parser.parse_known_args(words)
-        unknown = [w for w in extra if w.startswith("-")]
+        known = subcommands[words[0]]._option_string_actions
+        unknown = [w.split("=")[0] for w in words[1:] if w.startswith("-") and w.split("=")[0] not in known]
         assert not unknown, f"{where}: unknown option(s) {unknown}"
+        checked += 1
+    assert checked >= 5
