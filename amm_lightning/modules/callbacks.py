@@ -4,10 +4,13 @@ LatentStatsCallback: the latent statistics pass at the end of fit, written next 
 checkpoints for SGTT (see latent_stats.py for the maths).
 FinalValidation: a validation pass after the last step of a run that does not end on an
 epoch boundary (a short run would otherwise end with no val metrics and no previews).
+LRScaling: the learning rate scaled with the number of GPUs (data.batch_size is per GPU).
 """
 
 from __future__ import annotations
 
+import functools
+import math
 from pathlib import Path
 
 import lightning.pytorch as pl
@@ -96,3 +99,42 @@ class FinalValidation(pl.Callback):
         if trainer.fast_dev_run or trainer.sanity_checking or not trainer.enable_validation:
             return
         trainer.should_stop = True
+
+
+LR_RULES = {"none": lambda k: 1.0, "linear": lambda k: k, "sqrt": math.sqrt}
+
+
+class LRScaling(pl.Callback):
+    """Scale ``model.optimizer.lr`` with the samples per optimizer step. ``data.batch_size``
+    is per GPU (each rank batches its own share of the shards), so a run on W ranks with
+    ``accumulate_grad_batches`` A takes W x A times the batch the config was tuned for at
+    ``reference_world_size`` ranks; the lr is multiplied by rule(k), k = W x A / reference:
+    ``sqrt`` (default; the usual rule for Adam-type optimizers), ``linear`` or ``none``.
+
+    Applied once, at fit setup (before the optimizer is built); a resumed run takes the lr
+    from its checkpoint's optimizer state, i.e. the one scaled for the run it resumes."""
+
+    def __init__(self, rule: str = "sqrt", reference_world_size: int = 1):
+        if rule not in LR_RULES:
+            raise ValueError(f"callbacks.lr_scaling.rule must be one of {sorted(LR_RULES)}, got {rule!r}")
+        if int(reference_world_size) < 1:
+            raise ValueError(f"callbacks.lr_scaling.reference_world_size must be >= 1, got {reference_world_size}")
+        self.rule, self.reference = rule, int(reference_world_size)
+        self.factor: float | None = None
+
+    def scale(self, world_size: int, accumulate: int = 1) -> float:
+        return float(LR_RULES[self.rule](world_size * accumulate / self.reference))
+
+    def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
+        factory = getattr(pl_module, "optimizer_factory", None)
+        if stage != "fit" or not isinstance(factory, functools.partial) or "lr" not in factory.keywords:
+            return
+        world, accumulate = int(trainer.world_size), int(trainer.accumulate_grad_batches)
+        self.factor = self.scale(world, accumulate)
+        if self.factor == 1.0:
+            return
+        base = float(factory.keywords["lr"])
+        pl_module.optimizer_factory = functools.partial(factory.func, *factory.args,
+                                                        **{**factory.keywords, "lr": base * self.factor})
+        rank_zero_info(f"[lr_scaling] {world} ranks x {accumulate} accumulated batches vs the config's "
+                       f"{self.reference}: lr {base:g} -> {base * self.factor:g} ({self.rule} rule)")

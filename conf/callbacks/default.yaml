@@ -6,4 +6,5 @@ defaults:
   - curriculum
   - latent_stats
   - final_validation
+  - lr_scaling
   - _self_

@@ -12,6 +12,8 @@ tags: [sgtt, curriculum]
 trainer:
   max_steps: 150000  # 3 stages x data.steps_per_stage (50,000)
 callbacks:
+  lr_scaling:  # the paper's lr 2e-4 is for 32 GPUs (batch per GPU as data.batch_size)
+    reference_world_size: 32
   latent_stats: null
   model_checkpoint:
     every_n_train_steps: 2000

@@ -11,5 +11,7 @@ tags: [vae, 32f]
 trainer:
   max_steps: 30000
 callbacks:
+  lr_scaling:  # the paper's lr 2e-4 is for 32 GPUs (batch per GPU as data.batch_size)
+    reference_world_size: 32
   model_checkpoint:
     every_n_train_steps: 2000

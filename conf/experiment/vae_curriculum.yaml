@@ -12,5 +12,7 @@ tags: [vae, curriculum]
 trainer:
   max_steps: 90000  # 3 stages x data.steps_per_stage (30,000)
 callbacks:
+  lr_scaling:  # the paper's lr 2e-4 is for 32 GPUs (batch per GPU as data.batch_size)
+    reference_world_size: 32
   model_checkpoint:
     every_n_train_steps: 2000
