@@ -1,4 +1,13 @@
-"""Vertex animation -> animated glTF 2.0 binary (.glb), written by hand (no extra deps).
+"""Vertex animation -> animated glTF 2.0 binary (.glb).
+
+Only the GLB framing (pack_glb / unpack_glb, ~40 lines) and the accessor layout (_Bin) are
+our own; trimesh writes the input's parts for animated_glb.py and the tests read files back
+with pygltflib. Why not pygltflib for the framing too (bench/handwritten_bench.py, 2-core VM
+under load, 50,176 vertices x 64 frames, 38 MB): it packs the same document and BIN chunk in
+0.22 s vs 0.14 s here at the same peak memory, and round-trips trimesh's document through its
+dataclasses (adding spec defaults); the accessor/bufferView layout from numpy arrays would
+still be ours, since pygltflib takes a finished binary blob. Nothing to gain, so the plain
+dict + bytes path stays.
 
 glTF has no per-frame vertex buffers, so a (T, N, 3) animation is stored the way the
 spec does vertex animation: frame 0 is the mesh's POSITION, frame t >= 1 is morph

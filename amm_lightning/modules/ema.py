@@ -10,6 +10,20 @@ averaged weights into the network for evaluation or export and back again.
 Assumes each rank holds full parameters (single device / DDP), not FSDP shards:
 BaseLitModule refuses a sharding strategy while EMA is on. Gradient accumulation is fine
 (one update per optimizer step).
+
+Why not Lightning 2.6's EMAWeightAveraging (lightning.pytorch.callbacks.weight_averaging),
+measured with bench/handwritten_bench.py on the paper-size VAE (15.5M parameters, 2 threads,
+loaded 2-core VM): as shipped it updates one tensor at a time (get_ema_avg_fn), 476-749 ms per
+step vs 37-59 ms here; with the foreach get_ema_multi_avg_fn its AveragedModel is as fast
+(35 ms), so speed alone would not decide. What does: (1) it writes the averaged weights into
+the checkpoint's state_dict and moves the live ones to current_model_state, while export,
+evaluation, resume and every checkpoint written so far keep live weights in state_dict and
+the average under ``ema_state_dict`` (a resume from those would silently restart the
+average); (2) it always validates with the average and copies it into the live weights at
+the end of fit, with no switch like ``model.ema_eval`` and no context to borrow the average
+elsewhere (the latent-statistics pass and the SGTT's sampling previews use ``swap_into``);
+(3) its copy is kept in the parameters' dtype, where a bf16 average with decay 0.999 loses
+updates (the shadow here is float32).
 """
 
 from __future__ import annotations
