@@ -269,21 +269,23 @@ def encode_shards(bundle: str | Path, shards: Sequence[str], out_dir: str | Path
 
 def main(argv: list[str] | None = None) -> int:
     from amm_lightning.data.pipeline import NORMALISE_MODES
+    from data_prep.helpfmt import DefaultsHelpFormatter
 
-    p = argparse.ArgumentParser(prog="python -m amm_lightning.encode_latents", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m amm_lightning.encode_latents", description=__doc__.split("\n\n")[0],
+                                formatter_class=DefaultsHelpFormatter)
     p.add_argument("--bundle", required=True, help="VAE bundle folder (amm_lightning.export output)")
     p.add_argument("--shards", required=True, nargs="+", help="shard specs: subset names, paths, globs, URLs")
     p.add_argument("--data-dir", default=None, help="root that subset names resolve under")
     p.add_argument("--out", required=True, help="latent root to write (one folder per input folder)")
-    p.add_argument("--batch-size", type=int, default=8)
-    p.add_argument("--device", default="cpu")
+    p.add_argument("--batch-size", type=int, default=8, help="samples per batch")
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, ...")
     p.add_argument("--text-encoder", default=None,
                    help="also cache this frozen text encoder's states of each caption (e.g. minilm)")
-    p.add_argument("--max-vertices", type=int, default=None)
-    p.add_argument("--num-workers", type=int, default=0)
+    p.add_argument("--max-vertices", type=int, default=None, help="skip larger meshes (None: keep all)")
+    p.add_argument("--num-workers", type=int, default=0, help="loader worker processes")
     p.add_argument("--shard-samples", type=int, default=1000, help="samples per output shard")
     p.add_argument("--normalise", default="rest", choices=list(NORMALISE_MODES),
-                   help="rest (default): scale each clip by its rest pose, as sampling does; prep: as data_prep wrote it")
+                   help="rest: scale each clip by its rest pose, as sampling does; prep: as data_prep wrote it")
     p.add_argument("-q", "--quiet", action="store_true")
     args = p.parse_args(argv)
     try:

@@ -345,7 +345,9 @@ def format_generated_table(result: dict) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="amm-eval", description=__doc__.split("\n\n")[0])
+    from data_prep.helpfmt import DefaultsHelpFormatter
+
+    p = argparse.ArgumentParser(prog="amm-eval", description=__doc__.split("\n\n")[0], formatter_class=DefaultsHelpFormatter)
     p.add_argument("--bundle", default=None, help="exported VAE bundle folder (amm-export)")
     p.add_argument("--shards", default=None,
                    help="subset folder (data/demo/DM_4096v_16f_test), subset name with "
@@ -354,22 +356,22 @@ def build_parser() -> argparse.ArgumentParser:
                    help="score generated animations (amm-sample --format npz files, or folders "
                         "of them) with the generation metrics instead of a bundle on shards")
     p.add_argument("--sir-frames", type=int, default=None,
-                   help="frames evaluated for SIR per animation (default 8, evenly spaced)")
+                   help="frames evaluated for SIR per animation (None: 8, evenly spaced)")
     p.add_argument("--data-dir", default=None, help="shard root for a subset name in --shards")
     p.add_argument("--frames", type=int, default=None,
-                   help="frames per sequence (default: the subset's T, else 64); longer "
+                   help="frames per sequence (None: the subset's T, else 64); longer "
                         "sequences are cut to their first FRAMES frames")
-    p.add_argument("--batch-size", type=int, default=4)
+    p.add_argument("--batch-size", type=int, default=4, help="samples per batch")
     p.add_argument("--max-batches", type=int, default=None, help="stop after N batches")
     p.add_argument("--num-workers", type=int, default=0, help="loader worker processes")
-    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="cpu, cuda, cuda:1, ...")
     p.add_argument("--write-glb", default=None, metavar="OUTDIR",
                    help="write <key>_gt.glb and <key>_rec.glb of the first samples here")
     p.add_argument("--num-glb", type=int, default=4, help="how many samples get GLBs / previews")
     p.add_argument("--preview", nargs="?", const="", default=None, metavar="OUTDIR",
                    help="render <key>_preview.gif (ground truth | reconstruction; with "
                         "--generated: rest pose | generated) + a PNG contact sheet of the first "
-                        "--num-glb samples into OUTDIR (default: the --write-glb folder)")
+                        "--num-glb samples into OUTDIR (none given: the --write-glb folder)")
     p.add_argument("--preview-size", type=int, default=192, help="pixels per preview panel")
     p.add_argument("--fps", type=float, default=30.0, help="frame rate of the written GLBs")
     p.add_argument("--json", default=None, metavar="PATH",

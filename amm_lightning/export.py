@@ -148,11 +148,13 @@ def export_bundle(ckpt_path: str | Path, out_dir: str | Path, config_path: str |
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="amm-export", description=__doc__.split("\n\n")[0])
+    from data_prep.helpfmt import DefaultsHelpFormatter
+
+    p = argparse.ArgumentParser(prog="amm-export", description=__doc__.split("\n\n")[0], formatter_class=DefaultsHelpFormatter)
     p.add_argument("checkpoint", help="Lightning .ckpt written by amm_lightning.train")
     p.add_argument("--out", required=True, help="bundle folder to write")
     p.add_argument("--config", default=None,
-                   help=f"run config (default: {RUN_CONFIG_NAME} next to the checkpoint or in its run folder)")
+                   help=f"run config (None: {RUN_CONFIG_NAME} next to the checkpoint or in its run folder)")
     p.add_argument("--no-ema", action="store_true", help="export the raw weights, not the EMA")
     p.add_argument("--overwrite", action="store_true", help="replace what --out already holds")
     p.add_argument("--debug", action="store_true", help="show tracebacks")

@@ -13,6 +13,7 @@ import sys
 import time
 from typing import Callable, TextIO
 
+from data_prep.helpfmt import DefaultsHelpFormatter
 from data_prep.lock import OutputBusy
 from data_prep.pipeline import prepare
 from data_prep.process import DISPLACEMENT_MODES, PrepConfig
@@ -54,7 +55,7 @@ def _names(text: str) -> tuple[str, ...]:
 def build_parser() -> argparse.ArgumentParser:
     d = PrepConfig()
     p = argparse.ArgumentParser(
-        prog="amm-prep",
+        prog="amm-prep", formatter_class=DefaultsHelpFormatter,
         description="Convert animated meshes (glTF/GLB, DeformingThings4D .anime, OBJ/PLY frame "
                     "folders, .npz, DyMesh .bin) into WebDataset shards DM_<maxv>v_<T>f_<split>.")
     p.add_argument("inputs", nargs="*", help="files, folders or globs")
@@ -68,57 +69,59 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--synthetic-seed", type=int, default=0, metavar="S",
                    help="seed of the procedural clips (clip i of seed S is always the same)")
     p.add_argument("--fps", type=float, default=d.fps, help="glTF sampling rate")
-    p.add_argument("--min-frames", type=int, default=d.min_frames)
+    p.add_argument("--min-frames", type=int, default=d.min_frames, help="drop shorter clips")
     p.add_argument("--max-frames", type=int, default=d.max_frames, help="cap on clip length")
     p.add_argument("--windows", type=_ints, nargs="+", default=d.windows,
                    help="window sizes, e.g. --windows 16 32 64 (or 16,32,64)")
     p.add_argument("--stride", type=_strides, default=None,
-                   help="window stride: N for all, or 16:8,32:16,64:32 (default: half a window)")
+                   help="window stride: N for all, or 16:8,32:16,64:32 (None: half a window)")
     p.add_argument("--no-tail-window", dest="tail_window", action="store_false",
                    help="do not add the window that ends on the last frame")
     p.add_argument("--reverse", action="store_true", help="add reverse-order copies (train only)")
     p.add_argument("--displacement-mode", choices=DISPLACEMENT_MODES, default=d.displacement_mode,
                    help="what the displacement bounds measure: from_first = max vertex distance "
-                        "from the window's first frame (default), consecutive = max step "
+                        "from the window's first frame, consecutive = max step "
                         "between consecutive frames")
     p.add_argument("--min-displacement", type=float, default=d.min_displacement,
                    help="drop windows below this displacement (normalised units)")
     p.add_argument("--max-displacement", type=float, default=d.max_displacement,
                    help="drop windows above this displacement (normalised units)")
-    p.add_argument("--max-face-vertex-ratio", type=float, default=d.max_face_vertex_ratio)
+    p.add_argument("--max-face-vertex-ratio", type=float, default=d.max_face_vertex_ratio,
+                   help="drop meshes with more faces per vertex (broken topology)")
     p.add_argument("--subsets", type=_ints, nargs="+", default=d.subset_max_vertices,
                    help="max-vertex subsets, e.g. --subsets 4096 8192 50000 (or 4096,8192)")
     p.add_argument("--exclusive-subsets", dest="cumulative_subsets", action="store_false",
-                   help="each mesh only in the smallest subset it fits (default: cumulative)")
+                   help="each mesh only in the smallest subset it fits (without: cumulative)")
     p.add_argument("--float16", action="store_true", help="store vertices as float16")
-    p.add_argument("--val-fraction", type=float, default=d.val_fraction)
-    p.add_argument("--test-fraction", type=float, default=d.test_fraction)
+    p.add_argument("--val-fraction", type=float, default=d.val_fraction, help="share of source identities in val")
+    p.add_argument("--test-fraction", type=float, default=d.test_fraction, help="share of source identities in test")
     p.add_argument("--min-val-sources", type=int, default=d.min_val_sources,
                    help="move train identities into val until it has this many")
-    p.add_argument("--min-test-sources", type=int, default=d.min_test_sources)
+    p.add_argument("--min-test-sources", type=int, default=d.min_test_sources,
+                   help="move train identities into test until it has this many")
     p.add_argument("--val-sources", type=_names, default=(), help="comma list of identities")
     p.add_argument("--test-sources", type=_names, default=(), help="comma list of identities")
     p.add_argument("--identity-regex", default="",
                    help="regex (one group) extracting the split identity from a source id")
-    p.add_argument("--shard-max-samples", type=int, default=d.shard_max_samples)
-    p.add_argument("--shard-max-mb", type=float, default=d.shard_max_bytes / 2**20)
+    p.add_argument("--shard-max-samples", type=int, default=d.shard_max_samples, help="samples per shard at most")
+    p.add_argument("--shard-max-mb", type=float, default=d.shard_max_bytes / 2**20, help="MB per shard at most")
     p.add_argument("--shuffle-seed", type=int, default=d.shuffle_seed, metavar="S",
                    help="seed of the order samples are written in across a subset's shards "
-                        "(default %(default)s; the same seed gives byte-identical shards)")
+                        "(the same seed gives byte-identical shards)")
     p.add_argument("--no-shuffle", dest="shuffle_seed", action="store_const", const=None,
                    help="write samples in source order (a loader shuffle buffer cannot mix that)")
     p.add_argument("--task-index", type=int, default=None,
                    help="array job: stage only sources i, i+K, ... (no shards written)")
-    p.add_argument("--num-tasks", type=int, default=None)
+    p.add_argument("--num-tasks", type=int, default=None, help="array job: the number of tasks K")
     p.add_argument("--force", action="store_true", help="re-stage finished sources")
     p.add_argument("--lock-timeout", type=float, default=None, metavar="SECONDS",
                    help="when another run uses --out, wait at most this long, then exit 3 "
-                        "(0: do not wait; default: wait until it is done)")
+                        "(0: do not wait; None: wait until it is done)")
     p.add_argument("--progress-every", type=int, default=50, metavar="N",
                    help="when stdout is not a terminal (a log file), print a progress line "
-                        "every N staged sources (default %(default)s) ...")
+                        "every N staged sources ...")
     p.add_argument("--progress-seconds", type=float, default=30.0, metavar="S",
-                   help="... or every S seconds, whichever comes first (default %(default)s)")
+                   help="... or every S seconds, whichever comes first")
     p.add_argument("-q", "--quiet", action="store_true",
                    help="no progress bar or lines, no summary table")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
