@@ -70,9 +70,11 @@ def render_comparison(sequences: Sequence[tuple[str, np.ndarray]], faces,
     return np.concatenate(panels, axis=2)
 
 
-def contact_sheet(frames: np.ndarray, max_frames: int = 8, columns: int = 4) -> np.ndarray:
+def contact_sheet(frames: np.ndarray, max_frames: int = 8, columns: int = 4,
+                  frame_ids: Sequence[int] | None = None) -> np.ndarray:
     """Up to max_frames evenly spaced frames of (T, H, W, 3) in a grid, each labelled
-    with its frame index -> (rows*H, columns*W, 3) uint8."""
+    with its frame index (``frame_ids[t]`` when the frames were picked from a longer
+    clip) -> (rows*H, columns*W, 3) uint8."""
     T, H, W, _ = frames.shape
     pick = np.unique(np.linspace(0, T - 1, min(T, max_frames)).round().astype(int))
     columns = min(columns, len(pick))
@@ -80,7 +82,7 @@ def contact_sheet(frames: np.ndarray, max_frames: int = 8, columns: int = 4) -> 
     sheet = np.full((rows * H, columns * W, 3), 255, np.uint8)
     for k, t in enumerate(pick):
         r, c = divmod(k, columns)
-        sheet[r * H:(r + 1) * H, c * W:(c + 1) * W] = _label(frames[t], f"t={t}", bottom=True)
+        sheet[r * H:(r + 1) * H, c * W:(c + 1) * W] = _label(frames[t], f"t={t if frame_ids is None else int(frame_ids[t])}", bottom=True)
     return sheet
 
 
