@@ -11,12 +11,13 @@ import argparse
 import json
 import sys
 import time
+from pathlib import Path
 from typing import Callable, TextIO
 
 from data_prep.lock import OutputBusy
 from data_prep.pipeline import prepare
 from data_prep.process import DISPLACEMENT_MODES, PrepConfig
-from data_prep.synthetic import synthetic_sources
+from data_prep.synthetic import mesh_synthetic_sources, synthetic_sources
 
 
 def _log(line: str) -> None:
@@ -65,6 +66,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "folders is picked up automatically)")
     p.add_argument("--synthetic", type=int, default=0, metavar="K",
                    help="also add K procedural clips (data_prep.synthetic) to this run")
+    p.add_argument("--synthetic-meshes", nargs="+", default=[], metavar="FILE",
+                   help="also add procedural motions on the first frame of each FILE (any input format; "
+                        "random rotation and scale as every synthetic clip): more shapes for the VAE")
+    p.add_argument("--synthetic-mesh-clips", type=int, default=8, metavar="K",
+                   help="clips per --synthetic-meshes file")
     p.add_argument("--synthetic-seed", type=int, default=0, metavar="S",
                    help="seed of the procedural clips (clip i of seed S is always the same)")
     p.add_argument("--fps", type=float, default=d.fps, help="glTF sampling rate")
@@ -136,7 +142,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.synthetic < 0:
         print("amm-prep: error: --synthetic must be >= 0", file=sys.stderr)
         return 2
-    if not args.inputs and not args.synthetic:
+    if args.synthetic_mesh_clips < 1:
+        print("amm-prep: error: --synthetic-mesh-clips must be >= 1", file=sys.stderr)
+        return 2
+    for m in args.synthetic_meshes:
+        if not Path(m).exists():
+            print(f"amm-prep: error: --synthetic-meshes {m}: no such file", file=sys.stderr)
+            return 2
+    if not args.inputs and not args.synthetic and not args.synthetic_meshes:
         print("amm-prep: error: no inputs (give files/folders/globs and/or --synthetic K)",
               file=sys.stderr)
         return 2
@@ -163,7 +176,9 @@ def main(argv: list[str] | None = None) -> int:
         summary = prepare(
             args.inputs, args.out, jobs=args.jobs, captions=args.captions,
             task_index=args.task_index, num_tasks=args.num_tasks, force=args.force,
-            sources=synthetic_sources(args.synthetic, args.synthetic_seed) if args.synthetic else None,
+            sources=(synthetic_sources(args.synthetic, args.synthetic_seed)
+                     + mesh_synthetic_sources(args.synthetic_meshes, args.synthetic_mesh_clips,
+                                              args.synthetic_seed)) or None,
             on_progress=report, lock_timeout=args.lock_timeout, log=_log, **options)
     except OutputBusy as e:
         print(f"amm-prep: error: {e}", file=sys.stderr)

@@ -25,7 +25,7 @@ class SourceSpec:
 
     source: str  # unique name, relative to the input root where possible
     path: str | None = None
-    synthetic: tuple | None = None  # (seed, index) for data_prep.synthetic
+    synthetic: tuple | None = None  # (seed, index[, rest-mesh file]) for data_prep.synthetic
 
     @property
     def stem(self) -> str:

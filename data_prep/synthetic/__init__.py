@@ -13,6 +13,10 @@ data; metadata says synthetic: true.
 
 from __future__ import annotations
 
+import functools
+import zlib
+from pathlib import Path
+
 import numpy as np
 
 from data_prep.sources import SourceSpec
@@ -296,9 +300,55 @@ def source_name(seed: int, index: int) -> str:
     return f"synthetic/s{int(seed)}/{int(index):05d}_{s['shape']}_{s['motion']}"
 
 
-def make_clip(seed: int, index: int, fps: float = 30.0) -> AnimatedMesh:
-    s = clip_spec(seed, index)
-    v, f, labels = make_shape(s["shape"], s["res"])
+MESH_OBJECT_NAMES = ("model", "object", "figure", "character", "shape")
+
+
+def mesh_clip_spec(seed: int, index: int, mesh: str) -> dict:
+    """Everything random about procedural clip ``index`` on the rest pose of file ``mesh``
+    (the mesh's name is part of the seed: every mesh gets its own sequence of motions)."""
+    rng = np.random.default_rng([int(seed), int(index), zlib.crc32(Path(mesh).name.encode())])
+    return {
+        "shape": "mesh", "mesh": str(mesh), "motion": MOTIONS[int(rng.integers(len(MOTIONS)))],
+        "frames": int(rng.integers(24, 121)),
+        "amp": float(rng.uniform(0.6, 1.0)),
+        "freq": float(rng.uniform(0.6, 1.4)),
+        "caption": int(rng.integers(1 << 30)),
+        "object": int(rng.integers(1 << 30)),
+        "rotation": rng.normal(size=4).tolist(),
+        "scale": float(np.exp(rng.uniform(-1.0, 1.0))),
+    }
+
+
+def mesh_source_name(seed: int, index: int, mesh: str) -> str:
+    s = mesh_clip_spec(seed, index, mesh)
+    return f"synthetic/s{int(seed)}/mesh-{Path(mesh).stem}/{int(index):05d}_{s['motion']}"
+
+
+@functools.lru_cache(maxsize=16)
+def read_rest_mesh(mesh: str) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices (N, 3), faces (M, 3)) of a file's first frame, through data_prep's readers
+    (so any training input works: glTF, .anime, .npz, frame folders; the pipeline welds)."""
+    from data_prep.readers import read_any
+
+    clip = read_any(mesh, max_frames=1)[0]
+    return np.asarray(clip.vertices[0], np.float64), np.asarray(clip.faces, np.int64)
+
+
+def make_clip(seed: int, index: int, fps: float = 30.0, mesh: str | None = None) -> AnimatedMesh:
+    """Procedural clip ``index``: one of SHAPES, or with ``mesh`` (a file path) the rest
+    pose of that file, moved by one of MOTIONS."""
+    if mesh is not None:
+        s = mesh_clip_spec(seed, index, mesh)
+        v, f = read_rest_mesh(str(mesh))
+        labels = np.zeros(len(v), int)
+        name = mesh_source_name(seed, index, mesh)
+        obj = MESH_OBJECT_NAMES[s["object"] % len(MESH_OBJECT_NAMES)]
+    else:
+        s = clip_spec(seed, index)
+        v, f, labels = make_shape(s["shape"], s["res"])
+        name = source_name(seed, index)
+        names = OBJECT_NAMES[s["shape"]]
+        obj = names[s["object"] % len(names)]
     t = np.arange(s["frames"]) / fps
     frames = animate(s["motion"], v, labels, t, s["amp"], s["freq"], s["shape"])
     # a random similarity transform, so normalisation has something to undo
@@ -308,14 +358,20 @@ def make_clip(seed: int, index: int, fps: float = 30.0) -> AnimatedMesh:
                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
     frames = frames @ rot.T * s["scale"] + np.array([0.3, -0.2, 0.1]) * s["scale"]
-    names = OBJECT_NAMES[s["shape"]]
-    obj = names[s["object"] % len(names)]
     templates = CAPTIONS[s["motion"]]
     caption = templates[s["caption"] % len(templates)].format(obj=obj)
     return AnimatedMesh(frames.astype(np.float32), f.astype(np.int64), float(fps),
-                        f"{s['shape']}_{s['motion']}", source_name(seed, index),
+                        f"{s['shape']}_{s['motion']}", name,
                         "CC0-1.0 (procedural, amm_lightning data_prep.synthetic)", caption,
                         synthetic=True, extra={"spec": s})
+
+
+def mesh_synthetic_sources(meshes, clips_per_mesh: int, seed: int = 0) -> list[SourceSpec]:
+    """SourceSpecs of ``clips_per_mesh`` procedural motions on the rest pose of each file in
+    ``meshes`` (paths), with random rotations and scales like every synthetic clip: shapes
+    beyond the seven procedural ones, for a VAE that must reconstruct meshes it never saw."""
+    return [SourceSpec(mesh_source_name(seed, i, str(m)), synthetic=(int(seed), i, str(m)))
+            for m in meshes for i in range(int(clips_per_mesh))]
 
 
 def synthetic_sources(clips: int, seed: int = 0, start: int = 0) -> list[SourceSpec]:

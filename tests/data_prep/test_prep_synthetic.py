@@ -33,3 +33,28 @@ def test_most_clips_pass_the_filters():
     cfg = PrepConfig()
     ok = sum(bool(list(iter_windows(clean_clip(make_clip(1, i), cfg), cfg))) for i in range(40))
     assert ok >= 34
+
+
+def test_motions_on_a_real_rest_mesh(real_data_dir, tmp_path):
+    """--synthetic-meshes: procedural motions on a file's first frame, reproducible, with the
+    file's faces, through the whole pipeline into shards."""
+    from data_prep.cli import main
+    from data_prep.synthetic import mesh_synthetic_sources, read_rest_mesh
+
+    mesh = str(real_data_dir / "CesiumMan.glb")
+    rest_v, rest_f = read_rest_mesh(mesh)
+    specs = mesh_synthetic_sources([mesh], 6, seed=3)
+    assert len({s.source for s in specs}) == 6 and all("mesh-CesiumMan" in s.source for s in specs)
+    a, b = make_clip(*specs[0].synthetic[:2], mesh=mesh), make_clip(*specs[0].synthetic[:2], mesh=mesh)
+    np.testing.assert_array_equal(a.vertices, b.vertices)
+    assert a.source == specs[0].source and a.num_vertices == len(rest_v)
+    np.testing.assert_array_equal(a.faces, rest_f)
+    motions = {make_clip(3, i, mesh=mesh).clip for i in range(6)}
+    assert len(motions) >= 3 and all(m.startswith("mesh_") for m in motions)
+    # the clip is the rest mesh moved (and similarity-transformed): not the rest pose itself
+    assert np.abs(a.vertices - a.vertices[:1]).max() > 0
+    out = tmp_path / "shards"
+    assert main(["--synthetic-meshes", mesh, "--synthetic-mesh-clips", "3", "--windows", "16",
+                 "--out", str(out), "-q"]) == 0
+    assert any(out.glob("DM_*_16f_*/*.tar"))
+    assert main(["--synthetic-meshes", str(tmp_path / "missing.glb"), "--out", str(out), "-q"]) == 2
