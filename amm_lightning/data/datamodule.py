@@ -101,6 +101,8 @@ class MeshDataModule(pl.LightningDataModule):
             the extent of all its frames) or "rest" (each cropped clip re-scaled by its first
             frame, as a sampler normalises the static mesh it is given; the generator's
             default: otherwise the rest pose's size tells SGTT how far the clip moves).
+        motion_augment: probability that a training clip gets a random rigid motion (turn
+            about a random axis, drift, hops) composed on (data.augment; 0 = off, the paper).
         seed: base seed; training streams are seeded by (seed, stage, the global step and
             epoch at which they were built, rank, worker).
         rank / world_size: override the trainer's (tests, tools).
@@ -130,6 +132,7 @@ class MeshDataModule(pl.LightningDataModule):
         prefetch_factor: int | None = 2,
         plan_topology: str | dict | None = None,
         normalise: str = "prep",
+        motion_augment: float = 0.0,
         seed: int = 0,
         rank: int | None = None,
         world_size: int | None = None,
@@ -138,6 +141,9 @@ class MeshDataModule(pl.LightningDataModule):
         if normalise not in NORMALISE_MODES:
             raise ValueError(f"data.normalise must be one of {NORMALISE_MODES}, got {normalise!r}")
         self.normalise = normalise
+        if not 0.0 <= float(motion_augment) <= 1.0:
+            raise ValueError(f"data.motion_augment is a probability in [0, 1], got {motion_augment!r}")
+        self.motion_augment = float(motion_augment)
         self.data_dir = None if data_dir is None else str(data_dir)
         self.stages: list[Stage] = parse_stages(_plain(stages), batch_size, max_tokens,
                                                   steps_per_stage)
@@ -276,7 +282,7 @@ class MeshDataModule(pl.LightningDataModule):
             rank=r, world_size=w, min_frames=self.min_frames, max_vertices=self.max_vertices,
             compute_normals=self.compute_normals, topology_cache=self.topology_cache,
             expected_samples=self._expected(st.train), topology_plan=self.topology_plan_options(),
-            normalise=self.normalise,
+            normalise=self.normalise, motion_augment=self.motion_augment,
         ))
 
     def eval_stream(self, split: str, stage_index: int | None = None, rank: int | None = None,

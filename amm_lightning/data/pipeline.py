@@ -30,6 +30,7 @@ from torch.utils.data import IterableDataset, get_worker_info
 from webdataset.tariterators import group_by_keys
 
 from data_prep import schema
+from amm_lightning.data.augment import random_rigid_motion
 from amm_lightning.data.bucketing import Bucketer, bucketed
 from amm_lightning.data.collate import LoaderSample, collate_samples
 from amm_lightning.data.mesh_features import TopologyCache
@@ -223,6 +224,9 @@ class StreamSpec:
     # frames); "rest": each (cropped) clip re-scaled so its first frame fills [-0.5, 0.5]^3
     # about its centroid, as animate() normalises the one mesh a sampler has (generator data)
     normalise: str = "prep"
+    # training only: probability of composing a random rigid motion onto a clip
+    # (data.augment.random_rigid_motion: VAE data; off for the generator, whose captions it would contradict)
+    motion_augment: float = 0.0
 
 
 NORMALISE_MODES = ("prep", "rest")
@@ -323,6 +327,8 @@ class MeshStream(IterableDataset):
         meta = sample.meta
         center = np.asarray(meta["center"], dtype=np.float64).reshape(3)
         scale = float(meta["scale"])
+        if s.train and s.motion_augment > 0 and rng.random() < s.motion_augment:
+            vertices, center, scale = random_rigid_motion(vertices, center, scale, rng)
         if s.normalise == "rest":
             vertices, center, scale = rest_normalise(vertices, center, scale)
         if self.topologies is None:
