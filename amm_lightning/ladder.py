@@ -141,14 +141,24 @@ class Rung:
         return self.ave / self.static_ave if self.static_ave > 0 else float("nan")
 
 
-def clip_batch(clip: np.ndarray, faces: np.ndarray, key: str = "ladder") -> dict:
+NORMALISE = ("prep", "rest")
+
+
+def clip_batch(clip: np.ndarray, faces: np.ndarray, key: str = "ladder", normalise: str = "prep") -> dict:
     """A ground-truth clip (T, N, 3) -> the collated batch of one sample, normalised as
-    data_prep normalises a window (the coordinates the VAE trained in)."""
+    data_prep normalises a window ("prep": the coordinates a VAE trains in by default) or,
+    with "rest", re-scaled by its first frame as sampling normalises the static mesh it is
+    given (data.pipeline.rest_normalise: the coordinates the VAE decodes generated motion in)."""
     from amm_lightning.data.collate import LoaderSample, collate_samples
-    from data_prep.process import normalise
+    from amm_lightning.data.pipeline import rest_normalise
+    from data_prep.process import normalise as prep_normalise
     from data_prep.schema import num_chunks
 
-    v, center, scale = normalise(np.asarray(clip, np.float64))
+    if normalise not in NORMALISE:
+        raise ValueError(f"normalise must be one of {NORMALISE}, got {normalise!r}")
+    v, center, scale = prep_normalise(np.asarray(clip, np.float64))
+    if normalise == "rest":
+        v, center, scale = rest_normalise(v, center, scale)
     f = np.asarray(faces, np.int64)
     sample = LoaderSample(key=key, vertices=v, faces=f, edges=one_ring_edges(f, v.shape[1]),
                           normals=vertex_normals_np(v[0], f).astype(np.float32), caption="",
@@ -193,7 +203,7 @@ def write_sheet(path: Path, gt: np.ndarray, rec: np.ndarray, faces: np.ndarray, 
 def run_ladder(net: torch.nn.Module, meshes: Sequence[tuple[str, np.ndarray, np.ndarray]],
                motions: Sequence[str] = tuple(MOTIONS), frames: Sequence[int] = DEFAULT_FRAMES,
                out_dir: str | Path | None = None, sheet_size: int = 160,
-               progress: Callable[[str], None] | None = None) -> list[Rung]:
+               progress: Callable[[str], None] | None = None, normalise: str = "prep") -> list[Rung]:
     """Every (mesh, motion, frames): ground truth -> reconstruction -> Rung. ``meshes``:
     (name, rest vertices (N, 3), faces (M, 3)), rest poses in any coordinates."""
     from amm_lightning.animate import normalise_rest
@@ -205,7 +215,8 @@ def run_ladder(net: torch.nn.Module, meshes: Sequence[tuple[str, np.ndarray, np.
         rest, _, _ = normalise_rest(verts)  # widest axis spans 1, so the motions' sizes mean the same
         for motion in motions:
             for T in frames:
-                batch = clip_batch(motion_clip(motion, rest, T), faces, key=f"{name}/{motion}/{T}")
+                batch = clip_batch(motion_clip(motion, rest, T), faces, key=f"{name}/{motion}/{T}",
+                                   normalise=normalise)
                 pred = reconstruct_clip(net, batch)
                 r = Rung(name, motion, int(T), **score(pred, batch))
                 if out is not None:
@@ -266,6 +277,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", nargs="+", type=int, default=list(DEFAULT_FRAMES), help="clip lengths")
     p.add_argument("--motions", nargs="+", default=list(MOTIONS), choices=list(MOTIONS), metavar="MOTION",
                    help=f"motions to run ({', '.join(MOTIONS)})")
+    p.add_argument("--normalise", default="prep", choices=NORMALISE,
+                   help="coordinates of the clips: prep = data_prep's window rule (VAE training), "
+                        "rest = scaled by the rest pose (as sampling decodes generated motion)")
     p.add_argument("--out", default=None, help="folder for the contact sheets (ground truth | reconstruction)")
     p.add_argument("--json", default=None, help="write every rung and the summary as JSON")
     p.add_argument("--sheet-size", type=int, default=160, help="pixels per panel of a contact sheet")
@@ -297,10 +311,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{prog}: error: {e}", file=sys.stderr)
         return 2
     rungs = run_ladder(net, meshes, args.motions, args.frames, args.out, args.sheet_size,
-                       progress=lambda s: print(s, file=sys.stderr))
+                       progress=lambda s: print(s, file=sys.stderr), normalise=args.normalise)
     print(format_table(rungs))
     if args.json:
-        doc = {"bundle": str(args.bundle), "meshes": [m[0] for m in meshes],
+        doc = {"bundle": str(args.bundle), "meshes": [m[0] for m in meshes], "normalise": args.normalise,
                "rungs": [dict(vars(r), ratio=r.ratio) for r in rungs], "summary": summary(rungs)}
         Path(args.json).write_text(json.dumps(doc, indent=1))
     return 0

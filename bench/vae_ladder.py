@@ -40,6 +40,7 @@ def main() -> int:
     p.add_argument("--out", default=None, help="contact sheets folder")
     p.add_argument("--json", default=None)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--normalise", default="prep", choices=("prep", "rest"))
     args = p.parse_args()
     import json
 
@@ -51,8 +52,9 @@ def main() -> int:
     torch.set_num_threads(args.threads)
     net = load_bundle(args.bundle).net
     meshes = held_out_meshes(Path(args.real_data), args.dragon)
-    rungs = run_ladder(net, meshes, frames=args.frames, out_dir=args.out)
-    print(f"bundle {args.bundle}; meshes: {', '.join(m[0] for m in meshes)}; frames {args.frames}")
+    rungs = run_ladder(net, meshes, frames=args.frames, out_dir=args.out, normalise=args.normalise)
+    print(f"bundle {args.bundle}; meshes: {', '.join(m[0] for m in meshes)}; frames {args.frames}; "
+          f"{args.normalise} coordinates")
     print(format_table(rungs))
     if args.json:
         Path(args.json).write_text(json.dumps({"summary": summary(rungs),

@@ -111,3 +111,15 @@ def test_command_refuses_bad_input(tmp_path, capsys):
     assert len(err) == 1 and "nope" in err[0] and "not found" in err[0]
     assert ladder.main(["--bundle", str(tmp_path), "--mesh", "x.glb", "--frames", "1"]) == 2
     assert "--frames 1" in capsys.readouterr().err
+
+
+def test_rest_coordinates_scale_by_the_first_frame(alien):
+    _, v, f = alien
+    clip = ladder.motion_clip("hop", v, 16)
+    prep = ladder.clip_batch(clip, f, normalise="prep")["vertices"][0].numpy()
+    rest = ladder.clip_batch(clip, f, normalise="rest")["vertices"][0].numpy()
+    assert abs(np.abs(prep).max() - 0.5) < 1e-5  # every frame inside the cube
+    assert abs(np.abs(rest[0] - rest[0].mean(0)).max() - 0.5) < 1e-5  # the rest pose fills it
+    assert np.abs(rest).max() > 0.6  # so the hop leaves it
+    with pytest.raises(ValueError, match="normalise"):
+        ladder.clip_batch(clip, f, normalise="unit")
