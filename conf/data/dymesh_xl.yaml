@@ -28,6 +28,9 @@ test: null
 val_batch_size: null    # null: the stage's batching
 val_max_tokens: null
 min_frames: 2
+# VAE training only: probability that a clip gets a random rigid motion (turn about a random
+# axis, drift, hops) composed on (amm_lightning/data/augment.py); 0 = the paper's data as is
+motion_augment: 0.0
 compute_normals: true
 topology_cache: 64      # per-worker LRU of per-mesh edge lists (windows of a clip share faces)
 # PLTA topology plans (hop bands + sparse layout) built in the loader workers, batch key
