@@ -12,7 +12,9 @@ the bundle chose. The rules:
   file, non-finite floats and deep nesting are refused.
 - Weights are read only as safetensors, after checking the 8-byte header length against
   the file size and every tensor's byte range; a pickle (or anything else) is refused and
-  never handed to ``torch.load``. Tensor names and shapes must match the built network.
+  never handed to ``torch.load``. Tensor names, shapes and dtypes must match the network,
+  which is first built on the meta device and compared with the header (a config that does
+  not fit its weights allocates nothing).
 
 Every refusal is a ``BundleError`` with a one-line message naming the file and the problem;
 the CLIs print it and exit with status 2 (``cli_errors``).
@@ -49,6 +51,12 @@ from typing import Any, Iterator
 
 import torch
 
+# the weights side (safetensors checks, fitting a network to them) and BundleError live in
+# bundle_weights.py; re-exported here, the module every caller imports
+from amm_lightning.bundle_weights import (MAX_SAFETENSORS_HEADER, BundleError,  # noqa: F401
+                                          _reject_constant, check_header_fits, check_safetensors_file,
+                                          construction_budget, load_weights_into, read_safetensors)
+
 BUNDLE_FORMAT_VERSION = 2
 WEIGHTS_NAME = "model.safetensors"
 CONFIG_NAME = "config.json"
@@ -57,20 +65,8 @@ LATENT_STATS_WEIGHTS_NAME = "latent_stats.safetensors"
 
 MAX_JSON_BYTES = 16 << 20  # a config or stats file is kilobytes; refuse a JSON bomb
 MAX_JSON_DEPTH = 16
-MAX_SAFETENSORS_HEADER = 64 << 20
-# dtypes a safetensors header may name -> bytes per element
-_ST_DTYPE_BYTES = {"BOOL": 1, "U8": 1, "I8": 1, "F8_E5M2": 1, "F8_E4M3": 1, "I16": 2, "U16": 2,
-                   "F16": 2, "BF16": 2, "I32": 4, "U32": 4, "F32": 4, "I64": 8, "U64": 8, "F64": 8}
-
 # JSON kinds an annotation admits; "any" = any plain JSON value
 _JSON_KINDS = ("null", "bool", "int", "float", "str", "list", "dict")
-
-
-class BundleError(ValueError):
-    """A bundle (or a checkpoint given to export) that is refused; the message is one line."""
-
-    def __init__(self, message: str):
-        super().__init__(" ".join(str(message).split()))
 
 
 # ----------------------------------------------------------------------------- registry
@@ -234,10 +230,6 @@ def check_plain_json(value: Any, where: str, path: str = "", depth: int = 0,
             check_plain_json(v, where, f"{path}.{k}" if path else k, depth + 1)
 
 
-def _reject_constant(name: str):
-    raise ValueError(f"non-finite number {name}")
-
-
 def read_json(path: Path, what: str = "JSON") -> Any:
     """Parse a small JSON file strictly (no NaN/Infinity, size and depth bounded)."""
     path = Path(path)
@@ -308,94 +300,31 @@ def parse_network_spec(net: Any, where: str, format_version: int = BUNDLE_FORMAT
     return net["class"], check_network_kwargs(net["class"], net.get("kwargs", {}), where)
 
 
-def build_network(name: str, kwargs: dict, where: str) -> torch.nn.Module:
-    """Construct a registered network from checked kwargs; its own errors become one line."""
+def build_network(name: str, kwargs: dict, where: str,
+                  weights: tuple[Path, dict] | None = None) -> torch.nn.Module:
+    """Construct a registered network from checked kwargs; its own errors become one line.
+    ``weights``: (path, checked safetensors header). The network is first built on the meta
+    device (no memory) under a budget the header sets, and its names, shapes and dtypes
+    compared with the header, so a config that does not fit its weights (``width: 16384``,
+    ``depth: 1000000``) is refused before anything is allocated."""
     kwargs = check_network_kwargs(name, kwargs, where)
+    cls = NETWORK_REGISTRY[name].cls
+    if weights is not None:
+        path, header = weights
+        with construction_budget(header, where, name), torch.device("meta"):
+            probe = _construct(cls, kwargs, where, name)
+        check_header_fits(header, probe.state_dict(), path, name)
+        del probe
+    return _construct(cls, kwargs, where, name)
+
+
+def _construct(cls: type, kwargs: dict, where: str, name: str) -> torch.nn.Module:
     try:
-        return NETWORK_REGISTRY[name].cls(**kwargs)
+        return cls(**kwargs)
+    except BundleError:
+        raise
     except Exception as e:  # a value the constructor rejects (e.g. width % heads != 0)
         raise BundleError(f"{where}: cannot build {name}: {type(e).__name__}: {e}") from None
-
-
-# ----------------------------------------------------------------------------- safetensors
-
-
-def check_safetensors_file(path: Path) -> dict[str, dict]:
-    """Validate a safetensors file's framing without trusting it: 8-byte little-endian header
-    length within the file, a JSON object header, every tensor's byte range inside the data
-    and consistent with its dtype and shape. -> the header's tensor entries."""
-    path = Path(path)
-    if not path.is_file():
-        raise BundleError(f"{path}: weights file not found")
-    size = path.stat().st_size
-    if size < 8:
-        raise BundleError(f"{path}: not a safetensors file ({size} bytes, truncated or empty)")
-    with open(path, "rb") as f:
-        n = int.from_bytes(f.read(8), "little")
-        if n < 2 or n > size - 8 or n > MAX_SAFETENSORS_HEADER:
-            raise BundleError(f"{path}: not a safetensors file (header claims {n} bytes, file has "
-                              f"{size}; a pickle or zip checkpoint is refused, export it with amm-export)")
-        raw = f.read(n)
-    try:
-        header = json.loads(raw.decode("utf-8"), parse_constant=_reject_constant)
-    except (UnicodeDecodeError, ValueError, RecursionError):
-        raise BundleError(f"{path}: not a safetensors file (header is not JSON)") from None
-    if not isinstance(header, dict):
-        raise BundleError(f"{path}: not a safetensors file (header is not a JSON object)")
-    data_len = size - 8 - n
-    entries = {}
-    for name, info in header.items():
-        if name == "__metadata__":
-            continue
-        if not (isinstance(info, dict) and isinstance(info.get("dtype"), str)
-                and isinstance(info.get("shape"), list) and isinstance(info.get("data_offsets"), list)):
-            raise BundleError(f"{path}: malformed safetensors entry {name!r:.80}")
-        shape, offs = info["shape"], info["data_offsets"]
-        if info["dtype"] not in _ST_DTYPE_BYTES:
-            raise BundleError(f"{path}: tensor {name!r:.80} has unknown dtype {info['dtype']!r:.20}")
-        if not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape) \
-                or len(offs) != 2 or not all(isinstance(o, int) and not isinstance(o, bool) for o in offs):
-            raise BundleError(f"{path}: tensor {name!r:.80} has a malformed shape or offsets")
-        begin, end = offs
-        nbytes = math.prod(shape) * _ST_DTYPE_BYTES[info["dtype"]]
-        if not (0 <= begin <= end <= data_len) or end - begin != nbytes:
-            raise BundleError(f"{path}: tensor {name!r:.80} claims bytes [{begin}, {end}) for "
-                              f"{nbytes} bytes of data but the file holds {data_len} (truncated?)")
-        entries[name] = info
-    return entries
-
-
-def read_safetensors(path: Path, device: str = "cpu") -> dict[str, torch.Tensor]:
-    """Checked safetensors read; never falls back to torch.load."""
-    from safetensors.torch import load_file
-
-    check_safetensors_file(path)
-    try:
-        return load_file(str(path), device=device)
-    except Exception as e:
-        raise BundleError(f"{path}: cannot read safetensors ({type(e).__name__}: {e})") from None
-
-
-def load_weights_into(net: torch.nn.Module, path: Path, device: str = "cpu") -> None:
-    """Names and shapes must match the built network exactly; they are compared from the
-    checked header before any tensor data is read."""
-    header = check_safetensors_file(path)
-    own = net.state_dict()
-    missing = sorted(set(own) - set(header))
-    unexpected = sorted(set(header) - set(own))
-    if missing or unexpected:
-        raise BundleError(f"{path}: weights do not match {type(net).__name__} "
-                          f"({len(missing)} missing e.g. {missing[:3]}, "
-                          f"{len(unexpected)} unexpected e.g. {unexpected[:3]})")
-    for k, info in header.items():
-        if tuple(info["shape"]) != tuple(own[k].shape):
-            raise BundleError(f"{path}: tensor {k!r} has shape {tuple(info['shape'])}, "
-                              f"{type(net).__name__} expects {tuple(own[k].shape)}")
-    tensors = read_safetensors(path, device)
-    for k, t in tensors.items():
-        if t.is_floating_point() != own[k].is_floating_point():
-            raise BundleError(f"{path}: tensor {k!r} is {t.dtype}, expected {own[k].dtype}")
-    net.load_state_dict(tensors, strict=True)
 
 
 # ----------------------------------------------------------------------------- bundles
@@ -450,8 +379,8 @@ def load_bundle(bundle_dir: str | Path, map_location: str = "cpu") -> Bundle:
         raise BundleError(f"{bundle}: bundle folder not found")
     meta, name, kwargs = read_bundle_config(bundle)
     weights = bundle / WEIGHTS_NAME
-    check_safetensors_file(weights)  # before building: a refused file costs no construction
-    net = build_network(name, kwargs, str(bundle / CONFIG_NAME))
+    header = check_safetensors_file(weights)  # before building: a refused file costs no construction
+    net = build_network(name, kwargs, str(bundle / CONFIG_NAME), weights=(weights, header))
     load_weights_into(net, weights, map_location)
     stats, stats_tensors = None, {}
     if (bundle / LATENT_STATS_NAME).is_file():

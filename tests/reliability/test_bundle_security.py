@@ -152,6 +152,7 @@ def _malformed(tiny_state) -> dict[str, tuple[object, object, str]]:
     missing = dict(tiny_state)
     missing.pop(k0)
     extra = dict(tiny_state, surprise=torch.zeros(1))
+    wrong_dtype = dict(tiny_state, **{k0: torch.zeros(tiny_state[k0].shape, dtype=torch.int32)})
     good = _v2(TINY)
     return {
         "bad_json": ("{not json", tiny_state, "not valid JSON"),
@@ -186,6 +187,8 @@ def _malformed(tiny_state) -> dict[str, tuple[object, object, str]]:
         "wrong_shape": (good, wrong_shape, "has shape"),
         "missing_tensor": (good, missing, "missing"),
         "unexpected_tensor": (good, extra, "unexpected"),
+        "wrong_dtype": (good, wrong_dtype, "is I32, expected torch.float32"),
+        "config_larger_than_weights": (_v2({"preset": "tiny", "width": 4096}), tiny_state, "larger than its weights"),
     }
 
 
@@ -260,3 +263,33 @@ def test_registry_is_one_line_and_signature_driven():
                 B.check_network_kwargs("Toy", bad, "t")
     finally:
         B.NETWORK_REGISTRY.pop("Toy", None)
+
+
+@pytest.mark.parametrize("change", [{"width": 16384}, {"depth": 1_000_000}, {"depth": 3}])
+def test_sgtt_config_is_checked_against_the_weights_before_building(tmp_path, change):
+    """A config that does not fit its weights is refused from the header and a build on the
+    meta device: seconds and no memory, where building it for real would take GBs (width
+    16384: 6.6 GB) or minutes (depth 1e6)."""
+    import resource
+    import time
+
+    from torch.nn.modules import module as nn_module
+
+    from amm_lightning.models.sgtt import SGTT, SGTT_PRESETS
+
+    kwargs = dict(SGTT_PRESETS["tiny"])
+    bundle = _bundle(tmp_path / "sgtt", {"format_version": 2, "net": {"class": "SGTT", "kwargs": kwargs}},
+                     SGTT.from_preset("tiny").state_dict())
+    assert B.load_bundle(bundle).net_class == "SGTT"
+    (bundle / B.CONFIG_NAME).write_text(json.dumps({"format_version": 2, "net": {
+        "class": "SGTT", "kwargs": {**kwargs, **change}}}))
+    rss0, t0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, time.perf_counter()
+    with pytest.raises(B.BundleError, match="larger than its weights|weights do not match") as e:
+        B.load_bundle(bundle)
+    seconds = time.perf_counter() - t0
+    grown_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 1024
+    assert seconds < 5 and grown_mb < 200, (seconds, grown_mb)
+    assert len(str(e.value).splitlines()) == 1 and str(bundle) in str(e.value)
+    # the construction budget's hooks are gone again
+    assert not nn_module._global_parameter_registration_hooks
+    assert not nn_module._global_buffer_registration_hooks
