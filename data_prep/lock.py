@@ -5,7 +5,8 @@ A run that writes shards (assembles) holds the lock exclusively for its whole ru
 array-job slices (--task-index, staging only) hold it shared, so the slices of one
 array run side by side but never next to an assembling run. The lock is flock(2) on
 OUT/.prep.lock: the kernel drops it when the process dies (kill -9 included), so a
-crashed run never leaves a stale lock behind. Linux emulates flock on NFS with POSIX
+crashed run never leaves a stale lock behind. amm_lightning.encode_latents takes the same
+lock on its output folder (tool="encode_latents"), so the holder note names the tool. Linux emulates flock on NFS with POSIX
 byte-range locks; a filesystem without locking support (some Lustre mounts) or a
 platform without fcntl gets a warning and an unprotected run.
 """
@@ -31,15 +32,15 @@ _BUSY = (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK)
 
 
 class OutputBusy(RuntimeError):
-    """Another prep run holds the output folder and the wait timed out."""
+    """Another run (data_prep, encode_latents) holds the output folder and the wait timed out."""
 
 
 @contextmanager
 def output_lock(out_dir: str | Path, exclusive: bool = True, timeout: float | None = None,
-                log: Callable[[str], None] | None = None) -> Iterator[None]:
+                log: Callable[[str], None] | None = None, tool: str = "data_prep") -> Iterator[None]:
     """Hold OUT/.prep.lock for the block. Waits for another holder (forever when
     timeout is None, else up to timeout seconds, 0 = do not wait) and then raises
-    OutputBusy naming the holder."""
+    OutputBusy naming the holder. ``tool`` names this run in the holder note."""
     path = Path(out_dir) / LOCK_NAME
     fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
     named = False
@@ -47,7 +48,7 @@ def output_lock(out_dir: str | Path, exclusive: bool = True, timeout: float | No
         if _acquire(fd, path, exclusive, timeout, log) and exclusive:
             # who holds it, for the message another run prints while it waits
             os.ftruncate(fd, 0)
-            os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()} since "
+            os.pwrite(fd, f"{tool}: pid {os.getpid()} on {socket.gethostname()} since "
                           f"{time.strftime('%Y-%m-%d %H:%M:%S')}\n".encode(), 0)
             named = True
         yield
@@ -80,19 +81,23 @@ def _acquire(fd: int, path: Path, exclusive: bool, timeout: float | None,
                     log(f"warning: cannot lock {path} ({e.strerror}): this run is not "
                         f"protected against another run into the same folder")
                 return False
-        holder = _holder(path)
+        tool, holder = _holder(path)
         if deadline is not None and time.monotonic() >= deadline:
-            raise OutputBusy(f"{path.parent}: another data_prep run is using this output folder "
+            raise OutputBusy(f"{path.parent}: another {tool} run is using this output folder "
                              f"({holder}); wait for it to finish or choose another --out")
         if not waiting and log:
-            log(f"waiting for another data_prep run to finish with {path.parent} ({holder})")
+            log(f"waiting for another {tool} run to finish with {path.parent} ({holder})")
         waiting = True
         time.sleep(POLL_SECONDS)
 
 
-def _holder(path: Path) -> str:
+def _holder(path: Path) -> tuple[str, str]:
+    """(tool, "held by ...") from the holder note "<tool>: pid N on HOST since T"."""
     try:
         text = path.read_text(encoding="utf-8", errors="replace").strip()
     except OSError:
         text = ""
-    return f"held by {text}" if text else "held by array-job slices"
+    tool, sep, rest = text.partition(": ")
+    if not sep or " " in tool:  # a note without the tool (an older data_prep)
+        tool, rest = "data_prep", text
+    return tool, (f"held by {rest}" if rest else "held by array-job slices")

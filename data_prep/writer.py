@@ -52,6 +52,10 @@ class ShardTar:
             info.uname = info.gname = "amm"
             self._tar.addfile(info, io.BytesIO(data))
 
+    def flush(self) -> None:
+        """Push what was written so far to the file (the shard stays open)."""
+        self._file.flush()
+
     def close(self) -> None:
         self._tar.close()
         self._file.close()
@@ -152,12 +156,15 @@ def replace_folder(new: Path, target: Path) -> None:
         shutil.rmtree(old)
 
 
-def clean_stale_folders(out_dir: str | Path) -> list[str]:
+def clean_stale_folders(out_dir: str | Path, pattern: str = ".DM_*") -> list[str]:
     """Remove what killed runs left next to the subsets (call under the exclusive
     output lock): working folders are deleted; a moved-aside old version whose target
-    is missing (killed between the two renames) is put back. Returns what it did."""
+    is missing (killed between the two renames) is put back. Returns what it did.
+    ``pattern``: the hidden folders to look at (encode_latents: its own folder names)."""
     done = []
-    for p in sorted(Path(out_dir).glob(".DM_*")):
+    for p in sorted(Path(out_dir).glob(pattern)):
+        if not p.is_dir():
+            continue
         name = p.name[1:]
         if PARTIAL_TAG in name:
             shutil.rmtree(p, ignore_errors=True)
