@@ -14,8 +14,10 @@ Nothing is lost on a cluster (amm_lightning/cluster.py):
 - metrics.csv continues across resumes; wandb resumes the same run id; the resolved config is
   logged to every logger as hyperparameters.
 Configuration errors (e.g. ``trainer.max_steps=abc``, an unknown override, a constructor
-that refuses its arguments), unusable bundles/checkpoints and a data stream that cannot make a
-batch (StreamError): one line naming the key, file or filter, exit status 2, on every rank.
+that refuses its arguments), unusable bundles/checkpoints, a data stream that cannot make a
+batch (StreamError) and refused latent shards (another VAE bundle or text encoder, no or a
+foreign manifest: LatentShardError, ConditioningMismatchError): one line naming the key, file,
+folder or filter, exit status 2, on every rank.
 ``debug_traceback=true`` (or HYDRA_FULL_ERROR=1) shows the traceback instead. Any other
 exception prints its full traceback and exits 1.
 """
@@ -244,9 +246,12 @@ def user_error_types() -> tuple[type[BaseException], ...]:
     from hydra.errors import CompactHydraException  # composition, overrides, instantiate
     from omegaconf.errors import OmegaConfBaseException
 
+    from amm_lightning.data.latent_shards import LatentShardError  # VAEMismatchError included
     from amm_lightning.data.pipeline import StreamError
+    from amm_lightning.modules.sgtt_module import ConditioningMismatchError
 
-    return ConfigError, BundleError, StreamError, CompactHydraException, OmegaConfBaseException
+    return (ConfigError, BundleError, StreamError, LatentShardError, ConditioningMismatchError,
+            CompactHydraException, OmegaConfBaseException)
 
 
 def one_line(e: BaseException) -> str:

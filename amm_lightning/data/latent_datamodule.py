@@ -26,9 +26,11 @@ import numpy as np
 import torch
 
 from amm_lightning.data.datamodule import MeshDataModule
-from amm_lightning.data.latent_shards import (LatentSample, LatentShardError, bundle_hash,
-                                              check_latent_shards, decode_latent_sample)
+from amm_lightning.data.latent_shards import (MANIFEST_NAME, LatentSample, LatentShardError, _is_subset_name,
+                                              bundle_hash, check_latent_shards, decode_latent_sample,
+                                              encode_command, read_latent_manifest)
 from amm_lightning.data.pipeline import MeshStream, SkipCounter, StreamSpec
+from amm_lightning.data.sources import _join
 from data_prep.schema import num_chunks
 
 # n = N / 8 tokens for the vertex buckets of datamodule.DEFAULT_VERTEX_BUCKETS
@@ -160,7 +162,32 @@ class SGTTDataModule(MeshDataModule):
         urls: list[str] = []
         for key in list(self._urls):
             urls.extend(self._urls[key])
-        self.manifests = check_latent_shards(urls, self.vae_hash, self.text_encoder_id)
+        self.manifests = check_latent_shards(urls, self.vae_hash, self.text_encoder_id, self.vae_bundle)
+
+    def _resolve(self, spec) -> list[str]:
+        """Latent specs: a folder named by its subset name must hold a latent manifest
+        (checked before its shards are listed), a spec that resolves to nothing says how to
+        make the latents, and ``pipe:`` shards are refused (no folder, so no manifest to check
+        the VAE bundle against). Every refusal is one LatentShardError line."""
+        if self.source != "latents" or repr(spec) in self._urls:
+            return super()._resolve(spec)
+        parts = [str(x).strip() for item in ([spec] if isinstance(spec, str) else list(spec))
+                 for x in str(item).split("::") if str(x).strip()]
+        for part in parts:
+            if _is_subset_name(part) and self.data_dir is not None:
+                read_latent_manifest(_join(self.data_dir, part), self.vae_bundle)
+        try:
+            urls = super()._resolve(spec)
+        except FileNotFoundError as e:
+            raise LatentShardError(f"{' '.join(str(e).split())} (encode the latents: "
+                                   f"{encode_command(_join(self.data_dir or '.', parts[0] if parts else '?'), self.vae_bundle)})"
+                                   ) from None
+        piped = [u for u in urls if u.startswith("pipe:")]
+        if piped:
+            raise LatentShardError(f"{piped[0]}: a pipe: shard has no folder, so no {MANIFEST_NAME} to check the "
+                                   "VAE bundle against (name the latent folder itself: a local path, or an "
+                                   "fsspec URL such as s3://bucket/latents)")
+        return urls
 
     def _latent_stream(self, spec: StreamSpec) -> LatentStream:
         return LatentStream(replace(spec, vertex_buckets=self.token_buckets))

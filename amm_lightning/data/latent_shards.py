@@ -199,22 +199,65 @@ def validate_latent_sample(where: str, s: LatentSample) -> None:
 
 # ------------------------------------------------------------------------ manifests
 
-def read_latent_manifest(folder: str) -> dict:
-    """manifest.json of a latent folder (local or fsspec URL); LatentShardError when it is
-    missing or is not a latent manifest."""
+def encode_command(folder: str, vae_bundle: str | None, manifest: dict | None = None,
+                   text_encoder: str | None = None) -> str:
+    """The encode_latents command line that (re)makes latent folder ``folder`` with
+    ``vae_bundle``: the mesh shards it came from when its manifest names them."""
+    root, name = shard_folder(folder), folder.rstrip("/").rsplit("/", 1)[-1]
+    sources = (manifest or {}).get("source_shards") or [None]
+    src = shard_folder(sources[0]) if isinstance(sources[0], str) else None
+    if src is None:
+        shards = f"--data-dir <mesh shard root> --shards {name}"
+    elif _is_subset_name(src.rsplit("/", 1)[-1]):
+        shards = f"--data-dir {shard_folder(src)} --shards {src.rsplit('/', 1)[-1]}"
+    else:
+        shards = f"--shards '{src}/*.tar'"
+    text = f" --text-encoder {text_encoder}" if text_encoder else ""
+    return (f"python -m amm_lightning.encode_latents --bundle {vae_bundle or '<VAE bundle>'} {shards} "
+            f"--out {root}{text}")
+
+
+def _is_subset_name(name: str) -> bool:
+    from data_prep.schema import parse_subset_name
+
+    try:
+        parse_subset_name(name)
+        return True
+    except ValueError:
+        return False
+
+
+def read_latent_manifest(folder: str, vae_bundle: str | None = None) -> dict:
+    """manifest.json of a latent folder (local or fsspec URL); LatentShardError, one line
+    "<folder>: <problem> (<what to run>)", when it is missing, is not a latent manifest or
+    names shards outside its folder. ``vae_bundle`` goes into the suggested command."""
     from amm_lightning.data.sources import _read_manifest
 
-    manifest = _read_manifest(folder)
+    try:
+        manifest = _read_manifest(folder)
+    except FileNotFoundError as e:  # not JSON
+        raise LatentShardError(f"{e} (re-encode: {encode_command(folder, vae_bundle)})") from None
+    except Exception as e:  # a URL fsspec cannot open
+        raise LatentShardError(f"{folder}: cannot read {MANIFEST_NAME} ({type(e).__name__}: {e})") from None
     if manifest is None:
-        raise LatentShardError(f"{folder}: no {MANIFEST_NAME}; latent shards need the manifest "
-                               "that encode_latents writes (it records the VAE bundle hash)")
-    if manifest.get("kind") != LATENT_KIND:
-        raise LatentShardError(f"{folder}/{MANIFEST_NAME}: not a latent manifest (kind="
-                               f"{manifest.get('kind')!r}); raw mesh shards go with data.source=raw")
+        raise LatentShardError(f"{folder}: no {MANIFEST_NAME}, so not a finished encode_latents output (a killed "
+                               f"or running one publishes nothing) (encode them: {encode_command(folder, vae_bundle)})")
+    if not isinstance(manifest, dict) or manifest.get("kind") != LATENT_KIND:
+        kind = manifest.get("kind") if isinstance(manifest, dict) else None
+        raise LatentShardError(f"{folder}: {MANIFEST_NAME} is not a latent manifest (kind={kind!r}; mesh "
+                               "shards?) (train on mesh shards with data.source=raw, or encode them: "
+                               f"{encode_command(folder, vae_bundle)})")
     version = manifest.get("latent_format_version")
     if version != LATENT_FORMAT_VERSION:
-        raise LatentShardError(f"{folder}/{MANIFEST_NAME}: latent_format_version {version!r}, "
-                               f"this code reads {LATENT_FORMAT_VERSION}")
+        raise LatentShardError(f"{folder}: {MANIFEST_NAME} has latent_format_version {version!r}, this code "
+                               f"reads {LATENT_FORMAT_VERSION} (re-encode: "
+                               f"{encode_command(folder, vae_bundle, manifest)})")
+    shards = manifest.get("shards")
+    odd = [s for s in shards if not isinstance(s, str) or not s or "/" in s or "\\" in s or ":" in s] \
+        if isinstance(shards, list) else [shards]
+    if odd:  # e.g. "pipe:..." (a command), "../x.tar": a manifest lists the files of its own folder
+        raise LatentShardError(f"{folder}: {MANIFEST_NAME} names shard {odd[0]!r:.80}, not a file of this folder "
+                               f"(re-encode: {encode_command(folder, vae_bundle, manifest)})")
     return manifest
 
 
@@ -222,24 +265,29 @@ def shard_folder(url: str) -> str:
     return url.rsplit("/", 1)[0] if "/" in url else "."
 
 
-def check_latent_shards(urls: list[str], vae_hash: str | None, text_encoder: dict | None = None) -> list[dict]:
+def check_latent_shards(urls: list[str], vae_hash: str | None, text_encoder: dict | None = None,
+                        vae_bundle: str | None = None) -> list[dict]:
     """Read the manifest of every folder the shards come from and refuse a mismatch:
     latents made by another VAE bundle (VAEMismatchError), or cached text states of another
-    encoder (LatentShardError). ``vae_hash=None`` skips the VAE check (tools only).
-    Returns the manifests."""
+    encoder (LatentShardError). ``vae_hash=None`` skips the VAE check (tools only);
+    ``vae_bundle`` (the path) goes into the suggested command. Returns the manifests, each
+    with its folder under "folder"."""
     manifests = []
     for folder in dict.fromkeys(shard_folder(u) for u in urls):
-        m = read_latent_manifest(folder)
+        m = read_latent_manifest(folder, vae_bundle)
         if vae_hash is not None and m.get("vae_bundle_hash") != vae_hash:
+            cached = m.get("text_encoder") or {}
             raise VAEMismatchError(
-                f"{folder}/{MANIFEST_NAME}: latents were encoded by VAE bundle "
-                f"{m.get('vae_bundle')!r} (hash {str(m.get('vae_bundle_hash'))[:12]}...), not the bundle in "
-                f"use (hash {vae_hash[:12]}...); re-run python -m amm_lightning.encode_latents with it")
+                f"{folder}: latents were encoded by VAE bundle {m.get('vae_bundle')!r} (hash "
+                f"{str(m.get('vae_bundle_hash'))[:12]}...), not the bundle in use {vae_bundle or ''} (hash "
+                f"{vae_hash[:12]}...) (re-encode with this VAE bundle: "
+                f"{encode_command(folder, vae_bundle, m, cached.get('name'))})")
         cached = m.get("text_encoder")
         if cached and text_encoder and cached.get("weights_hash") != text_encoder.get("weights_hash"):
             raise LatentShardError(
-                f"{folder}/{MANIFEST_NAME}: cached text states come from encoder {cached.get('name')!r} "
+                f"{folder}: cached text states come from encoder {cached.get('name')!r} "
                 f"(hash {str(cached.get('weights_hash'))[:12]}...), the model uses {text_encoder.get('name')!r} "
-                f"(hash {str(text_encoder.get('weights_hash'))[:12]}...); re-encode or drop the cached text")
-        manifests.append(m)
+                f"(hash {str(text_encoder.get('weights_hash'))[:12]}...) (re-encode with this text encoder: "
+                f"{encode_command(folder, vae_bundle, m, text_encoder.get('name'))})")
+        manifests.append({**m, "folder": folder})
     return manifests

@@ -378,9 +378,14 @@ class SGTTLitModule(BaseLitModule):
         for m in getattr(dm, "manifests", None) or []:
             cached = m.get("text_encoder")
             if cached and ours and cached.get("weights_hash") != ours.get("weights_hash"):
+                from amm_lightning.data.latent_shards import encode_command
+
+                folder = m.get("folder") or m.get("subset")
                 raise ConditioningMismatchError(
-                    f"latent shards {m.get('subset')!r} cache text states of encoder {cached.get('name')!r}, "
-                    f"the model uses {ours.get('name')!r} with other weights; re-encode the latents")
+                    f"{folder}: the latent shards cache text states of encoder {cached.get('name')!r} (weights "
+                    f"{str(cached.get('weights_hash'))[:12]}...), the model uses {ours.get('name')!r} (weights "
+                    f"{str(ours.get('weights_hash'))[:12]}...) (re-encode with this text encoder: "
+                    f"{encode_command(str(folder), self.vae_bundle, m, ours.get('name'))})")
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         super().on_load_checkpoint(checkpoint)

@@ -79,7 +79,8 @@ def test_other_vae_bundle_is_refused(gen_data_root, tiny_vae_bundle, latent_root
     stages = [{"name": "16f", "frames": 16, "train": "DM_4096v_16f_train", "val": "DM_4096v_16f_val"}]
     dm = SGTTDataModule(source="latents", data_dir=str(latent_root / "latents" / "demo"), stages=stages,
                         batch_size=2, vae_bundle=str(other), num_workers=0)
-    with pytest.raises(VAEMismatchError, match="encoded by VAE bundle .* re-run python -m amm_lightning.encode_latents"):
+    with pytest.raises(VAEMismatchError, match="encoded by VAE bundle .*re-encode with this VAE bundle: "
+                                               "python -m amm_lightning.encode_latents --bundle"):
         dm.setup("fit")
     # the bundle they were made with passes
     SGTTDataModule(source="latents", data_dir=str(latent_root / "latents" / "demo"), stages=stages,

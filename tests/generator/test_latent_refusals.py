@@ -1,0 +1,124 @@
+"""SGTT training refuses unusable latent shards in one line, exit 2 (issue 23):
+`amm-train: error: <folder>: <problem> (<what to run instead>)` for latents of another VAE bundle,
+cached text states of another text encoder, a folder without manifest, a manifest naming
+`pipe:` shards, and a `pipe:` shard spec."""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import sys
+from pathlib import Path
+
+import pytest
+
+import amm_lightning.train as train_mod
+
+TRAIN = "DM_4096v_16f_train"
+
+
+def _amm_train(monkeypatch, run_dir: Path, data_root: Path, bundle: Path, *overrides: str) -> int:
+    """amm-train's main() in this process on the cached demo latents; returns the exit status."""
+    from hydra.core.global_hydra import GlobalHydra
+
+    monkeypatch.setenv("HYDRA_FULL_ERROR", "")
+    monkeypatch.setenv(train_mod._USER_FULL_ERROR, "")
+    monkeypatch.setattr(train_mod, "_traceback_requested", False)
+    monkeypatch.setattr(sys, "argv", [
+        "amm-train", "+experiment=sgtt_tiny", "data=latents_demo", "debug=fast_dev_run", "logger=csv",
+        f"hydra.run.dir={run_dir}", f"paths.data_dir={data_root}", f"model.vae_bundle={bundle}",
+        "model.sample_steps=2", *overrides])
+    GlobalHydra.instance().clear()
+    handlers, level = list(logging.root.handlers), logging.root.level
+    try:
+        train_mod.main()
+    except SystemExit as e:
+        return int(e.code or 0)
+    finally:
+        GlobalHydra.instance().clear()
+        for h in [h for h in logging.root.handlers if h not in handlers]:  # Hydra's job logging
+            logging.root.removeHandler(h)
+            h.close()
+        logging.root.setLevel(level)
+    return 0
+
+
+def _error_line(capsys) -> str:
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert err and not any("Traceback" in line for line in err), err[-20:]
+    assert err[-1].startswith("amm-train: error: "), err[-5:]
+    return err[-1]
+
+
+@pytest.fixture
+def latents(latent_root, tmp_path) -> Path:
+    """A copy of the demo latents (<root>/latents/demo/...) this test may damage."""
+    root = tmp_path / "data"
+    shutil.copytree(latent_root / "latents" / "demo", root / "latents" / "demo")
+    return root
+
+
+def _edit_manifest(folder: Path, **changes) -> None:
+    path = folder / "manifest.json"
+    path.write_text(json.dumps({**json.loads(path.read_text()), **changes}))
+
+
+def test_latents_of_another_vae_bundle(monkeypatch, capsys, tiny_vae_bundle, latents, tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    other = tmp_path / "vae_other"
+    shutil.copytree(tiny_vae_bundle, other)
+    sd = load_file(str(other / "model.safetensors"))
+    sd["head.bias"] = sd["head.bias"] + 1e-3
+    save_file(sd, str(other / "model.safetensors"))
+    assert _amm_train(monkeypatch, tmp_path / "run", latents, other) == 2
+    line = _error_line(capsys)
+    folder = latents / "latents" / "demo" / TRAIN
+    assert line.startswith(f"amm-train: error: {folder}: latents were encoded by VAE bundle"), line
+    assert (f"(re-encode with this VAE bundle: python -m amm_lightning.encode_latents --bundle {other} "
+            f"--data-dir ") in line and f"--shards {TRAIN} --out {folder.parent})" in line, line
+
+
+def test_folder_without_manifest(monkeypatch, capsys, tiny_vae_bundle, latents, tmp_path):
+    folder = latents / "latents" / "demo" / TRAIN
+    (folder / "manifest.json").unlink()  # what a killed encode_latents of an older version left
+    assert _amm_train(monkeypatch, tmp_path / "run", latents, tiny_vae_bundle) == 2
+    line = _error_line(capsys)
+    assert line.startswith(f"amm-train: error: {folder}: no manifest.json"), line
+    assert f"(encode them: python -m amm_lightning.encode_latents --bundle {tiny_vae_bundle} " in line, line
+
+
+@pytest.mark.parametrize("shard", ["pipe:cat /etc/hostname", "../elsewhere.tar"])
+def test_manifest_naming_shards_outside_its_folder(monkeypatch, capsys, tiny_vae_bundle, latents, tmp_path, shard):
+    folder = latents / "latents" / "demo" / TRAIN
+    _edit_manifest(folder, shards=[shard])
+    assert _amm_train(monkeypatch, tmp_path / "run", latents, tiny_vae_bundle) == 2
+    line = _error_line(capsys)
+    assert line.startswith(f"amm-train: error: {folder}: manifest.json names shard {shard!r}"), line
+    assert "(re-encode: python -m amm_lightning.encode_latents" in line, line
+
+
+def test_pipe_shard_spec(monkeypatch, capsys, tiny_vae_bundle, latents, tmp_path):
+    spec = f"pipe:cat {latents}/latents/demo/{TRAIN}/{TRAIN}-latents-000000.tar"
+    assert _amm_train(monkeypatch, tmp_path / "run", latents, tiny_vae_bundle,
+                      f"data.stages=[{{name: 16f, frames: 16, train: '{spec}'}}]") == 2
+    line = _error_line(capsys)
+    assert line.startswith(f"amm-train: error: {spec}: a pipe: shard has no folder"), line
+
+
+def test_cached_text_of_another_text_encoder(monkeypatch, capsys, tiny_vae_bundle, gen_data_root, tmp_path):
+    from conftest import encode
+
+    root = tmp_path / "data"
+    encode(tiny_vae_bundle, gen_data_root / "demo", [TRAIN, "DM_4096v_16f_val"], root / "latents" / "demo",
+           "--text-encoder", "minilm")
+    folder = root / "latents" / "demo" / TRAIN
+    cached = json.loads((folder / "manifest.json").read_text())["text_encoder"]
+    _edit_manifest(folder, text_encoder={**cached, "weights_hash": "0" * 64})  # another minilm checkpoint
+    assert _amm_train(monkeypatch, tmp_path / "run", root, tiny_vae_bundle) == 2
+    line = _error_line(capsys)
+    assert line.startswith(f"amm-train: error: {folder}: the latent shards cache text states of encoder "
+                           "'minilm' (weights 000000000000...)"), line
+    assert "(re-encode with this text encoder: python -m amm_lightning.encode_latents" in line
+    assert line.endswith("--text-encoder minilm)"), line
