@@ -5,10 +5,10 @@ A run that writes shards (assembles) holds the lock exclusively for its whole ru
 array-job slices (--task-index, staging only) hold it shared, so the slices of one
 array run side by side but never next to an assembling run. The lock is flock(2) on
 OUT/.prep.lock: the kernel drops it when the process dies (kill -9 included), so a
-crashed run never leaves a stale lock behind. amm_lightning.encode_latents takes the same
-lock on its output folder (tool="encode_latents"), so the holder note names the tool. Linux emulates flock on NFS with POSIX
+crashed run never leaves a stale lock behind. Linux emulates flock on NFS with POSIX
 byte-range locks; a filesystem without locking support (some Lustre mounts) or a
-platform without fcntl gets a warning and an unprotected run.
+platform without fcntl gets a warning and an unprotected run. amm_lightning.encode_latents
+takes the same lock on its output folder; the holder note names the tool that holds it.
 """
 
 from __future__ import annotations

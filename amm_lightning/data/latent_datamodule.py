@@ -179,9 +179,9 @@ class SGTTDataModule(MeshDataModule):
         try:
             urls = super()._resolve(spec)
         except FileNotFoundError as e:
+            folder = _join(self.data_dir or ".", parts[0] if parts else "?")
             raise LatentShardError(f"{' '.join(str(e).split())} (encode the latents: "
-                                   f"{encode_command(_join(self.data_dir or '.', parts[0] if parts else '?'), self.vae_bundle)})"
-                                   ) from None
+                                   f"{encode_command(folder, self.vae_bundle)})") from None
         piped = [u for u in urls if u.startswith("pipe:")]
         if piped:
             raise LatentShardError(f"{piped[0]}: a pipe: shard has no folder, so no {MANIFEST_NAME} to check the "

@@ -67,6 +67,8 @@ LATENT_MANIFEST_FIELDS = (
     "chunk_histogram",
     "token_histogram",
     "source_shards",
+    "normalise",  # "rest" or "prep" (encode_latents --normalise)
+    "encode_settings",  # what a rerun compares to keep the folder (VAE, text encoder, sources, options)
 )
 
 
@@ -277,9 +279,10 @@ def check_latent_shards(urls: list[str], vae_hash: str | None, text_encoder: dic
         m = read_latent_manifest(folder, vae_bundle)
         if vae_hash is not None and m.get("vae_bundle_hash") != vae_hash:
             cached = m.get("text_encoder") or {}
+            in_use = f"{vae_bundle} " if vae_bundle else ""
             raise VAEMismatchError(
                 f"{folder}: latents were encoded by VAE bundle {m.get('vae_bundle')!r} (hash "
-                f"{str(m.get('vae_bundle_hash'))[:12]}...), not the bundle in use {vae_bundle or ''} (hash "
+                f"{str(m.get('vae_bundle_hash'))[:12]}...), not the bundle in use {in_use}(hash "
                 f"{vae_hash[:12]}...) (re-encode with this VAE bundle: "
                 f"{encode_command(folder, vae_bundle, m, cached.get('name'))})")
         cached = m.get("text_encoder")
