@@ -285,12 +285,19 @@ def check_latent_shards(urls: list[str], vae_hash: str | None, text_encoder: dic
                 f"{str(m.get('vae_bundle_hash'))[:12]}...), not the bundle in use {in_use}(hash "
                 f"{vae_hash[:12]}...) (re-encode with this VAE bundle: "
                 f"{encode_command(folder, vae_bundle, m, cached.get('name'))})")
+        m = {**m, "folder": folder}
         cached = m.get("text_encoder")
         if cached and text_encoder and cached.get("weights_hash") != text_encoder.get("weights_hash"):
-            raise LatentShardError(
-                f"{folder}: cached text states come from encoder {cached.get('name')!r} "
-                f"(hash {str(cached.get('weights_hash'))[:12]}...), the model uses {text_encoder.get('name')!r} "
-                f"(hash {str(text_encoder.get('weights_hash'))[:12]}...) (re-encode with this text encoder: "
-                f"{encode_command(folder, vae_bundle, m, text_encoder.get('name'))})")
-        manifests.append({**m, "folder": folder})
+            raise LatentShardError(text_mismatch(m, text_encoder, vae_bundle))
+        manifests.append(m)
     return manifests
+
+
+def text_mismatch(manifest: dict, ours: dict, vae_bundle: str | None) -> str:
+    """The one-line refusal of a latent folder (a manifest of check_latent_shards) whose cached
+    text states come from another encoder than ``ours`` ({name, weights_hash})."""
+    cached, folder = manifest.get("text_encoder") or {}, str(manifest.get("folder") or manifest.get("subset"))
+    return (f"{folder}: the latent shards cache text states of encoder {cached.get('name')!r} (weights "
+            f"{str(cached.get('weights_hash'))[:12]}...), the model uses {ours.get('name')!r} (weights "
+            f"{str(ours.get('weights_hash'))[:12]}...) (re-encode with this text encoder: "
+            f"{encode_command(folder, vae_bundle, manifest, ours.get('name'))})")

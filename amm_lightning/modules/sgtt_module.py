@@ -378,14 +378,9 @@ class SGTTLitModule(BaseLitModule):
         for m in getattr(dm, "manifests", None) or []:
             cached = m.get("text_encoder")
             if cached and ours and cached.get("weights_hash") != ours.get("weights_hash"):
-                from amm_lightning.data.latent_shards import encode_command
+                from amm_lightning.data.latent_shards import text_mismatch
 
-                folder = m.get("folder") or m.get("subset")
-                raise ConditioningMismatchError(
-                    f"{folder}: the latent shards cache text states of encoder {cached.get('name')!r} (weights "
-                    f"{str(cached.get('weights_hash'))[:12]}...), the model uses {ours.get('name')!r} (weights "
-                    f"{str(ours.get('weights_hash'))[:12]}...) (re-encode with this text encoder: "
-                    f"{encode_command(str(folder), self.vae_bundle, m, ours.get('name'))})")
+                raise ConditioningMismatchError(text_mismatch(m, ours, self.vae_bundle))
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         super().on_load_checkpoint(checkpoint)

@@ -122,3 +122,24 @@ def test_cached_text_of_another_text_encoder(monkeypatch, capsys, tiny_vae_bundl
                            "'minilm' (weights 000000000000...)"), line
     assert "(re-encode with this text encoder: python -m amm_lightning.encode_latents" in line
     assert line.endswith("--text-encoder minilm)"), line
+
+
+def test_datamodule_text_encoder_check_names_the_folder(tmp_path):
+    """check_latent_shards (SGTTDataModule text_encoder_id=...) refuses with the line training prints."""
+    from amm_lightning.data.latent_shards import LatentShardError, check_latent_shards
+
+    folder = tmp_path / TRAIN
+    folder.mkdir()
+    (folder / "manifest.json").write_text(json.dumps({
+        "kind": "sgtt_latents", "latent_format_version": 1, "shards": [f"{TRAIN}-latents-000000.tar"],
+        "vae_bundle_hash": "v" * 64, "text_encoder": {"name": "minilm", "weights_hash": "a" * 64},
+        "source_shards": [f"/data/demo/{TRAIN}/{TRAIN}-000000.tar"]}))
+    url = str(folder / f"{TRAIN}-latents-000000.tar")
+    assert check_latent_shards([url], "v" * 64, {"name": "minilm", "weights_hash": "a" * 64})[0]["folder"] == str(folder)
+    with pytest.raises(LatentShardError) as e:
+        check_latent_shards([url], "v" * 64, {"name": "minilm", "weights_hash": "b" * 64}, "exports/vae")
+    assert str(e.value) == (
+        f"{folder}: the latent shards cache text states of encoder 'minilm' (weights aaaaaaaaaaaa...), the model "
+        f"uses 'minilm' (weights bbbbbbbbbbbb...) (re-encode with this text encoder: python -m "
+        f"amm_lightning.encode_latents --bundle exports/vae --data-dir /data/demo --shards {TRAIN} --out {tmp_path} "
+        "--text-encoder minilm)")
