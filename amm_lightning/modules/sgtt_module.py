@@ -378,9 +378,9 @@ class SGTTLitModule(BaseLitModule):
         for m in getattr(dm, "manifests", None) or []:
             cached = m.get("text_encoder")
             if cached and ours and cached.get("weights_hash") != ours.get("weights_hash"):
-                raise ConditioningMismatchError(
-                    f"latent shards {m.get('subset')!r} cache text states of encoder {cached.get('name')!r}, "
-                    f"the model uses {ours.get('name')!r} with other weights; re-encode the latents")
+                from amm_lightning.data.latent_shards import text_mismatch
+
+                raise ConditioningMismatchError(text_mismatch(m, ours, self.vae_bundle))
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         super().on_load_checkpoint(checkpoint)
