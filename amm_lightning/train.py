@@ -15,9 +15,11 @@ Nothing is lost on a cluster (amm_lightning/cluster.py):
   logged to every logger as hyperparameters.
 Configuration errors (e.g. ``trainer.max_steps=abc``, an unknown override, a constructor
 that refuses its arguments), unusable bundles/checkpoints, a data stream that cannot make a
-batch (StreamError) and refused latent shards (another VAE bundle or text encoder, no or a
-foreign manifest: LatentShardError, ConditioningMismatchError): one line naming the key, file,
-folder or filter, exit status 2, on every rank.
+batch (StreamError), refused latent shards (another VAE bundle or text encoder, no or a
+foreign manifest: LatentShardError, ConditioningMismatchError), a missing or empty data folder
+or subset (DataFolderError), a missing VAE bundle and an export folder that is not empty: one
+line naming the key, file, folder or filter (and what to run instead), exit status 2, on every
+rank, before training starts where it can be known then.
 ``debug_traceback=true`` (or HYDRA_FULL_ERROR=1) shows the traceback instead. Any other
 exception prints its full traceback and exits 1.
 """

@@ -165,7 +165,9 @@ def test_missing_latent_folder_names_encode_latents(train_error, tmp_path):
     (bundle / "model.safetensors").write_bytes(b"")
     last = train_error("+experiment=sgtt_tiny", "data=latents_demo",
                         f"data.data_dir={tmp_path / 'no_latents'}", f"model.vae_bundle={bundle}")
-    assert "no such folder; encode them with: python -m amm_lightning.encode_latents" in last, last
+    # the latent data module's own refusal (LatentShardError), in the same one-line mechanism
+    assert f"{tmp_path / 'no_latents' / 'DM_4096v_16f_train'}: no manifest.json" in last, last
+    assert f"python -m amm_lightning.encode_latents --bundle {bundle}" in last, last
 
 
 @pytest.mark.parametrize("make", ["none", "empty_folder"])

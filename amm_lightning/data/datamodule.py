@@ -185,8 +185,7 @@ class MeshDataModule(pl.LightningDataModule):
             try:
                 self._urls[key] = resolve_shards(spec, self.data_dir)
             except DataFolderError as e:  # say what makes the missing subsets
-                latents = getattr(self, "source", "raw") == "latents"
-                raise DataFolderError(f"{e}; {what_to_run(spec, self.data_dir, latents, e.empty)}") from None
+                raise DataFolderError(f"{e}; {what_to_run(spec, self.data_dir, e.empty)}") from None
             self._counts[key] = manifest_sample_counts(self._urls[key])
         return self._urls[key]
 

@@ -79,17 +79,15 @@ def missing_subset_problem(name: str, data_dir: str) -> str:
     return f"{os.path.join(data_dir, name)}: no such subset (the folder holds {shown})"
 
 
-def what_to_run(spec, data_dir: str | None, latents: bool, empty: bool = False) -> str:
-    """The command that makes the subsets a spec names, for a DataFolderError's message."""
+def what_to_run(spec, data_dir: str | None, empty: bool = False) -> str:
+    """The command that makes the mesh subsets a spec names, for a DataFolderError's message
+    (latent folders: SGTTDataModule names the encode_latents command itself)."""
     parts = [p.strip() for item in ([spec] if isinstance(spec, str) else list(spec))
              for p in str(item).split("::")]
     names = [p for p in parts if _is_subset_name(p)]
     if empty:
         return ("data_prep splits by source file: give it more files (or name them with --val-sources / "
                 "--test-sources), or point data.val / data.test at another subset")
-    if latents:
-        return (f"encode them with: python -m amm_lightning.encode_latents --bundle VAE_BUNDLE --data-dir SHARDS "
-                f"--shards {' '.join(names) or 'SUBSETS'} --out {data_dir}, or set data.data_dir to the latent folder")
     frames = sorted({schema.parse_subset_name(n)[1] for n in names})
     maxv = sorted({schema.parse_subset_name(n)[0] for n in names})
     return (f"make them with: python -m data_prep YOUR_FILES --out {data_dir} --windows "
