@@ -1,5 +1,6 @@
 # Laptop demo: one open-ended 16-frame stage on the shards `make demo` builds under
-# ${paths.data_dir}/demo (procedural clips + the real glTF samples).
+# ${paths.data_dir}/demo (procedural clips + the real glTF samples). Your own shards:
+# data.data_dir=DIR, the --out folder of `python -m data_prep FILES --windows 16 --subsets 4096`.
 defaults:
   - dymesh_xl
   - _self_

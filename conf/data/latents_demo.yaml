@@ -2,6 +2,7 @@
 #   python -m amm_lightning.encode_latents --bundle exports/vae_tiny --data-dir data/demo \
 #       --shards DM_4096v_16f_train DM_4096v_16f_val DM_4096v_16f_test --out data/latents/demo
 # Shards made by another VAE bundle than model.vae_bundle are refused at setup.
+# Your own latents: data.data_dir=DIR (the encode_latents --out folder).
 defaults:
   - demo
   - _self_
