@@ -6,7 +6,8 @@ the bundle chose. The rules:
 - The network is named by an exact class name looked up in ``NETWORK_REGISTRY`` (a fixed
   table filled by this package); no dotted name is ever imported or resolved, no nested
   object is ever instantiated.
-- Every constructor keyword must be a name of the class's constructor and a plain JSON
+- Every constructor keyword must be a field of the network's config dataclass (or a
+  parameter of its constructor, for a network without one) and a plain JSON
   value (null, bool, int, float, str, list, dict) of the type its annotation allows;
   unknown names, Hydra keys (``_target_``, ``_args_``, ``_partial_``, ...) anywhere in the
   file, non-finite floats and deep nesting are refused.
@@ -32,12 +33,14 @@ kwargs...}``) still load: the top-level ``_target_`` is compared as a whole stri
 fixed table of the names this package used to write (``LEGACY_TARGETS``), never imported.
 
 Registering a network is one line: ``register_network("SGTT", SGTT)`` (allowed keywords and
-types come from the constructor signature; pass ``kwarg_types`` to narrow or override).
+types come from the network's config dataclass, ``cls.config_class``, or for a network
+without one from the constructor signature; pass ``kwarg_types`` to narrow or override).
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import inspect
 import json
 import math
@@ -132,34 +135,51 @@ def _annotation_kinds(ann: Any) -> frozenset[str] | None:
     return None
 
 
-def register_network(name: str, cls: type,
-                     kwarg_types: dict[str, Any] | None = None) -> NetworkSpec:
-    """Admit ``cls`` under the exact name ``name``. The allowed keywords are the constructor's
-    named parameters whose annotation a JSON value can satisfy (an ``nn.Module`` or callable
-    parameter is left out); ``kwarg_types`` ({name: annotation}) overrides an annotation."""
+def _keyword_params(cls: type) -> tuple[list[tuple[str, Any, bool]], dict[str, Any], str]:
+    """(name, raw annotation, required) of each keyword a bundle could give ``cls``, the
+    evaluated annotations, and where they come from. A network with a ``config_class``
+    dataclass (DyMeshVAEFlex, SGTT) takes exactly that dataclass's fields as keywords;
+    otherwise the constructor's named parameters count."""
+    config_cls = getattr(cls, "config_class", None)
+    if config_cls is not None and dataclasses.is_dataclass(config_cls):
+        target, where = config_cls, f"{config_cls.__name__} field"
+        params = [(f.name, f.type, f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING)
+                  for f in dataclasses.fields(config_cls) if f.init]
+    else:
+        target, where = cls.__init__, f"{cls.__name__}.__init__ parameter"
+        params = [(n, p.annotation, p.default is p.empty)
+                  for n, p in list(inspect.signature(cls.__init__).parameters.items())[1:]  # skip self
+                  if p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD, p.POSITIONAL_ONLY)]
     try:
-        hints = typing.get_type_hints(cls.__init__)
+        hints = typing.get_type_hints(target)
     except Exception:  # an annotation that does not evaluate: fall back to the raw ones
         hints = {}
-    sig = inspect.signature(cls.__init__)
+    return params, hints, where
+
+
+def register_network(name: str, cls: type,
+                     kwarg_types: dict[str, Any] | None = None) -> NetworkSpec:
+    """Admit ``cls`` under the exact name ``name``. The allowed keywords are the fields of
+    ``cls.config_class`` (a dataclass) when it has one, else the constructor's named
+    parameters, each only when a JSON value can satisfy its annotation (an ``nn.Module`` or
+    callable is left out); ``kwarg_types`` ({name: annotation}) overrides an annotation."""
+    params, hints, where = _keyword_params(cls)
     kinds: dict[str, frozenset[str]] = {}
     required = set()
-    for pname, p in list(sig.parameters.items())[1:]:  # skip self
-        if p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD, p.POSITIONAL_ONLY):
-            continue
-        ann = (kwarg_types or {}).get(pname, hints.get(pname, p.annotation))
+    for pname, raw_ann, is_required in params:
+        ann = (kwarg_types or {}).get(pname, hints.get(pname, raw_ann))
         k = _annotation_kinds(ann)
         if k is None:
-            if p.default is p.empty:
+            if is_required:
                 raise TypeError(f"{cls.__name__}.{pname} is required but no JSON value fits {ann!r}")
             continue
         kinds[pname] = k
-        if p.default is p.empty:
+        if is_required:
             required.add(pname)
     for pname in kwarg_types or {}:
         if pname not in kinds:
-            raise TypeError(f"register_network({name!r}): {pname!r} is not a JSON-typed parameter "
-                            f"of {cls.__name__}.__init__")
+            raise TypeError(f"register_network({name!r}): {pname!r} is not a JSON-typed {where} "
+                            f"of {cls.__name__}")
     spec = NetworkSpec(name, cls, kinds, frozenset(required))
     NETWORK_REGISTRY[name] = spec
     return spec

@@ -24,11 +24,14 @@ what learned best, the additions on):
                           logvar), the vertex-latent head and the output head
     fps_count | min_tokens + fps_ratio .. token-count rule: a fixed count, or
                           min(N, max(min_tokens, ratio N)) (paper: "1/8 of N"; min_tokens=0)
+
+Every switch is a field of ``DyMeshVAEConfig`` (sizes from PRESETS, checks, the bundle's JSON);
+``DyMeshVAEFlex(config)`` or, as Hydra and bundles call it, ``DyMeshVAEFlex(preset=..., **fields)``.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 
 import torch
 import torch.nn as nn
@@ -51,6 +54,10 @@ PRESETS: dict[str, dict] = {
     "small": dict(width=128, num_heads=4, plta_heads=1, dec_blocks=4, mlp_ratio=4.0),
     "paper": dict(width=256, num_heads=8, plta_heads=1, dec_blocks=8, mlp_ratio=4.0),
 }
+
+
+def _norm_or_id(width: int, on: bool) -> nn.Module:
+    return nn.LayerNorm(width) if on else nn.Identity()
 
 
 @dataclass
@@ -86,112 +93,155 @@ class VAEOutput:
     chunk_mask: torch.Tensor | None = None  # (B, K)
 
 
-class DyMeshVAEFlex(nn.Module):
-    def __init__(
-        self,
-        preset: str = "paper",
-        width: int | None = None,
-        num_heads: int | None = None,
-        plta_heads: int | None = None,
-        dec_blocks: int | None = None,
-        mlp_ratio: float | None = None,
-        latent_dim: int = 32,
-        v0_bands: int = 8,
-        traj_bands: int = 10,
-        chunking: str = "chunk",
-        chunk_size: int = CHUNK_SIZE,
-        chunk_stride: int = CHUNK_STRIDE,
-        holistic_frames: int = 64,
-        tdgw: bool = True,
-        normal_mode: str = "enc2",
-        neighbourhood: str = "plta",
-        plta_layers: int = 2,
-        plta_mlp: bool = True,
-        dec_cross_residual: bool = True,
-        kl_head_norm: bool = True,
-        v0_latent_norm: bool = True,
-        out_head_norm: bool = True,
-        l_hop: int = 4,
-        gamma: float = 0.5,
-        gamma_learnable: bool = False,
-        plta_impl: str = "auto",
-        plta_block: int = 128,
-        plta_skip_far: bool = True,
-        plta_dense_max_elems: int = DENSE_MAX_ELEMS,
-        fps_ratio: float = 0.125,
-        fps_count: int | None = None,
-        min_tokens: int = 512,
-        grad_checkpoint: bool | str = False,
-        zero_init: str = "head",
-        attn_max_elems: int = 1 << 26,
-        eps: float = 1e-9,
-    ):
-        super().__init__()
-        if preset not in PRESETS:
-            raise ValueError(f"preset must be one of {list(PRESETS)}, got {preset!r}")
-        size = dict(PRESETS[preset])
-        for k, v in dict(width=width, num_heads=num_heads, plta_heads=plta_heads,
-                         dec_blocks=dec_blocks, mlp_ratio=mlp_ratio).items():
-            if v is not None:
-                size[k] = v
-        if chunking not in ("chunk", "holistic"):
-            raise ValueError(f"chunking must be 'chunk' or 'holistic', got {chunking!r}")
-        if not gamma > 0:
-            raise ValueError(f"gamma must be > 0 (band weight gamma^l), got {gamma!r}")
-        if neighbourhood not in ("plta", "one_ring", "none"):
-            raise ValueError(f"neighbourhood must be 'plta', 'one_ring' or 'none', got {neighbourhood!r}")
-        for k in ("width", "num_heads", "plta_heads", "dec_blocks"):
-            if not isinstance(size[k], int) or isinstance(size[k], bool) or size[k] < (0 if k == "dec_blocks" else 1):
-                raise ValueError(f"{k} must be a positive integer, got {size[k]!r}")
-        for k in ("num_heads", "plta_heads"):  # every head gets width / heads channels
-            if size["width"] % size[k]:
-                raise ValueError(f"width={size['width']} is not divisible by {k}={size[k]} (preset {preset!r}; "
-                                 f"set width and {k} so that width % {k} == 0)")
-        C = self.width = size["width"]
-        self.latent_dim, self.chunking, self.tdgw = latent_dim, chunking, tdgw
-        self.L_S, self.L_C = (chunk_stride, chunk_size) if chunking == "chunk" else (holistic_frames, holistic_frames)
-        self.holistic_frames = holistic_frames
-        self.neighbourhood, self.l_hop = neighbourhood, (0 if neighbourhood == "one_ring" else l_hop)
-        self.plta_impl, self.plta_block, self.plta_skip_far = plta_impl, plta_block, plta_skip_far
-        self.plta_dense_max_elems = plta_dense_max_elems
-        if fps_count is not None and int(fps_count) < 1:
-            raise ValueError(f"fps_count must be >= 1 (or null for the ratio rule), got {fps_count!r}")
-        if int(min_tokens) < 0 or not fps_ratio > 0:
-            raise ValueError(f"need fps_ratio > 0 and min_tokens >= 0, got fps_ratio={fps_ratio!r}, "
-                             f"min_tokens={min_tokens!r}")
-        # tokens per sample: fps_count if given, else min(N, max(min_tokens, round(fps_ratio * N)))
-        self.fps_ratio, self.fps_count, self.min_tokens = fps_ratio, fps_count, int(min_tokens)
-        self.grad_checkpoint = grad_checkpoint
-        if zero_init not in ("head", "residual", "none"):
-            raise ValueError(f"zero_init must be 'head', 'residual' or 'none', got {zero_init!r}")
-        self.zero_init = zero_init
+@dataclass
+class DyMeshVAEConfig:
+    """Every switch of DyMeshVAE-Flex (module docstring). The size fields (width, num_heads,
+    plta_heads, dec_blocks, mlp_ratio) left None take the preset's value at construction;
+    the checks run there too, so a config that exists is one the network can be built from.
+    A bundle's ``net.kwargs`` (and a Hydra ``net:`` block) is a subset of these fields;
+    bundle.py admits exactly these names, typed by the annotations below. (``replace`` keeps
+    the filled-in sizes: to change the preset, build a new config.)"""
 
-        # ---- encoder ----
-        self.vertex_embed = VertexEmbed(C, v0_bands, normal_mode)  # (B, N, 3) -> (B, N, C)
-        self.traj_embed = PointEmbed(self.L_C * 3, traj_bands, C)  # (B, K, N, L_C*3) -> (B, K, N, C)
-        n_plta = plta_layers if neighbourhood != "none" else 0
-        self.plta = nn.ModuleList([
-            PLTABlock(C, size["mlp_ratio"], num_heads=size["plta_heads"], l_hop=self.l_hop, gamma=gamma,
-                      gamma_learnable=gamma_learnable, neighbourhood=neighbourhood, eps=eps, mlp=plta_mlp)
-            for _ in range(n_plta)])
-        self.sync_enc = SyncCrossAttention(C, size["num_heads"], size["mlp_ratio"], attn_max_elems)
-        norm_or_id = lambda on: nn.LayerNorm(C) if on else nn.Identity()  # noqa: E731
-        self.v0_norm, self.traj_norm = norm_or_id(v0_latent_norm), norm_or_id(kl_head_norm)
-        self.to_v0_latent = nn.Linear(C, latent_dim)
-        self.to_moments = nn.Linear(C, 2 * latent_dim)
-        # ---- decoder ----
-        self.from_v0_latent, self.from_z = nn.Linear(latent_dim, C), nn.Linear(latent_dim, C)
-        self.dec = nn.ModuleList([SyncSelfBlock(C, size["num_heads"], size["mlp_ratio"], attn_max_elems)
-                                  for _ in range(size["dec_blocks"])])
-        self.dec_cross = SyncDecodeCross(C, size["num_heads"], attn_max_elems, residual=dec_cross_residual)
-        self.head_norm = norm_or_id(out_head_norm)
-        self.head = nn.Linear(C, self.L_C * 3)  # 24 x 3 offsets per chunk and vertex
-        self.config = dict(preset=preset, **size, latent_dim=latent_dim, chunking=chunking, tdgw=tdgw,
-                           normal_mode=normal_mode, neighbourhood=neighbourhood, l_hop=l_hop, gamma=gamma,
-                           gamma_learnable=gamma_learnable, fps_ratio=fps_ratio, fps_count=fps_count,
-                           min_tokens=self.min_tokens, plta_mlp=plta_mlp, dec_cross_residual=dec_cross_residual,
-                           kl_head_norm=kl_head_norm, v0_latent_norm=v0_latent_norm, out_head_norm=out_head_norm)
+    preset: str = "paper"
+    width: int | None = None
+    num_heads: int | None = None
+    plta_heads: int | None = None
+    dec_blocks: int | None = None
+    mlp_ratio: float | None = None
+    latent_dim: int = 32
+    v0_bands: int = 8
+    traj_bands: int = 10
+    chunking: str = "chunk"
+    chunk_size: int = CHUNK_SIZE
+    chunk_stride: int = CHUNK_STRIDE
+    holistic_frames: int = 64
+    tdgw: bool = True
+    normal_mode: str = "enc2"
+    neighbourhood: str = "plta"
+    plta_layers: int = 2
+    plta_mlp: bool = True
+    dec_cross_residual: bool = True
+    kl_head_norm: bool = True
+    v0_latent_norm: bool = True
+    out_head_norm: bool = True
+    l_hop: int = 4
+    gamma: float = 0.5
+    gamma_learnable: bool = False
+    plta_impl: str = "auto"
+    plta_block: int = 128
+    plta_skip_far: bool = True
+    plta_dense_max_elems: int = DENSE_MAX_ELEMS
+    fps_ratio: float = 0.125
+    fps_count: int | None = None
+    min_tokens: int = 512
+    grad_checkpoint: bool | str = False
+    zero_init: str = "head"
+    attn_max_elems: int = 1 << 26
+    eps: float = 1e-9
+
+    def __post_init__(self):
+        if self.preset not in PRESETS:
+            raise ValueError(f"preset must be one of {list(PRESETS)}, got {self.preset!r}")
+        for k, v in PRESETS[self.preset].items():
+            if getattr(self, k) is None:
+                setattr(self, k, v)
+        self._check()
+        self.min_tokens = int(self.min_tokens)
+
+    def _check(self) -> None:
+        if self.chunking not in ("chunk", "holistic"):
+            raise ValueError(f"chunking must be 'chunk' or 'holistic', got {self.chunking!r}")
+        if not self.gamma > 0:
+            raise ValueError(f"gamma must be > 0 (band weight gamma^l), got {self.gamma!r}")
+        if self.neighbourhood not in ("plta", "one_ring", "none"):
+            raise ValueError(f"neighbourhood must be 'plta', 'one_ring' or 'none', got {self.neighbourhood!r}")
+        for k in ("width", "num_heads", "plta_heads", "dec_blocks"):
+            v = getattr(self, k)
+            if not isinstance(v, int) or isinstance(v, bool) or v < (0 if k == "dec_blocks" else 1):
+                raise ValueError(f"{k} must be a positive integer, got {v!r}")
+        for k in ("num_heads", "plta_heads"):  # every head gets width / heads channels
+            if self.width % getattr(self, k):
+                raise ValueError(f"width={self.width} is not divisible by {k}={getattr(self, k)} (preset "
+                                 f"{self.preset!r}; set width and {k} so that width % {k} == 0)")
+        if self.fps_count is not None and int(self.fps_count) < 1:
+            raise ValueError(f"fps_count must be >= 1 (or null for the ratio rule), got {self.fps_count!r}")
+        if int(self.min_tokens) < 0 or not self.fps_ratio > 0:
+            raise ValueError(f"need fps_ratio > 0 and min_tokens >= 0, got fps_ratio={self.fps_ratio!r}, "
+                             f"min_tokens={self.min_tokens!r}")
+        if self.zero_init not in ("head", "residual", "none"):
+            raise ValueError(f"zero_init must be 'head', 'residual' or 'none', got {self.zero_init!r}")
+
+    @classmethod
+    def build(cls, config: "DyMeshVAEConfig | str | None" = None, **kwargs) -> "DyMeshVAEConfig":
+        """What DyMeshVAEFlex accepts: a config, or (the old keywords) a preset name and/or fields."""
+        if isinstance(config, cls):
+            if kwargs:
+                raise TypeError(f"DyMeshVAEFlex: pass a DyMeshVAEConfig or keywords, not both ({sorted(kwargs)})")
+            return config
+        return cls(**kwargs) if config is None else cls(preset=config, **kwargs)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "DyMeshVAEConfig":
+        """A bundle's ``net.kwargs`` / a Hydra ``net:`` block (minus ``_target_``) -> config."""
+        return cls(**d)
+
+    def to_dict(self) -> dict:
+        """Every field as plain JSON: ``from_dict(to_dict())`` builds the same network."""
+        return asdict(self)
+
+    def summary(self) -> dict:
+        """The architecture switches, as the network's ``config`` dict (what hparams logs show)."""
+        keys = ("preset", *PRESETS[self.preset], "latent_dim", "chunking", "tdgw", "normal_mode",
+                "neighbourhood", "l_hop", "gamma", "gamma_learnable", "fps_ratio", "fps_count", "min_tokens",
+                "plta_mlp", "dec_cross_residual", "kl_head_norm", "v0_latent_norm", "out_head_norm")
+        return {k: getattr(self, k) for k in keys}
+
+
+class DyMeshVAEFlex(nn.Module):
+    config_class = DyMeshVAEConfig  # bundle.py: the keywords a bundle may pass are its fields
+
+    def __init__(self, config: DyMeshVAEConfig | str | None = None, **kwargs):
+        """``DyMeshVAEFlex(DyMeshVAEConfig(...))``, or the keywords (Hydra, bundles, tests):
+        ``DyMeshVAEFlex("tiny", width=48)`` == ``DyMeshVAEFlex(preset="tiny", width=48)``."""
+        super().__init__()
+        cfg = self.cfg = DyMeshVAEConfig.build(config, **kwargs)
+        C = self.width = cfg.width
+        self.latent_dim, self.chunking, self.tdgw = cfg.latent_dim, cfg.chunking, cfg.tdgw
+        self.L_S, self.L_C = ((cfg.chunk_stride, cfg.chunk_size) if cfg.chunking == "chunk"
+                              else (cfg.holistic_frames, cfg.holistic_frames))
+        self.holistic_frames = cfg.holistic_frames
+        self.neighbourhood, self.l_hop = cfg.neighbourhood, (0 if cfg.neighbourhood == "one_ring" else cfg.l_hop)
+        self.plta_impl, self.plta_block, self.plta_skip_far = cfg.plta_impl, cfg.plta_block, cfg.plta_skip_far
+        self.plta_dense_max_elems = cfg.plta_dense_max_elems
+        # tokens per sample: fps_count if given, else min(N, max(min_tokens, round(fps_ratio * N)))
+        self.fps_ratio, self.fps_count, self.min_tokens = cfg.fps_ratio, cfg.fps_count, cfg.min_tokens
+        self.grad_checkpoint, self.zero_init = cfg.grad_checkpoint, cfg.zero_init
+        self._build_encoder(cfg, C)
+        self._build_decoder(cfg, C)
+        self.config = cfg.summary()
         self.initialize_weights()
+
+    def _build_encoder(self, cfg: DyMeshVAEConfig, C: int) -> None:
+        self.vertex_embed = VertexEmbed(C, cfg.v0_bands, cfg.normal_mode)  # (B, N, 3) -> (B, N, C)
+        self.traj_embed = PointEmbed(self.L_C * 3, cfg.traj_bands, C)  # (B, K, N, L_C*3) -> (B, K, N, C)
+        n_plta = cfg.plta_layers if cfg.neighbourhood != "none" else 0
+        self.plta = nn.ModuleList([
+            PLTABlock(C, cfg.mlp_ratio, num_heads=cfg.plta_heads, l_hop=self.l_hop, gamma=cfg.gamma,
+                      gamma_learnable=cfg.gamma_learnable, neighbourhood=cfg.neighbourhood, eps=cfg.eps,
+                      mlp=cfg.plta_mlp)
+            for _ in range(n_plta)])
+        self.sync_enc = SyncCrossAttention(C, cfg.num_heads, cfg.mlp_ratio, cfg.attn_max_elems)
+        self.v0_norm, self.traj_norm = _norm_or_id(C, cfg.v0_latent_norm), _norm_or_id(C, cfg.kl_head_norm)
+        self.to_v0_latent = nn.Linear(C, cfg.latent_dim)
+        self.to_moments = nn.Linear(C, 2 * cfg.latent_dim)
+
+    def _build_decoder(self, cfg: DyMeshVAEConfig, C: int) -> None:
+        self.from_v0_latent, self.from_z = nn.Linear(cfg.latent_dim, C), nn.Linear(cfg.latent_dim, C)
+        self.dec = nn.ModuleList([SyncSelfBlock(C, cfg.num_heads, cfg.mlp_ratio, cfg.attn_max_elems)
+                                  for _ in range(cfg.dec_blocks)])
+        self.dec_cross = SyncDecodeCross(C, cfg.num_heads, cfg.attn_max_elems, residual=cfg.dec_cross_residual)
+        self.head_norm = _norm_or_id(C, cfg.out_head_norm)
+        self.head = nn.Linear(C, self.L_C * 3)  # 24 x 3 offsets per chunk and vertex
 
     def zero_init_layers(self) -> list[nn.Linear]:
         """Layers initialised to zero. "head" (default): the output head, so the untrained

@@ -38,6 +38,7 @@ output projection and FFN would feed nothing.
 from __future__ import annotations
 
 import math
+from dataclasses import asdict, dataclass
 
 import torch
 import torch.nn as nn
@@ -229,45 +230,85 @@ class FinalLayer(nn.Module):
         return self.linear(modulate(self.norm(x), shift, scale))
 
 
+@dataclass
+class SGTTConfig:
+    """Every switch of the SGTT (module docstring). ``shape_dim`` None means latent_dim (filled
+    in at construction, as are the checks). A bundle's ``net.kwargs`` (and a Hydra ``net:``
+    block) is a subset of these fields; bundle.py admits exactly these names, typed by the
+    annotations below. The presets (SGTT_PRESETS) are sizes: ``SGTTConfig.from_preset``."""
+
+    latent_dim: int = 32
+    width: int = 512
+    depth: int = 12
+    heads: int = 8
+    text_dim: int = 384
+    mlp_ratio: float = 4.0
+    shape_dim: int | None = None
+    shape_guidance: str = "both"
+    rope_base: float = 10000.0
+    grad_checkpoint: bool = False
+
+    def __post_init__(self):
+        if self.shape_guidance not in SHAPE_GUIDANCE:
+            raise ValueError(f"SGTT: shape_guidance must be one of {SHAPE_GUIDANCE}, got {self.shape_guidance!r}")
+        if self.width % self.heads or (self.width // self.heads) % 2:
+            raise ValueError(f"SGTT: width {self.width} must split into {self.heads} heads of even size (RoPE)")
+        self.shape_dim = self.shape_dim or self.latent_dim
+        self.mlp_ratio = float(self.mlp_ratio)
+
+    @classmethod
+    def from_preset(cls, name: str, **overrides) -> "SGTTConfig":
+        if name not in SGTT_PRESETS:
+            raise ValueError(f"unknown SGTT preset {name!r}; expected one of {sorted(SGTT_PRESETS)}")
+        return cls(**{**SGTT_PRESETS[name], **overrides})
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "SGTTConfig":
+        """A bundle's ``net.kwargs`` / a Hydra ``net:`` block (minus ``_target_``) -> config."""
+        return cls(**d)
+
+    def to_dict(self) -> dict:
+        """Every field as plain JSON: ``from_dict(to_dict())`` builds the same network."""
+        return asdict(self)
+
+
 class SGTT(nn.Module):
     """The velocity network v_theta(Z_t; V0^n, c_text, t)."""
 
-    def __init__(self, latent_dim: int = 32, width: int = 512, depth: int = 12, heads: int = 8,
-                 text_dim: int = 384, mlp_ratio: float = 4.0, shape_dim: int | None = None,
-                 shape_guidance: str = "both", rope_base: float = 10000.0, grad_checkpoint: bool = False):
-        super().__init__()
-        if shape_guidance not in SHAPE_GUIDANCE:
-            raise ValueError(f"SGTT: shape_guidance must be one of {SHAPE_GUIDANCE}, got {shape_guidance!r}")
-        if width % heads or (width // heads) % 2:
-            raise ValueError(f"SGTT: width {width} must split into {heads} heads of even size (RoPE)")
-        self.latent_dim, self.width, self.depth, self.heads = latent_dim, width, depth, heads
-        self.text_dim, self.shape_dim, self.mlp_ratio = text_dim, shape_dim or latent_dim, float(mlp_ratio)
-        self.shape_guidance, self.rope_base, self.grad_checkpoint = shape_guidance, rope_base, grad_checkpoint
-        self.shape_at_input = shape_guidance in ("input", "both")
-        self.shape_in_blocks = shape_guidance in ("every_block", "both")
+    config_class = SGTTConfig  # bundle.py: the keywords a bundle may pass are its fields
 
-        self.x_embed = nn.Linear(latent_dim + (self.shape_dim if self.shape_at_input else 0), width)
+    def __init__(self, config: SGTTConfig | None = None, **kwargs):
+        """``SGTT(SGTTConfig(...))`` or the keywords (Hydra, bundles): ``SGTT(width=64, depth=2)``."""
+        super().__init__()
+        if config is not None and kwargs:
+            raise TypeError(f"SGTT: pass an SGTTConfig or keywords, not both ({sorted(kwargs)})")
+        cfg = self.cfg = config if config is not None else SGTTConfig(**kwargs)
+        self.latent_dim, self.width, self.depth, self.heads = cfg.latent_dim, cfg.width, cfg.depth, cfg.heads
+        self.text_dim, self.shape_dim, self.mlp_ratio = cfg.text_dim, cfg.shape_dim, cfg.mlp_ratio
+        self.shape_guidance, self.rope_base = cfg.shape_guidance, cfg.rope_base
+        self.grad_checkpoint = cfg.grad_checkpoint  # may be switched on a built network
+        self.shape_at_input = cfg.shape_guidance in ("input", "both")
+        self.shape_in_blocks = cfg.shape_guidance in ("every_block", "both")
+        width, text_dim = cfg.width, cfg.text_dim
+
+        self.x_embed = nn.Linear(cfg.latent_dim + (self.shape_dim if self.shape_at_input else 0), width)
         self.t_embed = TimestepEmbedder(width)
         if self.shape_in_blocks:
             self.shape_embed = nn.Sequential(nn.Linear(self.shape_dim, width), nn.SiLU(), nn.Linear(width, width))
         self.text_norm = nn.LayerNorm(text_dim, elementwise_affine=False, eps=1e-6)  # encoders differ in scale
         self.text_embed = nn.Linear(text_dim, width)
-        self.blocks = nn.ModuleList(SGTTBlock(width, heads, mlp_ratio, text_out=i < depth - 1) for i in range(depth))
-        self.final = FinalLayer(width, latent_dim)
+        self.blocks = nn.ModuleList(SGTTBlock(width, cfg.heads, cfg.mlp_ratio, text_out=i < cfg.depth - 1)
+                                    for i in range(cfg.depth))
+        self.final = FinalLayer(width, cfg.latent_dim)
         self.initialize_weights()
 
     @classmethod
     def from_preset(cls, name: str, **overrides) -> "SGTT":
-        if name not in SGTT_PRESETS:
-            raise ValueError(f"unknown SGTT preset {name!r}; expected one of {sorted(SGTT_PRESETS)}")
-        return cls(**{**SGTT_PRESETS[name], **overrides})
+        return cls(SGTTConfig.from_preset(name, **overrides))
 
     def config(self) -> dict:
         """The constructor keywords (JSON values): ``SGTT(**net.config())`` rebuilds the architecture."""
-        return dict(latent_dim=self.latent_dim, width=self.width, depth=self.depth, heads=self.heads,
-                    text_dim=self.text_dim, mlp_ratio=self.mlp_ratio, shape_dim=self.shape_dim,
-                    shape_guidance=self.shape_guidance, rope_base=self.rope_base,
-                    grad_checkpoint=self.grad_checkpoint)
+        return dict(self.cfg.to_dict(), grad_checkpoint=self.grad_checkpoint)
 
     def initialize_weights(self) -> None:
         """DiT init: Xavier linears, N(0, 0.02) timestep MLP, and every AdaLN modulation and the
