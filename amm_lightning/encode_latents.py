@@ -40,8 +40,6 @@ from amm_lightning.data.latent_shards import (LATENT_FORMAT_VERSION, LATENT_KIND
 from data_prep.lock import OutputBusy, output_lock
 from data_prep.writer import PARTIAL_TAG, ShardTar, clean_stale_folders, replace_folder, write_json_atomic
 
-CHUNK_FRAMES = 16
-
 
 class EncodeError(ValueError):
     """A bad argument or input of encode_latents (one line; the CLI exits 2)."""

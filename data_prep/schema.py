@@ -39,7 +39,8 @@ SAMPLE_MEMBERS = (VERTICES_KEY, FACES_KEY, META_KEY)
 VERTEX_BOUND = 0.5
 VERTEX_BOUND_TOLERANCE = 1e-3
 
-# frames per chunk of DyMeshVAE-Flex (the non-overlapping part L_S)
+# frames per chunk of DyMeshVAE-Flex (the non-overlapping part L_S): the one definition on the
+# data side; amm_lightning/data/collate.py checks it against the network's chunk stride
 CHUNK_FRAMES = 16
 WINDOW_FRAMES = (16, 32, 64)
 SUBSET_MAX_VERTICES = (4096, 8192, 50000)
@@ -90,6 +91,7 @@ def shard_pattern(subset: str) -> str:
 
 
 def num_chunks(frames: int) -> int:
+    """A window's chunk count, ceil(T / CHUNK_FRAMES): the meta num_chunks of every shard."""
     return -(-int(frames) // CHUNK_FRAMES)
 
 

@@ -2,7 +2,9 @@
 modules together), amm_lightning counting module-level imports (the ones that decide import
 order; a lazy import inside a function is how a module reaches a later stage on demand). The
 one-way data flow holds: data_prep never imports amm_lightning, and nothing under
-amm_lightning/models or amm_lightning/flow imports Lightning."""
+amm_lightning/models or amm_lightning/flow imports Lightning, the Lightning modules or data_prep
+(the networks load from a bundle without the data pipeline; the chunk contract between the two
+is checked in amm_lightning/data/collate.py)."""
 
 import ast
 from pathlib import Path
@@ -87,5 +89,14 @@ def test_one_way_data_flow():
     for name, path in MODULES.items():
         if name.startswith(("amm_lightning.models", "amm_lightning.flow")):
             bad = {t for t in _imports(name, path, False)
-                   if t.split(".")[0] in ("lightning", "pytorch_lightning") or t.startswith("amm_lightning.modules")}
+                   if t.split(".")[0] in ("lightning", "pytorch_lightning", "data_prep")
+                   or t.startswith("amm_lightning.modules")}
             assert not bad, f"{name} imports {bad}: networks and the flow stay plain torch"
+
+
+def test_import_rule_check_can_fail(tmp_path):
+    """The parser sees a lazy data_prep import inside a function (what the rule above refuses)."""
+    src = tmp_path / "probe.py"
+    src.write_text("def f():\n    from data_prep.schema import CHUNK_FRAMES\n    return CHUNK_FRAMES\n")
+    assert "data_prep.schema" in _imports("amm_lightning.models.probe", src, False)
+    assert not _imports("amm_lightning.models.probe", src, True)

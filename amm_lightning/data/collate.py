@@ -7,7 +7,15 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from amm_lightning.models.chunking import CHUNK_STRIDE
 from data_prep.schema import CHUNK_FRAMES
+
+# The chunk contract, checked here once (the seam: models/ does not import data_prep): a
+# shard's chunk (its num_chunks, the loader's T = CHUNK_FRAMES x num_chunks, the curriculum's
+# chunk counts) is the model's chunk stride.
+if CHUNK_FRAMES != CHUNK_STRIDE:
+    raise ImportError(f"chunk contract broken: data_prep.schema.CHUNK_FRAMES={CHUNK_FRAMES} but "
+                      f"amm_lightning.models.chunking.CHUNK_STRIDE={CHUNK_STRIDE}; they must be equal")
 
 
 @dataclass

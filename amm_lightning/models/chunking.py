@@ -22,19 +22,16 @@ import math
 
 import torch
 
-from data_prep.schema import CHUNK_FRAMES
-
+# The network's chunk (DyMeshVAEConfig.chunk_stride / chunk_size defaults). The shards' chunk,
+# data_prep.schema.CHUNK_FRAMES, must equal CHUNK_STRIDE; models/ does not import data_prep,
+# so the check sits where shard chunks become the model's frames (amm_lightning/data/collate.py).
 CHUNK_STRIDE = 16  # L_S: frames a chunk adds (paper)
 CHUNK_SIZE = 24  # L_C: frames a chunk spans, L_O = L_C - L_S overlapping the previous one
 
-# The chunk contract, checked here once: a shard's chunk (its num_chunks, the loader's
-# T = CHUNK_FRAMES x num_chunks, the curriculum's chunk counts) is the model's chunk stride.
-if CHUNK_FRAMES != CHUNK_STRIDE:
-    raise ImportError(f"chunk contract broken: data_prep.schema.CHUNK_FRAMES={CHUNK_FRAMES} but "
-                      f"amm_lightning.models.chunking.CHUNK_STRIDE={CHUNK_STRIDE}; they must be equal")
-
 
 def num_chunks_for(num_frames: int, L_S: int = CHUNK_STRIDE) -> int:
+    """Chunks of a T-frame sequence, ceil(T / L_S), at least 1 (the model side; a shard's
+    meta num_chunks is data_prep.schema.num_chunks, the same count for T >= 1)."""
     return max(1, math.ceil(num_frames / L_S))
 
 

@@ -71,7 +71,11 @@ def test_model_chunks_are_shard_chunks(real_meshes):
 
     from model_helpers import make_batch
 
+    from data_prep.schema import num_chunks
+
     net = DyMeshVAEFlex("tiny")
     assert net.L_S == CHUNK_STRIDE == CHUNK_FRAMES
     batch = make_batch([real_meshes["greenman"]], T=48)
     assert net.num_chunks(batch["vertices"].shape[1]) == int(batch["num_chunks"][0]) == 3
+    # the shards' count (meta num_chunks) and the network's agree for every length
+    assert [num_chunks(t) for t in range(1, 200)] == [net.num_chunks(t) for t in range(1, 200)]
