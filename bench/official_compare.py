@@ -91,7 +91,7 @@ def worker(model: str, case: str, steps: int, threads: int, official_repo: str |
 
         def step_loss():
             out = net(verts, vm, batch["edge_index"], normals=batch["normals"], plan=plan)
-            return l2_loss(out.vertices_rec) + 1e-6 * net.kl_loss(out).mean()
+            return l2_loss(out.vertices_rec) + 1e-6 * gaussian_kl(out.mu, out.logvar, out.token_mask, out.chunk_mask).mean()
         desc = f"PLTA {plan.mode}"
     else:
         if official_repo is None:

@@ -138,7 +138,7 @@ def main():
             TOPOLOGY_CACHE.clear()
         t0, c0 = time.perf_counter(), time.process_time()
         out = net(*args, **kw)
-        loss = (out.vertices_rec - batch["vertices"]).square().mean() + 1e-6 * net.kl_loss(out).mean()
+        loss = (out.vertices_rec - batch["vertices"]).square().mean() + 1e-6 * gaussian_kl(out.mu, out.logvar, out.token_mask, out.chunk_mask).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

@@ -410,15 +410,3 @@ class DyMeshVAEFlex(nn.Module):
         return VAEOutput(traj_rec=traj, vertices_rec=vertices[:, :1] + traj, mu=enc.mu, logvar=enc.logvar, z=z,
                          v0_latent=enc.shape.v0_latent, token_mask=enc.shape.token_mask,
                          token_idx=enc.shape.token_idx, chunk_mask=enc.chunk_mask)
-
-    @staticmethod
-    def kl_loss(out: VAEOutput) -> torch.Tensor:
-        """Per-sample KL(q || N(0, I)) (B,): summed over latent channels, averaged over the
-        valid (chunk, token) positions."""
-        mu, lv = out.mu.float(), out.logvar.float()
-        kl = 0.5 * (mu.square() + lv.exp() - 1.0 - lv).sum(-1)  # (B, K, n)
-        m = out.token_mask[:, None, :]
-        if out.chunk_mask is not None:
-            m = m & out.chunk_mask[:, :, None]
-        m = m.to(kl.dtype)
-        return (kl * m).sum((1, 2)) / m.sum((1, 2)).clamp(min=1.0)

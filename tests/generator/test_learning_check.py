@@ -94,7 +94,7 @@ def _train_vae(batches, steps: int):
                   frame_mask=b["frame_mask"], faces=b["faces"])
         # the conference convention (L2 distance, issue 9) learns faster than the MSE
         loss = reconstruction_loss(out.vertices_rec, b["vertices"], b["vertex_mask"], b["frame_mask"], kind="l2") \
-            + 1e-6 * net.kl_loss(out).mean()
+            + 1e-6 * gaussian_kl(out.mu, out.logvar, out.token_mask, out.chunk_mask).mean()
         opt.zero_grad()
         loss.backward()
         opt.step()

@@ -81,15 +81,22 @@ def test_kl_averages_over_valid_positions():
     assert kl.item() == pytest.approx((0.0 + 2.0) / 2)
 
 
-def test_kl_sum_equals_the_network_kl():
+def test_kl_of_a_network_output_ignores_its_padding():
+    """The one KL (the network has no loss of its own): padded tokens of a real forward pass
+    may hold anything, even NaN, and change nothing."""
     torch.manual_seed(0)
-    net = DyMeshVAEFlex(preset="tiny", width=32, num_heads=2, dec_blocks=2)
+    net = DyMeshVAEFlex(preset="tiny", width=32, num_heads=2, dec_blocks=2, min_tokens=0)
     b = padded_batch((32, 20))
     with torch.no_grad():
         out = net(b["vertices"], b["vertex_mask"], b["edge_index"], normals=b["normals"],
                   frame_mask=b["frame_mask"])
+    assert not bool(out.token_mask.all())  # the second sample has padded tokens
     ours = gaussian_kl(out.mu, out.logvar, out.token_mask, out.chunk_mask, "sum")
-    torch.testing.assert_close(ours, net.kl_loss(out))
+    pad = ~out.token_mask[:, None, :, None]
+    spoilt = gaussian_kl(out.mu.masked_fill(pad, float("nan")), out.logvar.masked_fill(pad, float("inf")),
+                         out.token_mask, out.chunk_mask, "sum")
+    assert torch.isfinite(ours).all() and (ours > 0).all()
+    torch.testing.assert_close(spoilt, ours, rtol=0, atol=0)
 
 
 def test_bad_switch_values_are_refused():
