@@ -21,7 +21,6 @@ shards and options; --force re-encodes them).
 from __future__ import annotations
 
 import argparse
-import inspect
 import json
 import os
 import shutil
@@ -30,13 +29,14 @@ import time
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Sequence
 
 import torch
 from torch import nn
 
 from amm_lightning.data.latent_shards import (LATENT_FORMAT_VERSION, LATENT_KIND, MANIFEST_NAME,
                                               bundle_hash, encode_latent_sample, shard_folder)
+from amm_lightning.models.vae_batch import vae_inputs
 from data_prep.lock import OutputBusy, output_lock
 from data_prep.writer import PARTIAL_TAG, ShardTar, clean_stale_folders, replace_folder, write_json_atomic
 
@@ -97,25 +97,15 @@ def load_frozen_vae(bundle_dir: str | Path, device: str | torch.device = "cpu",
 
 # ------------------------------------------------------------------ mesh batch -> latents
 
-def _encode_kwargs(net: nn.Module, batch: dict) -> dict[str, Any]:
-    accepts = set(inspect.signature(net.encode).parameters)
-    kwargs: dict[str, Any] = {"frame_mask": batch.get("frame_mask")}
-    for key in ("normals", "faces", "hop", "topology_plan"):
-        name = "plan" if key == "topology_plan" else key
-        if key in batch and name in accepts:
-            kwargs[name] = batch[key]
-    return kwargs
-
-
 @torch.no_grad()
 def encode_mesh_batch(net: nn.Module, batch: dict) -> dict[str, torch.Tensor]:
     """Collated mesh batch (docs/CONTRACTS.md) -> the latent batch keys of collate_latents:
     shape_latent (B, n, D), mu / logvar (B, C, n, D), token_mask (B, n), chunk_mask (B, C).
-    Runs the encoder only (in fp32, whatever the surrounding autocast)."""
-    device_type = batch["vertices"].device.type
-    with torch.autocast(device_type=device_type, enabled=False):
-        enc = net.encode(batch["vertices"].float(), batch["vertex_mask"], batch["edge_index"],
-                         **_encode_kwargs(net, batch))
+    Runs the encoder only (in fp32, whatever the surrounding autocast) on the inputs
+    run_vae gives the full pass (models/vae_batch.vae_inputs)."""
+    (vertices, *graph), kwargs = vae_inputs(batch)
+    with torch.autocast(device_type=vertices.device.type, enabled=False):
+        enc = net.encode(vertices.float(), *graph, **kwargs)
     tok = enc.shape.token_mask.bool()
     cm = enc.chunk_mask.bool()
     valid = (cm[:, :, None] & tok[:, None, :])[..., None]  # (B, C, n, 1)

@@ -1,13 +1,14 @@
 """The one place where a collated batch (docs/CONTRACTS.md "Batch") meets a VAE network.
 
-Training (VAELitModule), evaluation (amm-eval) and latent encoding all call ``run_vae``,
-so the mapping from batch keys to forward arguments is written once. The network must
-take the DyMeshVAEFlex forward signature
+Training (VAELitModule) and evaluation (amm-eval, the ladder) call ``run_vae``, latent
+encoding (encode_latents.encode_mesh_batch) calls ``net.encode`` with the same inputs: the
+mapping from batch keys to network arguments, ``vae_inputs``, is written once. The network
+must take the DyMeshVAEFlex forward signature
 
     net(vertices, vertex_mask, edge_index, normals=None, frame_mask=None,
         sample_posterior=True, faces=None, hop=None[, plan=None])
 
-and may ignore the optional inputs. ``plan`` (a topology plan the loader computed, batch
+and may ignore the optional inputs (``encode`` takes the same, less ``sample_posterior``). ``plan`` (a topology plan the loader computed, batch
 key "topology_plan") and ``hop`` (precomputed hop bands, batch key "hop") are passed only
 when the batch carries them, so a net without those parameters works on batches without
 those keys; a batch that carries them needs a net that accepts them.
@@ -21,19 +22,21 @@ from torch import nn
 PRECOMPUTED_INPUTS = {"topology_plan": "plan", "hop": "hop"}
 
 
+def vae_inputs(batch: dict) -> tuple[tuple, dict]:
+    """One batch -> ((vertices, vertex_mask, edge_index), keywords) for ``forward`` and
+    ``encode``. ``faces`` always goes along so the net can compute normals when the batch
+    has none; plan/hop only when the batch carries them."""
+    kwargs = {"normals": batch.get("normals"), "frame_mask": batch["frame_mask"], "faces": batch.get("faces")}
+    for key, name in PRECOMPUTED_INPUTS.items():
+        if batch.get(key) is not None:
+            kwargs[name] = batch[key]
+    return (batch["vertices"], batch["vertex_mask"], batch["edge_index"]), kwargs
+
+
 def run_vae(net: nn.Module, batch: dict, *, sample_posterior: bool = True):
     """``net`` on one batch -> its output (VAEOutput for DyMeshVAEFlex).
 
     sample_posterior: True draws z = mu + sigma * eps (training); False uses the
-    posterior mean (a deterministic reconstruction: validation, test, export checks).
-    ``faces`` always goes along so the net can compute normals when the batch has none."""
-    kwargs = {
-        "normals": batch.get("normals"),
-        "frame_mask": batch["frame_mask"],
-        "sample_posterior": sample_posterior,
-        "faces": batch.get("faces"),
-    }
-    for key, name in PRECOMPUTED_INPUTS.items():
-        if batch.get(key) is not None:
-            kwargs[name] = batch[key]
-    return net(batch["vertices"], batch["vertex_mask"], batch["edge_index"], **kwargs)
+    posterior mean (a deterministic reconstruction: validation, test, export checks)."""
+    args, kwargs = vae_inputs(batch)
+    return net(*args, sample_posterior=sample_posterior, **kwargs)

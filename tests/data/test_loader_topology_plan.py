@@ -40,6 +40,14 @@ def test_batch_plan_gives_the_same_output(shard_root, workers):
     torch.testing.assert_close(a.vertices_rec, b.vertices_rec, rtol=0, atol=0)
     torch.testing.assert_close(a.mu, b.mu, rtol=0, atol=0)
     assert a.vertices_rec.abs().sum() > 0
+    # latent encoding maps the batch to the encoder the way run_vae maps it to the full pass
+    # (one mapping, models/vae_batch.vae_inputs): the same posterior mean on every real slot
+    from amm_lightning.encode_latents import encode_mesh_batch
+
+    lat = encode_mesh_batch(net, batch)
+    real = (lat["chunk_mask"][:, :, None] & lat["token_mask"][:, None, :])[..., None]
+    torch.testing.assert_close(lat["mu"], a.mu * real, rtol=0, atol=0)
+    torch.testing.assert_close(lat["shape_latent"], a.v0_latent * lat["token_mask"][..., None], rtol=0, atol=0)
 
 
 def test_auto_takes_the_options_of_the_trainers_network(shard_root):
