@@ -8,7 +8,7 @@ import sys
 
 from .report import ReportError, write_report
 from .sweep import run_sweep, sweep_command
-from .tables import TABLES
+from .tables import TABLES, write_configs
 
 PROG = "amm-ablation"
 
@@ -17,7 +17,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m amm_lightning.ablation",
                                 description="Sweep and report the paper's DyMeshVAE-Flex ablation tables.")
     sub = p.add_subparsers(dest="cmd", required=True)
-    sub.add_parser("tables", help="list the tables, their rows and configs")
+    t = sub.add_parser("tables", help="list the tables, their rows and configs")
+    t.add_argument("--write-configs", action="store_true",
+                   help="(re)generate conf/model/ablation/*.yaml from amm_lightning/ablation/tables.py")
     s = sub.add_parser("sweep", help="run (or print) a table's Hydra multirun, one job per row",
                        epilog="Anything after the options is passed to the train entry, e.g. "
                               "trainer.max_steps=150 or hydra/launcher=submitit_slurm.")
@@ -36,6 +38,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args, extra = build_parser().parse_known_args(argv)
+    if args.cmd == "tables" and args.write_configs:
+        for path in write_configs():
+            print(f"[amm_lightning] wrote {path}")
+        return 0
     if args.cmd == "tables":
         for t in TABLES.values():
             print(f"{t.name}  ({t.paper_label}) {t.title}")

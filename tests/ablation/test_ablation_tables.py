@@ -17,7 +17,8 @@ from omegaconf import OmegaConf
 
 from amm_lightning.ablation.__main__ import main as ablation_main
 from amm_lightning.ablation.sweep import sweep_command
-from amm_lightning.ablation.tables import METRICS, MODELS, SWITCH_KEYS, TABLES, get_table
+from amm_lightning.ablation.tables import (CONFIG_DIR, DESCRIPTIONS, METRICS, MODELS, SWITCH_KEYS, TABLES, config_text,
+                                          get_table, write_configs)
 from amm_lightning.train import CONF_DIR
 
 CONF = Path(CONF_DIR)
@@ -40,16 +41,33 @@ def _compose_many(override_sets: list[list[str]]) -> list:
 
 def test_every_model_option_is_listed_once():
     files = {p.stem for p in (CONF / "model" / "ablation").glob("*.yaml")}
-    assert files == set(MODELS)
+    assert files == set(MODELS) == set(DESCRIPTIONS)
+    assert CONFIG_DIR == CONF / "model" / "ablation"
     used = {r.model for t in TABLES.values() for r in t.rows}
     assert used == set(MODELS)  # no row config without a table row, no row without a config
 
 
-def test_row_files_set_exactly_the_tables_switches():
+def test_row_files_are_generated_from_the_tables():
+    """One source: each YAML file is exactly the text tables.py generates (after editing a
+    row, run `python -m amm_lightning.ablation tables --write-configs`)."""
+    for model in MODELS:
+        path = CONF / "model" / "ablation" / f"{model}.yaml"
+        assert path.read_text() == config_text(model), (
+            f"{path} differs from amm_lightning/ablation/tables.py: run "
+            "`python -m amm_lightning.ablation tables --write-configs`")
+
+
+def test_generated_files_set_exactly_the_tables_switches(tmp_path):
+    assert {p.name for p in write_configs(tmp_path)} == {f"{m}.yaml" for m in MODELS}
+    assert write_configs(tmp_path) == []  # nothing changed the second time
     for model, switches in MODELS.items():
-        row = OmegaConf.load(CONF / "model" / "ablation" / f"{model}.yaml")
+        row = OmegaConf.load(tmp_path / f"{model}.yaml")
         assert row.ablation.row == model  # the row names itself (tags, run folder)
         assert dict(row.model.net) == switches, model  # every switch written out, nothing else
+        assert OmegaConf.to_container(row)["defaults"] == ["/model/vae@model", "_self_"]
+    assert "Tab. plta 'L_hop = 4' and 'gamma = 0.5'." in config_text("plta_only")  # the rows it runs
+    (tmp_path / "full.yaml").write_text("# edited by hand\n")
+    assert write_configs(tmp_path) == [tmp_path / "full.yaml"]
 
 
 # (experiment, row): composing every row through the tiny experiment (and instantiating it)
