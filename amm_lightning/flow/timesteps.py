@@ -2,8 +2,10 @@
 
 logit_tan (paper, "Diffusion Pipeline"): t = 1 - 1 / (tan(pi u / 2) + 1), u ~ U(0, 1).
     With a = pi u / 2 this is t = sin(a) / (sin(a) + cos(a)), which has no overflow at u -> 1.
-    Inverse / CDF: u = (2 / pi) atan(t / (1 - t)). The density is symmetric about t = 0.5
-    and peaks there, like SD3's logit-normal.
+    Inverse / CDF: u = (2 / pi) atan(t / (1 - t)); density p(t) = (2 / pi) / (t^2 + (1 - t)^2),
+    symmetric about t = 0.5 with its peak 4 / pi = 1.27 there. Unlike SD3's logit-normal (whose
+    density goes to 0 at t = 0 and 1) it stays at 2 / pi = 0.64 at both ends: a milder pull to
+    the middle that keeps training on nearly clean and nearly pure-noise inputs.
 uniform: t ~ U(0, 1).
 logit_normal: t = sigmoid(m + s n), n ~ N(0, 1) (SD3), m = 0, s = 1 by default.
 """

@@ -20,7 +20,8 @@ v = Z - eps (see amm_lightning/flow) of the trajectory latents.
       (4) FFN (latent stream; the text stream has its own FFN)
     final: AdaLN -> Linear(W, 32)
 
-Shape guidance switch (DESIGN.md sec. 10: the literal reading vs the addition to measure):
+Shape guidance switch (the paper calls Z^n "the concatenated latent" and conditions on V0^n:
+concatenation at the input is the literal reading, guidance in every block an addition to measure):
     shape_guidance="input"       V0^n concatenated at the input only
     shape_guidance="every_block" V0^n added to every block's modulation condition (per token) only
     shape_guidance="both"        (default) both

@@ -1,4 +1,5 @@
-"""Frozen text encoders for SGTT (DESIGN.md sec. 4), behind one small interface:
+"""Frozen text encoders for SGTT (paper Sec. "Shape-Guided Text-to-Trajectory Model"; docs/CONTRACTS.md
+"Text encoders"), behind one small interface:
 
     enc = build_text_encoder("minilm" | "clip_local" | "precomputed", **kw)
     enc(prompts: list[str]) -> TextStates(tokens (B, L, D) float32, mask (B, L) bool, True = real)

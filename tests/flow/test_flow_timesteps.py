@@ -20,6 +20,18 @@ def test_logit_tan_matches_formula_distribution():
     assert stats.kstest(t, "uniform").pvalue < 1e-6
 
 
+def test_logit_tan_density_is_not_zero_at_the_ends():
+    """Unlike the logit-normal, logit-tan keeps density 2 / pi (0.64) at t = 0 and 1 and peaks
+    at 4 / pi in the middle (the module docstring's figures)."""
+    g = torch.Generator().manual_seed(2)
+    t = sample_timesteps(400_000, "logit_tan", generator=g).numpy()
+    dens, _ = np.histogram(t, bins=50, range=(0, 1), density=True)
+    assert dens[0] == pytest.approx(2 / math.pi, rel=0.05) and dens[-1] == pytest.approx(2 / math.pi, rel=0.05)
+    assert dens[24:26].mean() == pytest.approx(4 / math.pi, rel=0.05)
+    ln = sample_timesteps(400_000, "logit_normal", generator=g).numpy()
+    assert np.histogram(ln, bins=50, range=(0, 1), density=True)[0][[0, -1]].max() < 0.05
+
+
 def test_logit_tan_equals_paper_expression_for_same_u():
     # t = 1 - 1 / (tan(pi u / 2) + 1) evaluated literally on the same uniform draws
     g1, g2 = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
