@@ -85,6 +85,7 @@ def worker(model: str, case: str, steps: int, threads: int, official_repo: str |
 
     if model == "ours":
         from amm_lightning.models.dymesh_vae import DyMeshVAEFlex
+        from amm_lightning.modules.losses import gaussian_kl
 
         net = DyMeshVAEFlex("paper")
         plan = net.plta_plan(vm, batch["edge_index"])  # what a loader worker hands over

@@ -26,6 +26,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from amm_lightning.geometry import one_ring_edges, vertex_normals_np
 from amm_lightning.models.dymesh_vae import DyMeshVAEFlex
+from amm_lightning.modules.losses import gaussian_kl
 from amm_lightning.models.topology import TOPOLOGY_CACHE
 from amm_lightning.models.hop_bands import hop_bands
 from amm_lightning.utils.cpu_memory import set_mmap_threshold

@@ -78,7 +78,7 @@ def _training_batches(rng: np.random.Generator, copies: int = 4):
 
 def _train_vae(batches, steps: int):
     from amm_lightning.models.dymesh_vae import DyMeshVAEFlex
-    from amm_lightning.modules.losses import reconstruction_loss
+    from amm_lightning.modules.losses import gaussian_kl, reconstruction_loss
 
     masked_mse = functools.partial(reconstruction_loss, kind="mse")
 
