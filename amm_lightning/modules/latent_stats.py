@@ -5,7 +5,7 @@ Streaming mean / variance in float64 with the parallel algorithm of Chan et al.
 combined with ``merge``; under DDP, ``all_gather_merge`` gathers every rank's
 (count, mean, M2) and merges them. Means are never summed across ranks: the ranks see
 different numbers of tokens, and summing (or averaging) per-rank means and variances
-is wrong (a fault of the conference code, DESIGN sec. 9).
+is wrong (the conference code all-reduces them as sums, which is wrong under DDP).
 """
 
 from __future__ import annotations
