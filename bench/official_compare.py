@@ -92,7 +92,8 @@ def worker(model: str, case: str, steps: int, threads: int, official_repo: str |
 
         def step_loss():
             out = net(verts, vm, batch["edge_index"], normals=batch["normals"], plan=plan)
-            return l2_loss(out.vertices_rec) + 1e-6 * gaussian_kl(out.mu, out.logvar, out.token_mask, out.chunk_mask).mean()
+            kl = gaussian_kl(out.mu, out.logvar, out.token_mask, out.chunk_mask)
+            return l2_loss(out.vertices_rec) + 1e-6 * kl.mean()
         desc = f"PLTA {plan.mode}"
     else:
         if official_repo is None:

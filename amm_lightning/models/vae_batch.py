@@ -8,7 +8,8 @@ must take the DyMeshVAEFlex forward signature
     net(vertices, vertex_mask, edge_index, normals=None, frame_mask=None,
         sample_posterior=True, faces=None, hop=None[, plan=None])
 
-and may ignore the optional inputs (``encode`` takes the same, less ``sample_posterior``). ``plan`` (a topology plan the loader computed, batch
+and may ignore the optional inputs (``encode`` takes the same, less
+``sample_posterior``). ``plan`` (a topology plan the loader computed, batch
 key "topology_plan") and ``hop`` (precomputed hop bands, batch key "hop") are passed only
 when the batch carries them, so a net without those parameters works on batches without
 those keys; a batch that carries them needs a net that accepts them.

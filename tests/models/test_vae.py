@@ -7,6 +7,10 @@ from amm_lightning.modules.losses import gaussian_kl
 from model_helpers import make_batch, randomize_zero_init
 
 
+def _kl(out):
+    return gaussian_kl(out.mu, out.logvar, out.token_mask, out.chunk_mask)  # per sample (B,)
+
+
 def run(net, batch, **kw):
     return net(batch["vertices"], batch["vertex_mask"], batch["edge_index"], normals=batch["normals"], **kw)
 
@@ -56,7 +60,7 @@ def test_contract_shapes_48_frames(real_meshes):
         assert t.shape == (B, 3, n, 32)
     assert out.v0_latent.shape == (B, n, 32) and out.token_mask.dtype == torch.bool
     assert torch.allclose(out.vertices_rec, batch["vertices"][:, :1] + out.traj_rec)
-    kl = gaussian_kl(out.mu, out.logvar, out.token_mask, out.chunk_mask)
+    kl = _kl(out)
     assert kl.shape == (B,) and torch.isfinite(kl).all()
     (out.traj_rec.square().mean() + kl.mean()).backward()
     # encode / decode split (SGTT path): decode(encode_shape(V0), z) == forward's decode
@@ -82,7 +86,7 @@ def test_normals_from_faces_and_frame_mask(real_meshes):
         fm[:, 16:] = False
         c = run(net, batch, frame_mask=fm, sample_posterior=False)
         assert c.chunk_mask.tolist() == [[True, False]]
-        assert torch.isfinite(gaussian_kl(c.mu, c.logvar, c.token_mask, c.chunk_mask)).all()
+        assert torch.isfinite(_kl(c)).all()
 
 
 @pytest.mark.parametrize("impl", ["dense", "sparse"])
@@ -90,7 +94,7 @@ def test_bf16_autocast(mixed_batch, impl):
     net = randomize_zero_init(DyMeshVAEFlex("tiny", plta_impl=impl, plta_block=64))
     with torch.autocast("cpu", dtype=torch.bfloat16):
         out = run(net, mixed_batch)
-        loss = out.traj_rec.float().square().mean() + gaussian_kl(out.mu, out.logvar, out.token_mask, out.chunk_mask).mean()
+        loss = out.traj_rec.float().square().mean() + _kl(out).mean()
     assert torch.isfinite(out.traj_rec).all() and torch.isfinite(loss)
     loss.backward()
     assert all(torch.isfinite(p.grad).all() for p in net.parameters() if p.grad is not None)
@@ -105,7 +109,7 @@ def test_gradient_checkpointing_same_grads(mixed_batch):
         net.zero_grad()
         torch.manual_seed(1)
         out = run(net, mixed_batch)
-        (out.traj_rec.square().mean() + gaussian_kl(out.mu, out.logvar, out.token_mask, out.chunk_mask).mean()).backward()
+        (out.traj_rec.square().mean() + _kl(out).mean()).backward()
         grads.append([p.grad.clone() for p in net.parameters()])
     for g0, g1 in zip(*grads):
         assert torch.allclose(g0, g1, atol=1e-6, rtol=1e-5)
@@ -139,7 +143,7 @@ def test_ablation_switch_runs(real_meshes, name):
     net = DyMeshVAEFlex("tiny", holistic_frames=64, **ABLATIONS[name])
     out = run(net, batch)
     assert out.traj_rec.shape == batch["vertices"].shape and torch.isfinite(out.traj_rec).all()
-    (out.traj_rec.square().mean() + gaussian_kl(out.mu, out.logvar, out.token_mask, out.chunk_mask).mean()).backward()
+    (out.traj_rec.square().mean() + _kl(out).mean()).backward()
 
 
 def test_presets_build():
@@ -284,7 +288,7 @@ def test_token_floor(real_meshes):
         out = run(net, batch)
     assert out.token_mask.sum(1).tolist() == [8, 292] and out.token_mask.shape == (2, 292)
     assert out.mu.shape == (2, 2, 292, 32)
-    for t in (out.traj_rec, out.mu, out.logvar, out.v0_latent, gaussian_kl(out.mu, out.logvar, out.token_mask, out.chunk_mask)):
+    for t in (out.traj_rec, out.mu, out.logvar, out.v0_latent, _kl(out)):
         assert torch.isfinite(t).all()
     assert batch["vertex_mask"][0, out.token_idx[0]].all()  # filler tokens are real vertices
     assert (out.traj_rec[0, :, 8:] == 0).all()
