@@ -18,13 +18,17 @@ approximately 0.
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
 
 from amm_lightning.flow import guided_velocity, sample_noise, sample_ode
 from amm_lightning.geometry import one_ring_edges, rest_pose_frame
+
+
+class NonFiniteError(ValueError):
+    """A network produced NaN/Inf while animating; one line naming the stage."""
 
 
 def _as_stats(latent_stats: dict) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
@@ -85,12 +89,18 @@ def mesh_latents(vae, vertices, faces, device="cpu"):
 @torch.no_grad()
 def animate(vae, sgtt, text_encoder, vertices, faces, prompts: str | Sequence[str], num_frames: int, *,
             latent_stats: dict, steps: int = 64, guidance: float = 3.0, sampler: str = "euler", seed: int = 0,
-            num_samples: int = 1, device: Any = "cpu", anchor_first_frame: bool = True) -> torch.Tensor:
+            num_samples: int = 1, device: Any = "cpu", anchor_first_frame: bool = True,
+            generator: torch.Generator | None = None, callback: Callable | None = None,
+            decode_callback: Callable | None = None) -> torch.Tensor:
     """Animate one mesh with each prompt ``num_samples`` times.
 
     vertices (N, 3), faces (M, 3): arrays or tensors in the mesh's own coordinates (welded).
     Returns float32 (len(prompts) * num_samples, num_frames, N, 3) on the CPU, prompt-major
-    (all samples of prompt 0 first), in the input's coordinates. Deterministic for a seed."""
+    (all samples of prompt 0 first), in the input's coordinates. Deterministic for a seed
+    (or for a CPU ``generator``, which replaces the seed). ``callback(step, steps, t, x)``
+    after each ODE step (x: the latents, normalised); ``decode_callback(i, total)`` after
+    each decoded sample. NonFiniteError when the networks produce NaN/Inf (checked after
+    the shape encoding, after the first ODE step, and after each decode)."""
     if isinstance(prompts, str):
         prompts = [prompts]
     prompts = list(prompts)
@@ -111,6 +121,12 @@ def animate(vae, sgtt, text_encoder, vertices, faces, prompts: str | Sequence[st
     v_norm, center, scale = normalise_rest(v)
     shape, _ = mesh_latents(vae, v_norm, f, device)  # v0_latent (1, n, D)
     n, D = shape.v0_latent.shape[1:]
+    for name, (m, sd) in stats.items():
+        if m.shape[-1:] != (D,) or sd.shape[-1:] != (D,):
+            raise ValueError(f"latent_stats[{name!r}] has {m.shape[-1] if m.ndim else 1} mean / "
+                             f"{sd.shape[-1] if sd.ndim else 1} std channels, the VAE's latents have {D}")
+    if not torch.isfinite(shape.v0_latent).all():
+        raise NonFiniteError("the VAE's shape encoding is NaN/Inf (non-finite VAE weights?)")
     m_v, s_v = stats["vertex"]
     shape_lat = ((shape.v0_latent.float() - m_v) / s_v).expand(P * S, n, D)
     token_mask = shape.token_mask.expand(P * S, n)
@@ -126,8 +142,16 @@ def animate(vae, sgtt, text_encoder, vertices, faces, prompts: str | Sequence[st
         return guided_velocity(sgtt, x, t, text, text_mask, null.tokens.float().to(device), null.mask.to(device),
                                scale=guidance, shape_latent=shape_lat, token_mask=token_mask, chunk_mask=chunk_mask)
 
-    noise = sample_noise((P * S, C, n, D), seed=seed, device=device)
-    z = sample_ode(velocity, noise, steps=steps, method=sampler)  # (P*S, C, n, D) normalised
+    def on_step(i: int, t: float, x: torch.Tensor) -> None:
+        if i == 0 and not torch.isfinite(x).all():  # once: a broken network fails in one step
+            raise NonFiniteError(f"the SGTT's output is NaN/Inf after the first ODE step "
+                                 f"(guidance {guidance}; non-finite SGTT weights?)")
+        if callback is not None:
+            callback(i, steps, float(t), x)
+
+    noise = sample_noise((P * S, C, n, D), seed=None if generator is not None else seed,
+                         generator=generator, device=device)
+    z = sample_ode(velocity, noise, steps=steps, method=sampler, callback=on_step)  # (P*S, C, n, D)
     m_t, s_t = stats["traj"]
     z = z.float() * s_t + m_t
     rest = torch.as_tensor(v_norm, device=device)
@@ -135,7 +159,11 @@ def animate(vae, sgtt, text_encoder, vertices, faces, prompts: str | Sequence[st
     for i in range(P * S):  # one decode at a time bounds memory on large meshes
         with torch.autocast(device_type=device.type, enabled=False):
             traj = vae.decode(shape, z[i:i + 1], num_frames)[0].float()  # (T, N, 3)
+        if not torch.isfinite(traj).all():
+            raise NonFiniteError(f"the VAE decoded NaN/Inf for sample {i} (non-finite VAE weights?)")
         if anchor_first_frame:
             traj = traj - traj[:1]
         out[i] = ((rest[None] + traj).double() * scale + torch.as_tensor(center, device=device)).float().cpu()
+        if decode_callback is not None:
+            decode_callback(i, P * S)
     return out

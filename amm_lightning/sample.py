@@ -4,10 +4,11 @@ a preview and generation metrics (paper Sec. "Diffusion Pipeline", inference).
     python -m amm_lightning.sample --bundle exports/sgtt_tiny --mesh dragon.glb \\
         --prompt "a dragon flaps its wings" --frames 64 --out out/dragon.glb --preview out/dragon.gif
 
-Pipeline: load_static_mesh (all parts merged in world space, welded as data_prep does) ->
-animate() (amm_lightning/animate.py: normalise, encode, flow ODE with CFG, decode, map back to
-the input's own coordinates) -> writers (amm_lightning/io) -> preview (amm_lightning/render)
--> generation metrics (modules/generation_metrics.py) as a table and JSON.
+Pipeline: check every argument and output path (nothing loaded yet) -> load_static_mesh (all
+parts merged in world space, welded as data_prep does) -> amm_lightning.Animator (animator.py:
+the bundle, animate() with a progress bar over the ODE steps, off with --quiet) -> writers
+(amm_lightning/io) -> preview (amm_lightning/render) -> generation metrics
+(modules/generation_metrics.py) as a table and JSON.
 
 Bundle: what `amm-export` writes for an SGTT checkpoint (modules/sgtt_module.py,
 complete_sgtt_bundle): config.json names the SGTT and records "vae_bundle" {path, hash} (the
@@ -22,30 +23,43 @@ trimmed to 40); chunk counts training never saw (48 = 3 chunks) work.
 Output naming: one prompt and one sample write --out as given; otherwise OUT_p{i}_s{j}.EXT
 for prompt i, sample j (the same for previews and metrics files).
 
+Outputs never replace an input: an --out / --preview (or a frame, sheet or metrics file
+derived from them) that resolves to the mesh (symlinks and hard links too) or lies inside the
+bundle is refused, as are outputs under a file, in a folder that cannot be written, or two
+results on one file. The memory a request takes (frames x vertices x samples through the
+decoder, the flow's attention, preview pixels) is estimated first and refused above
+--memory-limit GiB, with the figure it would take.
+
 Bad inputs (a mesh without faces, NaN vertices, a file that is not a mesh, a blank prompt,
---frames 0 or not a whole number, a VAE/SGTT pair that does not belong together, a bundle
-of another format version, ...) print one line `amm-sample: error: ...` and exit 2; --debug
-shows the traceback instead.
+--frames 0 or not a whole number, a non-finite --guidance / --fps, a VAE/SGTT pair that does
+not belong together, a bundle of another format version, networks that output NaN, ...)
+print one line `amm-sample: error: ...` and exit 2, leaving no partial output; --debug shows
+the traceback instead.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import re
 import sys
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from amm_lightning.animator import load_sampling_bundle  # noqa: F401  (the loader, kept importable here)
+from amm_lightning.sampling import (DEFAULT_MEMORY_LIMIT_GIB, MAX_FPS, MAX_GUIDANCE, MAX_SEED, MAX_STEPS,
+                                    MIN_PREVIEW_SIZE, PromptTruncatedWarning, SampleError, check_cost,
+                                    check_number, preview_bytes, resolve_device)
+
 PROG = "amm-sample"
 FORMATS = ("glb", "npz", "obj")
 CHUNK_FRAMES = 16
-
-
-class SampleError(ValueError):
-    """A bad argument, input or bundle; the message is one line naming the problem."""
+__all__ = ["SampleError", "main", "run", "build_parser", "load_sampling_bundle", "resolve_device"]
 
 
 class _Parser(argparse.ArgumentParser):
@@ -55,7 +69,8 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog=PROG, description="static mesh + text prompt -> animated mesh (SGTT + DyMeshVAE-Flex)")
+    p = _Parser(prog=PROG, description="static mesh + text prompt -> animated mesh (SGTT + DyMeshVAE-Flex)",
+                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--bundle", required=True, help="SGTT bundle folder (holds or names its VAE bundle)")
     p.add_argument("--mesh", required=True, help="input mesh: .glb .gltf .obj .ply .off .stl")
     p.add_argument("--prompt", action="append", required=True,
@@ -66,19 +81,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--format", choices=FORMATS, default=None,
                    help="output format (default: from --out's suffix)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--guidance", type=float, default=3.0, help="classifier-free guidance scale")
-    p.add_argument("--steps", type=int, default=64, help="ODE steps (paper: 64)")
+    p.add_argument("--guidance", type=float, default=3.0,
+                   help=f"classifier-free guidance scale (0 to {MAX_GUIDANCE:g})")
+    p.add_argument("--steps", type=int, default=64, help=f"ODE steps (paper: 64; at most {MAX_STEPS})")
     p.add_argument("--sampler", choices=("euler", "midpoint", "heun"), default="euler")
     p.add_argument("--num-samples", type=int, default=1, help="samples per prompt")
-    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, ...")
-    p.add_argument("--fps", type=float, default=30.0, help="playback rate of the GLB (data: 30)")
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, mps")
+    p.add_argument("--fps", type=float, default=30.0, help=f"playback rate of the GLB (data: 30; at most {MAX_FPS:g})")
     p.add_argument("--interpolation", choices=("linear", "step"), default="linear",
                    help="GLB morph-weight interpolation between frames")
     p.add_argument("--vae-bundle", default=None, help="override the VAE bundle the SGTT bundle names")
     p.add_argument("--preview", default=None, help="also render out.gif (or out.mp4 with "
                    "imageio-ffmpeg installed) + a PNG contact sheet, input next to generation")
-    p.add_argument("--preview-size", type=int, default=256)
+    p.add_argument("--preview-size", type=int, default=256, help="pixels per preview panel")
+    p.add_argument("--memory-limit", type=float, default=DEFAULT_MEMORY_LIMIT_GIB, metavar="GIB",
+                   help="refuse requests whose estimated working memory is larger (GiB)")
     p.add_argument("--no-metrics", action="store_true", help="skip the generation metrics")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars and no progress lines")
     p.add_argument("--debug", action="store_true", help="show tracebacks instead of one-line errors")
     return p
 
@@ -129,91 +148,88 @@ def output_format(out: str, fmt: str | None) -> str:
 
 def output_paths(out: str, fmt: str, num_prompts: int, num_samples: int) -> list[Path]:
     """One path per (prompt, sample), prompt-major like animate()'s output."""
-    out = Path(out)
-    if num_prompts * num_samples == 1:
-        return [out]
-    suffix = out.suffix if out.suffix else ""
-    return [out.with_name(f"{out.stem}_p{i}_s{j}{suffix}")
-            for i in range(num_prompts) for j in range(num_samples)]
+    from amm_lightning.sampling import output_paths as paths
+
+    return paths(out, num_prompts, num_samples)
 
 
-def resolve_device(name: str):
-    import torch
+def check_args(args: argparse.Namespace) -> dict[str, Any]:
+    """Every argument, before anything is read: -> {prompts, frames, format, device}."""
+    from amm_lightning.render import PREVIEW_SUFFIXES
 
+    prompts = check_prompts(args.prompt)
+    num_frames = parse_frames(args.frames)
+    check_number("--num-samples", args.num_samples, 1, 10 ** 6, integer=True)
+    check_number("--steps", args.steps, 1, MAX_STEPS, integer=True)
+    check_number("--guidance", args.guidance, 0.0, MAX_GUIDANCE)
+    check_number("--seed", args.seed, 0, MAX_SEED, integer=True)
+    check_number("--fps", args.fps, 1e-3, MAX_FPS)
+    check_number("--memory-limit", args.memory_limit, 1e-3, 1 << 20)
+    fmt = output_format(args.out, args.format)
+    if args.preview is not None:
+        if Path(args.preview).suffix.lower() not in PREVIEW_SUFFIXES:
+            raise SampleError(f"--preview {args.preview}: must end in .gif or .mp4")
+        check_number("--preview-size", args.preview_size, MIN_PREVIEW_SIZE, 1 << 20, integer=True)
+        check_cost({"preview": preview_bytes(num_frames, args.preview_size)}, args.memory_limit,
+                   f"--preview-size {args.preview_size} for {num_frames} frames", "--memory-limit")
+    device = resolve_device(args.device)
+    return {"prompts": prompts, "frames": num_frames, "format": fmt, "device": device}
+
+
+# ----------------------------------------------------------------------------- output paths
+
+def _obj_frame_clash(out: Path, num_frames: int, inputs: list[tuple[str, Path]]) -> None:
+    """OBJ frames are OUT_0000.obj ... (or OUT/frame_0000.obj): refuse one that is an input,
+    without listing up to --frames paths."""
+    folder, pattern = (out.parent, rf"{re.escape(out.stem)}_(\d{{4,}})\.obj") if out.suffix.lower() == ".obj" \
+        else (out, r"frame_(\d{4,})\.obj")
+    for flag, src in inputs:
+        m = re.fullmatch(pattern, src.name)
+        if m and int(m.group(1)) < num_frames and os.path.realpath(src.parent) == os.path.realpath(folder):
+            raise SampleError(f"--out {out}: frame {src.name} would overwrite the input {flag} {src}")
+
+
+def plan_outputs(args, fmt: str, num_prompts: int, num_frames: int) -> None:
+    """Refuse outputs that resolve to an input (mesh, its glTF resources, the bundle and its
+    VAE folders), lie under a file, cannot be written, or collide with each other."""
+    from amm_lightning.io.mesh_input import gltf_resources
+    from amm_lightning.io.output_paths import OutputPathError, check_outputs
+
+    mesh = Path(args.mesh)
+    inputs = [("--mesh", mesh)] + [("--mesh", r) for r in gltf_resources(mesh)]
+    dirs = [("--bundle", Path(args.bundle))]
+    if args.vae_bundle:
+        dirs.append(("--vae-bundle", Path(args.vae_bundle)))
+    ref = _recorded_vae(Path(args.bundle))
+    if ref is not None:
+        dirs.append(("--bundle's VAE", ref))
+    results = output_paths(args.out, fmt, num_prompts, args.num_samples)
+    outputs = [("--out", p, "dir" if fmt == "obj" and not p.suffix else "file") for p in results]
+    if fmt == "obj":
+        for p in results:
+            _obj_frame_clash(p, num_frames, inputs)
+    if args.preview is not None:
+        from amm_lightning.render.preview import contact_sheet_path
+
+        for p in output_paths(args.preview, "", num_prompts, args.num_samples):
+            outputs += [("--preview", p, "file"), ("--preview", contact_sheet_path(p), "file")]
+    if not args.no_metrics:
+        out = Path(args.out)
+        outputs.append(("--out", out.with_name(out.stem + "_metrics.json"), "file"))
     try:
-        device = torch.device(name)
-    except (RuntimeError, TypeError):
-        raise SampleError(f"--device {name!r} is not a torch device (cpu, cuda, cuda:0, ...)") from None
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise SampleError(f"--device {name}: CUDA is not available on this machine")
-    if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
-        raise SampleError(f"--device {name}: only {torch.cuda.device_count()} CUDA device(s)")
-    return device
+        check_outputs(outputs, inputs, dirs)
+    except OutputPathError as e:
+        raise SampleError(str(e)) from None
 
 
-# ----------------------------------------------------------------------------- bundles
-
-def load_sampling_bundle(bundle_dir: str | Path, vae_bundle: str | None = None, device="cpu",
-                         text_encoder: bool = True) -> dict[str, Any]:
-    """SGTT bundle -> {"sgtt", "vae" (FrozenVAE), "text_encoder", "config", "vae_dir"}.
-
-    Loading is modules/sgtt_module.load_sgtt_bundle (the VAE folder's hash must be the one
-    recorded at export; the text encoder's weights hash too). ``vae_bundle`` replaces the
-    recorded VAE folder (its hash is still checked). Refusals: SampleError / BundleError.
-    """
-    from amm_lightning.bundle import BundleError, load_bundle, read_bundle_config
-    from amm_lightning.data.latent_shards import bundle_hash
-    from amm_lightning.encode_latents import load_frozen_vae
-    from amm_lightning.modules.sgtt_module import SGTTBundle, load_sgtt_bundle
-
-    bundle = Path(bundle_dir)
-    if not bundle.is_dir():
-        raise SampleError(f"{bundle}: bundle folder not found")
-    config, net_class, _ = read_bundle_config(bundle)  # format version + network checked first
-    if net_class != "SGTT":
-        raise SampleError(f"{bundle}: is a {net_class} bundle; sampling needs an SGTT bundle "
-                          f"(which holds or names its VAE)")
+def _recorded_vae(bundle: Path) -> Path | None:
+    """The VAE folder an SGTT bundle's config.json names outside the bundle (or None)."""
     try:
-        if vae_bundle is None:
-            loaded = load_sgtt_bundle(bundle, device)
-            ref = config.get("vae_bundle") or {}
-            vae_dir = Path(ref["path"]) if Path(ref["path"]).is_absolute() else bundle / ref["path"]
-        else:
-            vae_dir = Path(vae_bundle)
-            ref = config.get("vae_bundle")
-            if not (isinstance(ref, dict) and isinstance(ref.get("hash"), str)):
-                raise SampleError(f"{bundle}/config.json: no 'vae_bundle' {{path, hash}} entry")
-            try:
-                vae_hash = bundle_hash(vae_dir)
-            except FileNotFoundError as e:
-                raise SampleError(f"--vae-bundle {vae_dir}: {e}") from None
-            if vae_hash != ref["hash"]:
-                raise SampleError(f"VAE/SGTT pair does not belong together: {bundle} was trained on "
-                                  f"VAE {ref['hash'][:12]}..., --vae-bundle {vae_dir} is {vae_hash[:12]}...")
-            sgtt = load_bundle(bundle).net.to(device).eval()
-            loaded = SGTTBundle(bundle, sgtt, load_frozen_vae(vae_dir, device),
-                                config.get("text_encoder"), config)
-    except BundleError:
-        raise
-    except (FileNotFoundError, ValueError) as e:  # load_frozen_vae: missing files / bad stats
-        raise SampleError(" ".join(str(e).split())) from None
-    sgtt, vae = loaded.sgtt.requires_grad_(False), loaded.vae
-    latent_dim = getattr(vae.net, "latent_dim", None)
-    if latent_dim is not None and getattr(sgtt, "latent_dim", latent_dim) != latent_dim:
-        raise SampleError(f"VAE/SGTT pair does not belong together: SGTT latent_dim "
-                          f"{sgtt.latent_dim} != VAE latent_dim {latent_dim}")
-    encoder = None
-    if text_encoder:
-        try:
-            encoder = loaded.text_encoder(device)
-        except BundleError:
-            raise
-        except (ValueError, TypeError, OSError) as e:
-            raise SampleError(f"{bundle}: cannot build its text encoder: {' '.join(str(e).split())}") from None
-        if int(encoder.dim) != int(getattr(sgtt, "text_dim", encoder.dim)):
-            raise SampleError(f"{bundle}: SGTT text_dim {sgtt.text_dim} != text encoder "
-                              f"{encoder.name!r} dim {encoder.dim}")
-    return {"sgtt": sgtt, "vae": vae, "text_encoder": encoder, "config": config, "vae_dir": vae_dir}
+        ref = json.loads((bundle / "config.json").read_text()).get("vae_bundle") or {}
+        path = Path(ref["path"])
+    except (OSError, ValueError, AttributeError, KeyError, TypeError):
+        return None  # a broken config is refused, one line, when the bundle is loaded
+    return path if path.is_absolute() else None
 
 
 # ----------------------------------------------------------------------------- timing
@@ -265,97 +281,135 @@ def write_output(path: Path, fmt: str, mesh, frames: np.ndarray, fps: float, int
     return write_obj_frames(path, frames, mesh.faces)
 
 
-def _print(msg: str) -> None:
-    print(msg, flush=True)
+def _say(args, msg: str) -> None:
+    if not args.quiet:
+        print(msg, flush=True)
 
 
-def run(args: argparse.Namespace) -> dict[str, Any]:
-    """The command behind main(); returns a summary (paths, timings, metrics)."""
-    from amm_lightning.io import load_static_mesh
-    from amm_lightning.render import PREVIEW_SUFFIXES
-
-    t_start = time.perf_counter()
-    timings: dict[str, float] = {}
-    prompts = check_prompts(args.prompt)
-    num_frames = parse_frames(args.frames)
-    if args.num_samples < 1:
-        raise SampleError(f"--num-samples {args.num_samples}: need at least 1")
-    if args.steps < 1:
-        raise SampleError(f"--steps {args.steps}: need at least 1")
-    if not args.fps > 0:
-        raise SampleError(f"--fps {args.fps}: must be > 0")
-    fmt = output_format(args.out, args.format)
-    if args.preview and Path(args.preview).suffix.lower() not in PREVIEW_SUFFIXES:
-        raise SampleError(f"--preview {args.preview}: must end in .gif or .mp4")
-    device = resolve_device(args.device)
-    chunks, sampled = chunk_plan(num_frames)
-    if sampled != num_frames:
-        _print(f"frames: {num_frames} is not a multiple of {CHUNK_FRAMES}: sampling {chunks} chunks "
-               f"({sampled} frames) and keeping the first {num_frames}")
-
-    mesh = load_static_mesh(args.mesh)
-    _print(f"mesh: {args.mesh}: {len(mesh.vertices)} vertices / {len(mesh.faces)} faces after welding "
-           f"({mesh.info['raw_vertices']} in the file, {mesh.info['parts']} part(s))")
-    timings["load_mesh"] = time.perf_counter() - t_start
-
-    t = time.perf_counter()
-    loaded = load_sampling_bundle(args.bundle, args.vae_bundle, device=device)
-    timings["load_bundle"] = time.perf_counter() - t
-    _print(f"bundle: {args.bundle} (VAE {loaded['vae_dir']}, text encoder {loaded['text_encoder'].name})")
-
-    from amm_lightning.animate import animate
-
-    stages = StageTimer()
-    stages.wrap(loaded["vae"].net, "encode_shape", "encode")
-    stages.wrap(loaded["vae"].net, "decode", "decode")
-    stages.wrap(loaded["sgtt"], "forward", "flow")
-    encoder = stages.wrap_encoder(loaded["text_encoder"])
-    t = time.perf_counter()
+def _quiet_transformers() -> None:
+    """transformers' own "Loading weights" bar is noise on every run (ours shows the steps)."""
     try:
-        out = animate(loaded["vae"].net, loaded["sgtt"], encoder, mesh.vertices, mesh.faces,
-                      prompts, num_frames, latent_stats=loaded["vae"].latent_stats, steps=args.steps,
-                      guidance=args.guidance, sampler=args.sampler, seed=args.seed,
-                      num_samples=args.num_samples, device=device)
-    except ValueError as e:  # animate's own argument checks (e.g. a holistic VAE's frame limit)
-        raise SampleError(f"cannot animate {args.mesh}: {' '.join(str(e).split())}") from None
-    frames_all = out.numpy().astype(np.float64)  # (P*S, T, N, 3)
-    timings["animate"] = time.perf_counter() - t
-    timings.update({f"animate.{k}": v for k, v in stages.seconds.items()})
-    _print(f"animated: {len(prompts)} prompt(s) x {args.num_samples} sample(s), {num_frames} frames, "
-           f"{args.steps} {args.sampler} steps in {timings['animate']:.1f} s")
+        from transformers.utils import logging as hf_logging
 
-    paths = output_paths(args.out, fmt, len(prompts), args.num_samples)
-    previews = (output_paths(args.preview, "", len(prompts), args.num_samples)
-                if args.preview else [None] * len(paths))
-    results = []
-    t_write = t_preview = t_metrics = 0.0
+        hf_logging.disable_progress_bar()
+    except ImportError:
+        pass
+
+
+def _load(args, checked: dict, timings: dict):
+    """Mesh, then the Animator (bundle), then the memory check of the whole request."""
+    from amm_lightning.animator import Animator
+    from amm_lightning.io import load_static_mesh
+
+    t = time.perf_counter()
+    mesh = load_static_mesh(args.mesh)
+    _say(args, f"mesh: {args.mesh}: {len(mesh.vertices)} vertices / {len(mesh.faces)} faces after welding "
+               f"({mesh.info['raw_vertices']} in the file, {mesh.info['parts']} part(s))")
+    timings["load_mesh"] = time.perf_counter() - t
+    t = time.perf_counter()
+    _quiet_transformers()
+    animator = Animator.from_bundle(args.bundle, checked["device"], args.vae_bundle, args.memory_limit)
+    timings["load_bundle"] = time.perf_counter() - t
+    results = len(checked["prompts"]) * args.num_samples
+    need = check_cost(animator.estimate(mesh, checked["frames"], results), args.memory_limit,
+                      f"{args.mesh}: {len(mesh.vertices)} vertices x {checked['frames']} frames x "
+                      f"{results} result(s)", "--memory-limit")
+    _say(args, f"bundle: {args.bundle} (text encoder {animator.text_encoder.name}); "
+               f"estimated working memory {need / 2 ** 30:.2f} GiB (limit {args.memory_limit:g})")
+    for i, n in animator.truncated_prompts(checked["prompts"]):
+        print(f"{PROG}: warning: --prompt {i + 1} is {len(checked['prompts'][i])} characters ({n} tokens); "
+              f"the text encoder reads the first {animator.text_encoder.max_length} tokens, the rest is ignored",
+              file=sys.stderr)
+    return mesh, animator
+
+
+def _write_all(args, fmt: str, anim, written, timings: dict) -> list[dict]:
+    """Each result's file(s), preview and metrics; every file created is recorded in ``written``."""
+    paths = anim.paths(args.out)
+    previews = anim.paths(args.preview) if args.preview else [None] * len(paths)
+    results, t_write, t_preview, t_metrics = [], 0.0, 0.0, 0.0
     for k, (path, preview) in enumerate(zip(paths, previews)):
-        prompt = prompts[k // args.num_samples]
-        frames = frames_all[k]
+        prompt, frames = anim.prompt(k), anim.frames(k)
         entry: dict[str, Any] = {"prompt": prompt, "sample": k % args.num_samples,
-                                 "seed": args.seed, "frames": num_frames}
+                                 "seed": args.seed, "frames": len(frames)}
         t = time.perf_counter()
-        entry["outputs"] = [str(p) for p in write_output(path, fmt, mesh, frames, args.fps,
+        written.make_parent(path / "x" if fmt == "obj" and not path.suffix else path)
+        entry["outputs"] = [str(p) for p in write_output(path, fmt, anim.mesh, frames, args.fps,
                                                          args.interpolation, prompt)]
+        written.add(entry["outputs"])
         t_write += time.perf_counter() - t
         if preview is not None:
             from amm_lightning.render import render_comparison, write_preview
 
             t = time.perf_counter()
-            rest = np.broadcast_to(mesh.vertices, frames.shape)
-            video = render_comparison([("input", rest), (prompt[:40], frames)], mesh.faces,
+            written.make_parent(preview)
+            rest = np.broadcast_to(anim.mesh.vertices, frames.shape)
+            video = render_comparison([("input", rest), (prompt[:40], frames)], anim.faces,
                                       size=args.preview_size)
             entry["preview"] = [str(p) for p in write_preview(preview, video, fps=min(args.fps, 30.0))]
+            written.add(entry["preview"])
             t_preview += time.perf_counter() - t
         if not args.no_metrics:
             from amm_lightning.modules.generation_metrics import generation_metrics
 
             t = time.perf_counter()
-            entry["metrics"] = generation_metrics(frames, mesh.faces, rest=mesh.vertices)
+            entry["metrics"] = generation_metrics(frames, anim.faces, rest=anim.mesh.vertices)
             t_metrics += time.perf_counter() - t
         results.append(entry)
-    timings.update(write=t_write, preview=t_preview, metrics=t_metrics,
-                   total=time.perf_counter() - t_start)
+    timings.update(write=t_write, preview=t_preview, metrics=t_metrics)
+    return results
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    """The command behind main(): check -> Animator -> save; returns a summary (paths, timings,
+    metrics). Files written before a failure are removed again."""
+    from amm_lightning.io.output_paths import WrittenFiles
+
+    t_start = time.perf_counter()
+    timings: dict[str, float] = {}
+    checked = check_args(args)
+    prompts, num_frames, fmt = checked["prompts"], checked["frames"], checked["format"]
+    plan_outputs(args, fmt, len(prompts), num_frames)
+    chunks, sampled = chunk_plan(num_frames)
+    if sampled != num_frames:
+        _say(args, f"frames: {num_frames} is not a multiple of {CHUNK_FRAMES}: sampling {chunks} chunks "
+                   f"({sampled} frames) and keeping the first {num_frames}")
+    mesh, animator = _load(args, checked, timings)
+
+    stages = StageTimer()
+    stages.wrap(animator.vae, "encode_shape", "encode")
+    stages.wrap(animator.vae, "decode", "decode")
+    stages.wrap(animator.sgtt, "forward", "flow")
+    animator.text_encoder = stages.wrap_encoder(animator.text_encoder)
+    progress = not args.quiet and sys.stderr.isatty()
+    t = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PromptTruncatedWarning)  # said above, as a warning line
+        anim = animator(mesh, prompts, num_frames=num_frames, num_steps=args.steps, guidance=args.guidance,
+                        seed=args.seed, num_samples=args.num_samples, sampler=args.sampler, progress=progress)
+    timings["animate"] = time.perf_counter() - t
+    timings.update({f"animate.{k}": v for k, v in stages.seconds.items()})
+    _say(args, f"animated: {len(prompts)} prompt(s) x {args.num_samples} sample(s), {num_frames} frames, "
+               f"{args.steps} {args.sampler} steps in {timings['animate']:.1f} s")
+
+    written = WrittenFiles()
+    try:
+        results = _write_all(args, fmt, anim, written, timings)
+        summary = _summary(args, fmt, results, timings, written)
+    except BaseException:
+        written.remove()
+        raise
+    timings["total"] = time.perf_counter() - t_start
+    for r in results:
+        _say(args, f"wrote {', '.join(r['outputs'][:2])}{' ...' if len(r['outputs']) > 2 else ''}"
+                   + (f"; preview {', '.join(r['preview'])}" if "preview" in r else ""))
+    if "metrics_file" in summary:
+        _say(args, f"metrics: {summary['metrics_file']}")
+    _say(args, "time: " + ", ".join(f"{k} {v:.2f} s" for k, v in timings.items()))
+    return summary
+
+
+def _summary(args, fmt: str, results: list[dict], timings: dict, written) -> dict[str, Any]:
     summary = {"mesh": str(args.mesh), "bundle": str(args.bundle), "format": fmt,
                "steps": args.steps, "guidance": args.guidance, "sampler": args.sampler,
                "fps": args.fps, "results": results, "timings_s": timings}
@@ -365,19 +419,20 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
         summary["metrics_mean"] = mean_metrics([r["metrics"] for r in results])
         summary["paper_reference"] = PAPER_REFERENCE
-        _print(format_table(summary["metrics_mean"]))
+        _say(args, format_table(summary["metrics_mean"]))
         metrics_path = Path(args.out)
         metrics_path = metrics_path.with_name(metrics_path.stem + "_metrics.json")
-        metrics_path.parent.mkdir(parents=True, exist_ok=True)
-        metrics_path.write_text(json.dumps(summary, indent=2))
+        written.make_parent(metrics_path)
+        tmp = metrics_path.with_name(metrics_path.name + ".tmp")
+        tmp.write_text(json.dumps(summary, indent=2))
+        os.replace(tmp, metrics_path)
+        written.add([metrics_path])
         summary["metrics_file"] = str(metrics_path)
-    for r in results:
-        _print(f"wrote {', '.join(r['outputs'][:2])}{' ...' if len(r['outputs']) > 2 else ''}"
-               + (f"; preview {', '.join(r['preview'])}" if "preview" in r else ""))
-    if "metrics_file" in summary:
-        _print(f"metrics: {summary['metrics_file']}")
-    _print("time: " + ", ".join(f"{k} {v:.2f} s" for k, v in timings.items()))
     return summary
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    print(f"{PROG}: warning: {' '.join(str(message).split())}", file=sys.stderr)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -387,11 +442,19 @@ def main(argv: list[str] | None = None) -> int:
     from amm_lightning.render import PreviewError
 
     try:
-        run(args)
+        with warnings.catch_warnings():
+            warnings.showwarning = _show_warning
+            run(args)
     except (SampleError, BundleError, MeshInputError, PreviewError) as e:
         if args.debug:
             raise
         print(f"{PROG}: error: {' '.join(str(e).split())}", file=sys.stderr)
+        return 2
+    except MemoryError:
+        if args.debug:
+            raise
+        print(f"{PROG}: error: out of memory although the estimate was under --memory-limit "
+              f"{args.memory_limit:g} GiB; ask for fewer frames, samples or a smaller preview", file=sys.stderr)
         return 2
     return 0
 

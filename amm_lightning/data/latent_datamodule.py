@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from amm_lightning.data.datamodule import MeshDataModule
-from amm_lightning.data.latent_shards import (LatentSample, LatentShardError, bundle_hash,
+from amm_lightning.data.latent_shards import (LatentSample, LatentShardError, bundle_hash, legacy_bundle_hash,
                                               check_latent_shards, decode_latent_sample)
 from amm_lightning.data.pipeline import MeshStream, SkipCounter, StreamSpec
 from data_prep.schema import num_chunks
@@ -160,7 +160,8 @@ class SGTTDataModule(MeshDataModule):
         urls: list[str] = []
         for key in list(self._urls):
             urls.extend(self._urls[key])
-        self.manifests = check_latent_shards(urls, self.vae_hash, self.text_encoder_id)
+        accepted = None if self.vae_bundle is None else (self.vae_hash, legacy_bundle_hash(self.vae_bundle))
+        self.manifests = check_latent_shards(urls, accepted, self.text_encoder_id)  # legacy: pre-v2 latents
 
     def _latent_stream(self, spec: StreamSpec) -> LatentStream:
         return LatentStream(replace(spec, vertex_buckets=self.token_buckets))

@@ -387,11 +387,22 @@ class SGTTLitModule(BaseLitModule):
         check_conditioning(checkpoint.get(CONDITIONING_CHECKPOINT_KEY), self.conditioning, "checkpoint")
 
 
+def _legacy_record(saved: dict, current: dict) -> bool:
+    """A checkpoint from before the v2 bundle hash, of the VAE bundle in use."""
+    from amm_lightning.data.latent_shards import bundle_hash_matches
+
+    folder = current.get("vae_bundle")
+    try:
+        return bool(folder) and Path(folder).is_dir() and bundle_hash_matches(folder, saved.get("vae_bundle_hash"))
+    except FileNotFoundError:
+        return False
+
+
 def check_conditioning(saved: dict | None, current: dict, where: str) -> None:
     """Refuse weights trained with another VAE bundle or text encoder (ConditioningMismatchError)."""
     if not saved:
         return
-    if saved.get("vae_bundle_hash") != current.get("vae_bundle_hash"):
+    if saved.get("vae_bundle_hash") != current.get("vae_bundle_hash") and not _legacy_record(saved, current):
         raise ConditioningMismatchError(
             f"{where} was trained on VAE bundle {saved.get('vae_bundle')!r} (hash "
             f"{str(saved.get('vae_bundle_hash'))[:12]}...) but model.vae_bundle={current.get('vae_bundle')!r} has hash "
@@ -417,7 +428,7 @@ def complete_sgtt_bundle(bundle_dir: str | Path, conditioning: dict | None, copy
     """Add the VAE reference and text encoder id to an exported SGTT bundle (export.py calls
     this). ``copy_vae``: copy the VAE bundle into ``<bundle>/vae`` so the bundle is whole."""
     from amm_lightning.bundle import BundleError, read_bundle_config, write_bundle_config
-    from amm_lightning.data.latent_shards import bundle_hash
+    from amm_lightning.data.latent_shards import bundle_hash, bundle_hash_matches
 
     out = Path(bundle_dir)
     if not conditioning or not conditioning.get("vae_bundle_hash"):
@@ -426,7 +437,7 @@ def complete_sgtt_bundle(bundle_dir: str | Path, conditioning: dict | None, copy
     if not src.is_dir():
         raise BundleError(f"{out}: the VAE bundle the SGTT was trained on, {src}, is gone; "
                           "export needs it to make a usable bundle")
-    if bundle_hash(src) != conditioning["vae_bundle_hash"]:
+    if not bundle_hash_matches(src, conditioning["vae_bundle_hash"]):
         raise BundleError(f"{out}: VAE bundle {src} changed since the SGTT was trained on it (hash differs)")
     if copy_vae:
         dst = out / SGTT_VAE_FOLDER
@@ -443,7 +454,7 @@ def complete_sgtt_bundle(bundle_dir: str | Path, conditioning: dict | None, copy
     rest = {k: v for k, v in meta.items()
             if k not in ("format_version", "net", "vae_bundle", "text_encoder", "latent_sample")}
     write_bundle_config(out, name, kwargs, **rest,
-                        vae_bundle={"path": ref, "hash": conditioning["vae_bundle_hash"]},
+                        vae_bundle={"path": ref, "hash": bundle_hash(src)},  # a legacy record is upgraded
                         text_encoder=conditioning.get("text_encoder"),
                         latent_sample=conditioning.get("latent_sample", "posterior"))
     return out
@@ -478,7 +489,7 @@ class SGTTBundle:
 def load_sgtt_bundle(bundle_dir: str | Path, device: str | torch.device = "cpu") -> SGTTBundle:
     """SGTT bundle folder -> SGTTBundle. BundleError (one line) for a missing or mismatched VAE."""
     from amm_lightning.bundle import BundleError, load_bundle
-    from amm_lightning.data.latent_shards import bundle_hash
+    from amm_lightning.data.latent_shards import bundle_hash_matches
 
     path = Path(bundle_dir)
     b = load_bundle(path)
@@ -490,7 +501,7 @@ def load_sgtt_bundle(bundle_dir: str | Path, device: str | torch.device = "cpu")
     vae_dir = Path(ref["path"]) if Path(ref["path"]).is_absolute() else path / ref["path"]
     if not vae_dir.is_dir():
         raise BundleError(f"{path}: its VAE bundle {vae_dir} is missing")
-    if bundle_hash(vae_dir) != ref["hash"]:
+    if not bundle_hash_matches(vae_dir, ref["hash"]):
         raise BundleError(f"{path}: VAE bundle {vae_dir} is not the one this SGTT was trained with (hash differs)")
     vae = load_frozen_vae(vae_dir, device)
     return SGTTBundle(path, b.net.to(device).eval(), vae, b.config.get("text_encoder"), b.config)

@@ -1,0 +1,291 @@
+"""Sampling from Python: ``Animator`` (an SGTT bundle, loaded once) turns a static mesh and
+text prompt(s) into an ``Animation`` that saves GLB / npz / OBJ frames / previews.
+
+    from amm_lightning import Animator
+
+    animator = Animator.from_bundle("exports/sgtt_tiny", device="cpu")
+    result = animator("dragon.glb", "a dragon flaps its wings", num_frames=32, num_steps=16, seed=0)
+    result.save_glb("out/dragon.glb")   # result.vertices: (prompts x samples, T, N, 3) float32
+
+Loading is modules/sgtt_module.load_sgtt_bundle (the VAE folder's hash and the text
+encoder's weights hash are checked); the animation is animate() (amm_lightning/animate.py).
+``amm-sample`` (amm_lightning/sample.py) is this object plus argument and path checks.
+Refusals are SampleError / BundleError / MeshInputError, each one line.
+"""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+
+from amm_lightning.sampling import (DEFAULT_MEMORY_LIMIT_GIB, MIN_PREVIEW_SIZE, PromptTruncatedWarning, SampleError,
+                                    animation_bytes, as_static_mesh, check_cost, check_number,
+                                    check_request, output_paths, preview_bytes, resolve_device)
+
+
+def _one_line(e: BaseException) -> str:
+    return " ".join(str(e).split())
+
+
+def _check_stats(stats: dict, latent_dim: int | None, where: str) -> None:
+    for name in ("vertex", "traj"):
+        entry = stats.get(name) or {}
+        for key in ("mean", "std"):
+            t = entry.get(key)
+            if t is None or (latent_dim is not None and tuple(t.shape) != (latent_dim,)):
+                got = "missing" if t is None else f"shape {tuple(t.shape)}"
+                raise SampleError(f"{where}: latent statistics {name}.{key} is {got}, the VAE's "
+                                  f"latents have {latent_dim} channels")
+
+
+def load_sampling_bundle(bundle_dir: str | Path, vae_bundle: str | None = None, device="cpu",
+                         text_encoder: bool = True) -> dict[str, Any]:
+    """SGTT bundle -> {"sgtt", "vae" (FrozenVAE), "text_encoder", "config", "vae_dir",
+    "latent_stats" (what this SGTT was trained on)}. ``vae_bundle`` replaces the recorded VAE
+    folder (its hash is still checked). Refusals: SampleError / BundleError."""
+    from amm_lightning.bundle import BundleError, load_bundle, read_bundle_config
+    from amm_lightning.data.latent_shards import bundle_hash_matches
+    from amm_lightning.modules.sgtt_module import SGTTBundle, load_frozen_vae, load_sgtt_bundle
+
+    bundle = Path(bundle_dir)
+    if not bundle.is_dir():
+        raise SampleError(f"{bundle}: bundle folder not found")
+    config, net_class, _ = read_bundle_config(bundle)  # format version + network checked first
+    if net_class != "SGTT":
+        raise SampleError(f"{bundle}: is a {net_class} bundle; sampling needs an SGTT bundle "
+                          f"(which holds or names its VAE)")
+    try:
+        if vae_bundle is None:
+            loaded = load_sgtt_bundle(bundle, device)
+            ref = config.get("vae_bundle") or {}
+            vae_dir = Path(ref["path"]) if Path(ref["path"]).is_absolute() else bundle / ref["path"]
+        else:
+            vae_dir = Path(vae_bundle)
+            ref = config.get("vae_bundle")
+            if not (isinstance(ref, dict) and isinstance(ref.get("hash"), str)):
+                raise SampleError(f"{bundle}/config.json: no 'vae_bundle' {{path, hash}} entry")
+            try:
+                same = bundle_hash_matches(vae_dir, ref["hash"])
+            except FileNotFoundError as e:
+                raise SampleError(f"--vae-bundle {vae_dir}: {e}") from None
+            if not same:
+                raise SampleError(f"VAE/SGTT pair does not belong together: {bundle} was trained on "
+                                  f"VAE {ref['hash'][:12]}..., --vae-bundle {vae_dir} is another VAE")
+            sgtt = load_bundle(bundle).net.to(device).eval()
+            loaded = SGTTBundle(bundle, sgtt, load_frozen_vae(vae_dir, device),
+                                config.get("text_encoder"), config)
+    except BundleError:
+        raise
+    except (FileNotFoundError, ValueError, TypeError) as e:  # missing files / bad stats
+        raise SampleError(_one_line(e)) from None
+    sgtt, vae = loaded.sgtt.requires_grad_(False), loaded.vae
+    latent_dim = getattr(vae.net, "latent_dim", None)
+    if latent_dim is not None and getattr(sgtt, "latent_dim", latent_dim) != latent_dim:
+        raise SampleError(f"VAE/SGTT pair does not belong together: SGTT latent_dim "
+                          f"{sgtt.latent_dim} != VAE latent_dim {latent_dim}")
+    try:
+        stats = loaded.latent_stats
+    except KeyError as e:
+        raise SampleError(f"{vae_dir}/latent_stats.json: no {e} statistics") from None
+    _check_stats(stats, latent_dim, f"{vae_dir}/latent_stats.json")
+    encoder = _text_encoder(loaded, bundle, sgtt, device) if text_encoder else None
+    return {"sgtt": sgtt, "vae": vae, "text_encoder": encoder, "config": config, "vae_dir": vae_dir,
+            "latent_stats": stats}
+
+
+def _text_encoder(loaded, bundle: Path, sgtt, device):
+    from amm_lightning.bundle import BundleError
+
+    try:
+        encoder = loaded.text_encoder(device)
+    except BundleError:
+        raise
+    except (ValueError, TypeError, OSError, RuntimeError, KeyError) as e:  # RuntimeError: a bad device
+        raise SampleError(f"{bundle}: cannot build its text encoder: {_one_line(e)}") from None
+    if int(encoder.dim) != int(getattr(sgtt, "text_dim", encoder.dim)):
+        raise SampleError(f"{bundle}: SGTT text_dim {sgtt.text_dim} != text encoder "
+                          f"{encoder.name!r} dim {encoder.dim}")
+    return encoder
+
+
+class Animation:
+    """What an Animator call returns: ``vertices`` float32 (P*S, T, N, 3) in the input's own
+    coordinates, prompt-major (all samples of prompt 0 first); ``mesh`` the welded input
+    (StaticMesh: faces, parts, materials); ``prompts``, ``num_samples``, ``seed``."""
+
+    def __init__(self, vertices: np.ndarray, mesh, prompts: list[str], num_samples: int, seed: int,
+                 memory_limit_gib: float = DEFAULT_MEMORY_LIMIT_GIB):
+        self.vertices, self.mesh, self.prompts = vertices, mesh, prompts
+        self.num_samples, self.seed, self.memory_limit_gib = num_samples, seed, memory_limit_gib
+
+    @property
+    def faces(self) -> np.ndarray:
+        return self.mesh.faces
+
+    def __len__(self) -> int:
+        return len(self.vertices)
+
+    def frames(self, k: int) -> np.ndarray:
+        """Sample k as float64 (T, N, 3), the precision the writers take."""
+        return self.vertices[k].astype(np.float64)
+
+    def prompt(self, k: int) -> str:
+        return self.prompts[k // self.num_samples]
+
+    def paths(self, out) -> list[Path]:
+        """OUT for one result, else OUT_p{i}_s{j}.EXT (prompt i, sample j)."""
+        return output_paths(out, len(self.prompts), self.num_samples)
+
+    def save_glb(self, path, fps: float = 30.0, interpolation: str = "linear") -> list[Path]:
+        """Animated GLB(s) with the input's parts, materials and UVs; morph weights at ``fps``."""
+        from amm_lightning.io import write_animated_scene_glb
+
+        check_number("fps", fps, 1e-3, 1000.0)
+        return [write_animated_scene_glb(p, self.mesh, self.frames(k), fps=fps,
+                                         interpolation=interpolation.upper(), name=self.prompt(k)[:64])
+                for k, p in enumerate(self.paths(path))]
+
+    def save_npz(self, path, fps: float = 30.0) -> list[Path]:
+        """vertices (T, N, 3) float32, faces, fps, prompt (np.load without pickle)."""
+        from amm_lightning.io import write_npz
+
+        return [write_npz(p, self.frames(k), self.faces, fps=fps, prompt=np.array(self.prompt(k)))
+                for k, p in enumerate(self.paths(path))]
+
+    def save_obj(self, path) -> list[Path]:
+        """One OBJ per frame: OUT_0000.obj ... (or FOLDER/frame_0000.obj)."""
+        from amm_lightning.io import write_obj_frames
+
+        out: list[Path] = []
+        for k, p in enumerate(self.paths(path)):
+            out += write_obj_frames(p, self.frames(k), self.faces)
+        return out
+
+    def save_preview(self, path, size: int = 256, fps: float = 30.0) -> list[Path]:
+        """GIF (or MP4) of input | generation side by side + a PNG contact sheet, per result."""
+        from amm_lightning.render import render_comparison, write_preview
+
+        size = check_number("preview size", size, MIN_PREVIEW_SIZE, 1 << 20, integer=True)
+        check_cost({"preview": preview_bytes(self.vertices.shape[1], size)}, self.memory_limit_gib,
+                   f"a {size} px preview of {self.vertices.shape[1]} frames")
+        out: list[Path] = []
+        for k, p in enumerate(self.paths(path)):
+            frames = self.frames(k)
+            rest = np.broadcast_to(self.mesh.vertices, frames.shape)
+            video = render_comparison([("input", rest), (self.prompt(k)[:40], frames)], self.faces, size=size)
+            out += write_preview(p, video, fps=min(fps, 30.0))
+        return out
+
+    def metrics(self) -> list[dict]:
+        """Generation metrics (AMD, rho_abn2, LRE, SIR) of each result against the input."""
+        from amm_lightning.modules.generation_metrics import generation_metrics
+
+        return [generation_metrics(self.frames(k), self.faces, rest=self.mesh.vertices) for k in range(len(self))]
+
+
+class Animator:
+    """An SGTT + its frozen VAE + text encoder, ready to animate meshes. Build it with
+    ``Animator.from_bundle(path, device=...)``; call it with a mesh and prompt(s)."""
+
+    def __init__(self, sgtt, vae, text_encoder, latent_stats: dict, device="cpu",
+                 memory_limit_gib: float = DEFAULT_MEMORY_LIMIT_GIB, name: str = "bundle"):
+        self.sgtt, self.vae, self.text_encoder, self.latent_stats = sgtt, vae, text_encoder, latent_stats
+        self.device, self.name = torch.device(device), name
+        self.memory_limit_gib = float(memory_limit_gib)
+
+    @classmethod
+    def from_bundle(cls, path, device="cpu", vae_bundle: str | None = None,
+                    memory_limit_gib: float = DEFAULT_MEMORY_LIMIT_GIB) -> "Animator":
+        """Load an SGTT bundle (amm-export's output, holding or naming its VAE bundle)."""
+        dev = resolve_device(str(device), flag="device")
+        b = load_sampling_bundle(path, vae_bundle, device=dev)
+        return cls(b["sgtt"], b["vae"].net, b["text_encoder"], b["latent_stats"], dev,
+                   memory_limit_gib, str(path))
+
+    # ------------------------------------------------------------------ checks
+    def dims(self, num_vertices: int) -> dict:
+        vae, sgtt = self.vae, self.sgtt
+        fps_count = getattr(vae, "fps_count", None)
+        tokens = fps_count or min(num_vertices, max(getattr(vae, "min_tokens", 512),
+                                                    round(getattr(vae, "fps_ratio", 0.125) * num_vertices)))
+        return {"vae_width": getattr(vae, "width", 512), "tokens": tokens,
+                "chunk_size": getattr(vae, "L_C", 24), "sgtt_width": getattr(sgtt, "width", 512),
+                "sgtt_heads": getattr(sgtt, "heads", 8),
+                "text_len": getattr(self.text_encoder, "max_length", 77)}
+
+    def estimate(self, mesh, num_frames: int, num_outputs: int) -> dict[str, float]:
+        """Bytes per part that animating ``mesh`` would take (see sampling.animation_bytes)."""
+        raw = int(mesh.info.get("raw_vertices", len(mesh.vertices)))
+        return animation_bytes(len(mesh.vertices), raw, num_frames, num_outputs, self.dims(len(mesh.vertices)))
+
+    def truncated_prompts(self, prompts: Sequence[str]) -> list[tuple[int, int]]:
+        """(index, token count) of each prompt longer than the text encoder reads."""
+        tok, limit = getattr(self.text_encoder, "tokenizer", None), getattr(self.text_encoder, "max_length", None)
+        if tok is None or limit is None:
+            return []
+        out = []
+        for i, p in enumerate(prompts):
+            n = len(tok(p, truncation=False, verbose=False)["input_ids"])
+            if n > limit:
+                out.append((i, n))
+        return out
+
+    # ------------------------------------------------------------------ sampling
+    def __call__(self, mesh, prompts: str | Sequence[str], num_frames: int = 64, num_steps: int = 64,
+                 guidance: float = 3.0, seed: int = 0, generator: torch.Generator | None = None,
+                 num_samples: int = 1, sampler: str = "euler", callback: Callable | None = None,
+                 progress: bool = False, decode_callback: Callable | None = None) -> Animation:
+        """Animate ``mesh`` (a file path, trimesh.Trimesh, or (vertices, faces)) with each
+        prompt ``num_samples`` times. ``callback(step, num_steps, t, latents)`` after each ODE
+        step; ``progress=True`` shows a progress bar. Deterministic for a seed / generator."""
+        from amm_lightning.animate import NonFiniteError, animate
+
+        prompts = [prompts] if isinstance(prompts, str) else list(prompts)
+        if not prompts or any(not isinstance(p, str) or not p.strip() for p in prompts):
+            raise SampleError("every prompt must be a non-empty string")
+        prompts = [p.strip() for p in prompts]
+        check_request(num_frames, num_steps, guidance, num_samples, seed)
+        mesh = as_static_mesh(mesh)
+        check_cost(self.estimate(mesh, int(num_frames), len(prompts) * int(num_samples)), self.memory_limit_gib,
+                   f"animating {len(mesh.vertices)} vertices x {int(num_frames)} frames x "
+                   f"{len(prompts) * int(num_samples)} result(s)")
+        for i, n in self.truncated_prompts(prompts):
+            warnings.warn(f"prompt {i + 1} is {len(prompts[i])} characters ({n} tokens); the text encoder "
+                          f"reads the first {self.text_encoder.max_length} tokens, the rest is ignored",
+                          PromptTruncatedWarning, stacklevel=2)
+        bar = _StepBar(int(num_steps), callback) if progress else None
+        try:
+            out = animate(self.vae, self.sgtt, self.text_encoder, mesh.vertices, mesh.faces, prompts,
+                          int(num_frames), latent_stats=self.latent_stats, steps=int(num_steps),
+                          guidance=float(guidance), sampler=sampler, seed=int(seed), generator=generator,
+                          num_samples=int(num_samples), device=self.device,
+                          callback=bar if bar is not None else callback, decode_callback=decode_callback)
+        except NonFiniteError as e:
+            raise SampleError(f"{self.name}: {_one_line(e)}") from None
+        except ValueError as e:  # animate's own checks (e.g. a holistic VAE's frame limit)
+            raise SampleError(f"cannot animate {mesh.source or 'the mesh'}: {_one_line(e)}") from None
+        finally:
+            if bar is not None:
+                bar.close()
+        return Animation(out.numpy(), mesh, prompts, int(num_samples), int(seed), self.memory_limit_gib)
+
+
+class _StepBar:
+    """A tqdm bar over ODE steps that also forwards to the user's callback."""
+
+    def __init__(self, total: int, callback: Callable | None = None, desc: str = "ODE steps"):
+        from tqdm.auto import tqdm
+
+        self.bar, self.callback = tqdm(total=total, desc=desc, unit="step", leave=False), callback
+
+    def __call__(self, step: int, steps: int, t: float, x) -> None:
+        self.bar.update(1)
+        if self.callback is not None:
+            self.callback(step, steps, t, x)
+
+    def close(self) -> None:
+        self.bar.close()
