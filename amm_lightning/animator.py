@@ -22,9 +22,10 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 
-from amm_lightning.sampling import (DEFAULT_MEMORY_LIMIT_GIB, MIN_PREVIEW_SIZE, PromptTruncatedWarning, SampleError,
-                                    animation_bytes, as_static_mesh, check_cost, check_number,
-                                    check_request, output_paths, preview_bytes, resolve_device)
+from amm_lightning.sampling import (DEFAULT_MEMORY_LIMIT_GIB, MAX_PREVIEW_SIZE, MIN_PREVIEW_SIZE,
+                                    PromptTruncatedWarning, SampleError, animation_bytes, as_static_mesh,
+                                    check_cost, check_number, check_request, output_paths, preview_bytes,
+                                    resolve_device)
 
 
 def _one_line(e: BaseException) -> str:
@@ -169,7 +170,7 @@ class Animation:
         """GIF (or MP4) of input | generation side by side + a PNG contact sheet, per result."""
         from amm_lightning.render import render_comparison, write_preview
 
-        size = check_number("preview size", size, MIN_PREVIEW_SIZE, 1 << 20, integer=True)
+        size = check_number("preview size", size, MIN_PREVIEW_SIZE, MAX_PREVIEW_SIZE, integer=True)
         check_cost({"preview": preview_bytes(self.vertices.shape[1], size)}, self.memory_limit_gib,
                    f"a {size} px preview of {self.vertices.shape[1]} frames")
         out: list[Path] = []
@@ -214,7 +215,7 @@ class Animator:
                                                     round(getattr(vae, "fps_ratio", 0.125) * num_vertices)))
         return {"vae_width": getattr(vae, "width", 512), "tokens": tokens,
                 "chunk_size": getattr(vae, "L_C", 24), "sgtt_width": getattr(sgtt, "width", 512),
-                "sgtt_heads": getattr(sgtt, "heads", 8),
+                "sgtt_heads": getattr(sgtt, "heads", 8), "latent_dim": getattr(sgtt, "latent_dim", 32),
                 "text_len": getattr(self.text_encoder, "max_length", 77)}
 
     def estimate(self, mesh, num_frames: int, num_outputs: int) -> dict[str, float]:

@@ -51,15 +51,25 @@ from typing import Any
 
 import numpy as np
 
-from amm_lightning.animator import load_sampling_bundle  # noqa: F401  (the loader, kept importable here)
-from amm_lightning.sampling import (DEFAULT_MEMORY_LIMIT_GIB, MAX_FPS, MAX_GUIDANCE, MAX_SEED, MAX_STEPS,
-                                    MIN_PREVIEW_SIZE, PromptTruncatedWarning, SampleError, check_cost,
-                                    check_number, preview_bytes, resolve_device)
+from amm_lightning.sampling import (DEFAULT_MEMORY_LIMIT_GIB, MAX_FPS, MAX_GUIDANCE, MAX_PREVIEW_SIZE,
+                                    MAX_SEED, MAX_STEPS, MIN_PREVIEW_SIZE, PromptTruncatedWarning,
+                                    SampleError, check_cost, check_number, preview_bytes, resolve_device)
 
 PROG = "amm-sample"
 FORMATS = ("glb", "npz", "obj")
 CHUNK_FRAMES = 16
+MAX_RESULTS = 10_000  # result files per run; each is at least a GLB
 __all__ = ["SampleError", "main", "run", "build_parser", "load_sampling_bundle", "resolve_device"]
+
+
+def __getattr__(name: str):
+    # the loader lives in animator.py; imported on use so that refusals before loading stay
+    # fast (no torch import)
+    if name == "load_sampling_bundle":
+        from amm_lightning.animator import load_sampling_bundle
+
+        return load_sampling_bundle
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -159,17 +169,20 @@ def check_args(args: argparse.Namespace) -> dict[str, Any]:
 
     prompts = check_prompts(args.prompt)
     num_frames = parse_frames(args.frames)
-    check_number("--num-samples", args.num_samples, 1, 10 ** 6, integer=True)
+    check_number("--num-samples", args.num_samples, 1, MAX_RESULTS, integer=True)
+    if len(prompts) * args.num_samples > MAX_RESULTS:
+        raise SampleError(f"{len(prompts)} prompt(s) x --num-samples {args.num_samples} = "
+                          f"{len(prompts) * args.num_samples} results; at most {MAX_RESULTS} per run")
     check_number("--steps", args.steps, 1, MAX_STEPS, integer=True)
     check_number("--guidance", args.guidance, 0.0, MAX_GUIDANCE)
     check_number("--seed", args.seed, 0, MAX_SEED, integer=True)
     check_number("--fps", args.fps, 1e-3, MAX_FPS)
-    check_number("--memory-limit", args.memory_limit, 1e-3, 1 << 20)
+    check_number("--memory-limit", args.memory_limit, 1e-3, 1e6)
     fmt = output_format(args.out, args.format)
     if args.preview is not None:
         if Path(args.preview).suffix.lower() not in PREVIEW_SUFFIXES:
             raise SampleError(f"--preview {args.preview}: must end in .gif or .mp4")
-        check_number("--preview-size", args.preview_size, MIN_PREVIEW_SIZE, 1 << 20, integer=True)
+        check_number("--preview-size", args.preview_size, MIN_PREVIEW_SIZE, MAX_PREVIEW_SIZE, integer=True)
         check_cost({"preview": preview_bytes(num_frames, args.preview_size)}, args.memory_limit,
                    f"--preview-size {args.preview_size} for {num_frames} frames", "--memory-limit")
     device = resolve_device(args.device)

@@ -23,6 +23,7 @@ MAX_STEPS = 10_000
 MAX_FPS = 1000.0
 MAX_SEED = 2 ** 63 - 1
 MIN_PREVIEW_SIZE = 16  # room for the panel labels
+MAX_PREVIEW_SIZE = 16384
 
 
 def _physical_memory_gib() -> float:
@@ -55,7 +56,8 @@ def check_number(name: str, value: Any, lo: float, hi: float, integer: bool = Fa
     if integer and float(value) != int(value):
         raise SampleError(f"{name} {value}: must be a whole number")
     if not lo <= value <= hi:
-        raise SampleError(f"{name} {value:.6g}: must be between {lo:g} and {hi:g}")
+        shown = (lambda x: f"{int(x)}") if integer else (lambda x: f"{x:.6g}")
+        raise SampleError(f"{name} {shown(value)}: must be between {shown(lo)} and {shown(hi)}")
     return int(value) if integer else float(value)
 
 
@@ -74,7 +76,8 @@ def check_request(num_frames, num_steps, guidance, num_samples, seed, fps=30.0, 
 # ----------------------------------------------------------------------------- cost model
 
 def _gib(nbytes: float) -> str:
-    return f"{nbytes / GIB:.3g} GiB"
+    g = nbytes / GIB
+    return f"{g:,.0f} GiB" if g >= 100 else f"{g:.3g} GiB"
 
 
 def preview_bytes(num_frames: int, size: int, panels: int = 2) -> float:
@@ -87,19 +90,24 @@ def animation_bytes(num_vertices: int, raw_vertices: int, num_frames: int, num_o
                     dims: dict) -> dict[str, float]:
     """Peak working memory of animating (bytes per part), from the networks' sizes ``dims``
     (vae_width, tokens, latent_dim, chunk_size, sgtt_width, sgtt_heads, text_len). Upper
-    bounds: attention is counted as if its score matrix were materialised."""
+    bounds plus a margin (measured peaks: see below)."""
     N, R, T, B = float(num_vertices), float(raw_vertices), float(num_frames), float(num_outputs)
     K = math.ceil(T / 16)
     n = float(dims["tokens"])
     seq = K * n + dims["text_len"]  # joint attention: chunks x tokens + text tokens
     flow_batch = 2 * B  # classifier-free guidance: conditional and null in one batch
-    return {
+    parts = {
         "result": B * T * N * 3 * 4,
-        "flow": flow_batch * (seq * dims["sgtt_width"] * 4 * 16
-                              + dims["sgtt_heads"] * seq * seq * 4 * 2),
+        # one block's activations (attention, MLP, modulation), the solver's copies of x; the
+        # attention scores are not materialised (SDPA's fused kernels, masked too: measured on
+        # torch 2.13 CPU, +20 MB where the score matrix would be 2 GB)
+        "flow": flow_batch * seq * dims["sgtt_width"] * 4 * 16 + B * K * n * dims["latent_dim"] * 4 * 6,
         "decode": K * N * (dims["vae_width"] * 4 * 8 + dims["chunk_size"] * 3 * 4 * 3),
         "write": T * (N * 3 * 8 * 2 + R * 3 * 4 * 4),  # float64 frames, raw frames, GLB targets
     }
+    # measured peaks were up to 5% above the sum (tiny models, 162-10242 vertices, 64-4096 frames)
+    parts["margin"] = 0.25 * sum(parts.values())
+    return parts
 
 
 def describe_cost(parts: dict[str, float]) -> str:
@@ -111,7 +119,7 @@ def check_cost(parts: dict[str, float], limit_gib: float, what: str, flag: str =
     if total > limit_gib * GIB:
         need = math.ceil(total / GIB * 10) / 10
         raise SampleError(f"{what} needs about {_gib(total)} ({describe_cost(parts)}), over the "
-                          f"{limit_gib:g} GiB limit; ask for less or raise the limit ({flag} {need:g})")
+                          f"{limit_gib:g} GiB limit; ask for less or raise the limit ({flag} {need:.1f})")
     return total
 
 

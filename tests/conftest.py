@@ -36,3 +36,12 @@ def pytest_collection_modifyitems(config, items):
     skip = pytest.mark.skip(reason="needs CUDA (marker gpu); torch.cuda.is_available() is False")
     for item in gpu_tests:
         item.add_marker(skip)
+
+
+@pytest.fixture(scope="session")
+def tiny_sampling_bundle(tmp_path_factory) -> Path:
+    """An SGTT bundle (tiny SGTT + tiny VAE in vae/, packaged MiniLM), built once per session
+    (tests/sampling_bundle.py); treat it as read-only, copy it to alter it."""
+    from sampling_bundle import build_sampling_bundle
+
+    return build_sampling_bundle(tmp_path_factory.mktemp("tiny_sampling_bundle"))

@@ -60,9 +60,10 @@ def probe_writable(folder: Path, flag: str, shown: str) -> None:
     os.unlink(tmp)
 
 
-def check_output(flag: str, path: str | os.PathLike, kind: str = "file") -> Path:
+def check_output(flag: str, path: str | os.PathLike, kind: str = "file", probed: set | None = None) -> Path:
     """One output path: ``kind`` "file" (must not be a folder) or "dir" (must not be a file).
-    Its parent chain must reach an existing folder that accepts a new file."""
+    Its parent chain must reach an existing folder that accepts a new file (each folder is
+    probed once per ``probed`` set)."""
     shown = str(path)
     p = Path(os.path.expanduser(str(path)))
     if kind == "file" and (shown.endswith(os.sep) or p.is_dir()):
@@ -73,7 +74,10 @@ def check_output(flag: str, path: str | os.PathLike, kind: str = "file") -> Path
     existing = nearest_existing(start.absolute())
     if not existing.is_dir():
         raise OutputPathError(f"{flag} {shown}: {existing} is a file, not a folder")
-    probe_writable(existing, flag, shown)
+    if probed is None or existing not in probed:
+        probe_writable(existing, flag, shown)
+        if probed is not None:
+            probed.add(existing)
     return p
 
 
@@ -85,8 +89,9 @@ def check_outputs(outputs: Iterable[tuple[str, str | os.PathLike, str]],
     inputs = [(f, _real(p)) for f, p in inputs]
     input_dirs = [(f, _real(p)) for f, p in input_dirs]
     seen: dict[Path, str] = {}
+    probed: set[Path] = set()
     for flag, path, kind in outputs:
-        check_output(flag, path, kind)
+        check_output(flag, path, kind, probed)
         real = _real(path)
         for in_flag, src in inputs:
             if real == src or _same_file(real, src):
