@@ -287,6 +287,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("-q", "--quiet", action="store_true")
     args = p.parse_args(argv)
     try:
+        from amm_lightning.io.output_paths import OutputPathError, check_latent_out
+
+        check_latent_out(args.out, args.bundle, args.shards, args.data_dir)  # before loading anything
+    except (OutputPathError, FileNotFoundError, ValueError) as e:
+        print(f"encode_latents: error: {e}", file=sys.stderr)
+        return 2
+    try:
         manifests = encode_shards(args.bundle, args.shards, args.out, args.data_dir, args.batch_size, args.device,
                                   args.text_encoder, args.max_vertices, args.num_workers, args.shard_samples,
                                   progress=not args.quiet and sys.stderr.isatty(), normalise=args.normalise)

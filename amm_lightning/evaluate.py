@@ -393,6 +393,19 @@ def _write_json(target: str | None, result: dict) -> None:
         path.write_text(json.dumps(result, indent=1, allow_nan=True))
 
 
+def _check_generated_outputs(args, preview_dir: str | None) -> str | None:
+    """--json / --preview: not an input, not inside an input folder, writable; -> refusal or None."""
+    from amm_lightning.io.output_paths import OutputPathError, check_outputs_against
+
+    outputs = [("--json", args.json, "file")] if args.json and args.json != "-" else []
+    try:
+        check_outputs_against(outputs + ([("--preview", preview_dir, "dir")] if preview_dir else []),
+                              "--generated", args.generated)
+    except OutputPathError as e:
+        return str(e)
+    return None
+
+
 def main_generated(args) -> int:
     """amm-eval --generated: generation metrics of npz files (exit 2 on a bad file)."""
     if args.sir_frames is not None and args.sir_frames < 1:
@@ -400,6 +413,9 @@ def main_generated(args) -> int:
     preview_dir = (args.preview or args.write_glb) if args.preview is not None else None
     if args.preview is not None and not preview_dir:
         return _usage_error("--preview needs a folder: --preview OUTDIR (or --write-glb OUTDIR)")
+    refused = _check_generated_outputs(args, preview_dir)
+    if refused:
+        return _usage_error(refused)
     t0 = time.perf_counter()
     try:
         files = generated_files(args.generated)

@@ -8,7 +8,9 @@ holds the output folder for longer than --lock-timeout. An array-job slice
 from __future__ import annotations
 
 import argparse
+import glob as globmod
 import json
+import os
 import sys
 import time
 from typing import Callable, TextIO
@@ -21,6 +23,22 @@ from data_prep.synthetic import synthetic_sources
 
 def _log(line: str) -> None:
     print(f"amm-prep: {line}", file=sys.stderr, flush=True)
+
+
+def _out_refusal(out: str, inputs: list[str], captions: list[str]) -> str | None:
+    """--out must not be an input (file or folder, globs expanded, symlinks resolved), lie
+    inside an input folder (the next run would read its own shards) or be an existing file."""
+    real_out = os.path.realpath(out)
+    for spec in list(inputs) + list(captions):
+        for found in (globmod.glob(spec, recursive=True) if globmod.has_magic(spec) else [spec]):
+            real_in = os.path.realpath(found)
+            if real_out == real_in:
+                return f"--out {out}: is the input {found}; write the shards elsewhere"
+            if os.path.isdir(found) and real_out.startswith(real_in.rstrip(os.sep) + os.sep):
+                return f"--out {out}: lies inside the input folder {found}; write the shards elsewhere"
+    if os.path.exists(out) and not os.path.isdir(out):
+        return f"--out {out}: is a file; give a folder"
+    return None
 
 
 def _ints(text: str) -> tuple[int, ...]:
@@ -139,6 +157,10 @@ def main(argv: list[str] | None = None) -> int:
     if not args.inputs and not args.synthetic:
         print("amm-prep: error: no inputs (give files/folders/globs and/or --synthetic K)",
               file=sys.stderr)
+        return 2
+    refused = _out_refusal(args.out, args.inputs, args.captions)
+    if refused:
+        print(f"amm-prep: error: {refused}", file=sys.stderr)
         return 2
     try:
         options = dict(

@@ -83,9 +83,11 @@ def check_output(flag: str, path: str | os.PathLike, kind: str = "file", probed:
 
 def check_outputs(outputs: Iterable[tuple[str, str | os.PathLike, str]],
                   inputs: Iterable[tuple[str, str | os.PathLike]] = (),
-                  input_dirs: Iterable[tuple[str, str | os.PathLike]] = ()) -> None:
-    """``outputs`` (flag, path, "file"|"dir"); ``inputs`` (flag, file) that no output may be
-    or contain; ``input_dirs`` (flag, folder) that no output may be or lie inside."""
+                  input_dirs: Iterable[tuple[str, str | os.PathLike]] = (),
+                  may_hold_inputs: bool = False) -> None:
+    """``outputs`` (flag, path, "file"|"dir"); ``inputs`` (flag, file) that no output may be;
+    ``input_dirs`` (flag, folder) that no output may be or lie inside; an output folder may
+    hold an input folder only with ``may_hold_inputs`` (the writer names its files apart)."""
     inputs = [(f, _real(p)) for f, p in inputs]
     input_dirs = [(f, _real(p)) for f, p in input_dirs]
     seen: dict[Path, str] = {}
@@ -101,7 +103,7 @@ def check_outputs(outputs: Iterable[tuple[str, str | os.PathLike, str]],
             if _is_within(real, folder) or _same_file(real, folder):
                 raise OutputPathError(f"{flag} {path}: lies inside the input {in_flag} {folder}; "
                                       f"write the results elsewhere")
-            if kind == "dir" and _is_within(folder, real):
+            if kind == "dir" and not may_hold_inputs and _is_within(folder, real):
                 raise OutputPathError(f"{flag} {path}: holds the input {in_flag} {folder}; "
                                       f"write the results elsewhere")
         if real in seen:
@@ -142,3 +144,27 @@ class WrittenFiles:
                 d.rmdir()  # only when empty
             except OSError:
                 pass
+
+
+def check_latent_out(out: str | os.PathLike, bundle: str | os.PathLike, shards: list[str],
+                     data_dir: str | None = None) -> None:
+    """encode_latents --out: a latent root whose OUT/<subset> folders are written. Refused
+    when it is or lies inside the VAE bundle or a shard folder, or when an OUT/<subset> is
+    the raw shard folder itself (writing it would replace the raw manifest and shards)."""
+    from amm_lightning.data.latent_shards import shard_folder
+    from amm_lightning.data.sources import is_remote, resolve_shards
+
+    urls = [u for spec in shards for u in resolve_shards(spec, data_dir)]
+    folders = list(dict.fromkeys(shard_folder(u) for u in urls if not is_remote(u) and not u.startswith("pipe:")))
+    dirs = [("--bundle", bundle)] + [("--shards", f) for f in folders]
+    outputs = [("--out", out, "dir")] + [("--out", Path(out) / (Path(f).name or "latents"), "dir") for f in folders]
+    check_outputs(outputs, (), dirs, may_hold_inputs=True)
+
+
+def check_outputs_against(outputs: list[tuple[str, str | os.PathLike, str]], flag: str,
+                          inputs: Iterable[str | os.PathLike]) -> None:
+    """check_outputs with ``inputs`` given as one flag's files and folders (folders may sit
+    inside an output folder, an output may not sit inside them)."""
+    paths = [Path(p) for p in inputs]
+    check_outputs(outputs, [(flag, p) for p in paths if not p.is_dir()],
+                  [(flag, p) for p in paths if p.is_dir()], may_hold_inputs=True)
