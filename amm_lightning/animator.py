@@ -137,9 +137,24 @@ class Animation:
     def prompt(self, k: int) -> str:
         return self.prompts[k // self.num_samples]
 
-    def paths(self, out) -> list[Path]:
-        """OUT for one result, else OUT_p{i}_s{j}.EXT (prompt i, sample j)."""
-        return output_paths(out, len(self.prompts), self.num_samples)
+    def paths(self, out, derived=()) -> list[Path]:
+        """OUT for one result, else OUT_p{i}_s{j}.EXT (prompt i, sample j). Refused
+        (SampleError) when one of them, or a file ``derived(path)`` names, is the input mesh
+        or one of its glTF resources."""
+        paths = output_paths(out, len(self.prompts), self.num_samples)
+        self._refuse_inputs([q for p in paths for q in [p, *(f(p) for f in derived)]])
+        return paths
+
+    def _refuse_inputs(self, targets: list[Path]) -> None:
+        from amm_lightning.io.mesh_input import gltf_resources
+        from amm_lightning.io.output_paths import OutputPathError, check_outputs
+
+        src = Path(self.mesh.source) if self.mesh.source and Path(self.mesh.source).is_file() else None
+        inputs = [("mesh", src)] + [("mesh", r) for r in gltf_resources(src)] if src else []
+        try:
+            check_outputs([("save", q, "dir" if q.is_dir() else "file") for q in targets], inputs)
+        except OutputPathError as e:
+            raise SampleError(str(e)) from None
 
     def save_glb(self, path, fps: float = 30.0, interpolation: str = "linear") -> list[Path]:
         """Animated GLB(s) with the input's parts, materials and UVs; morph weights at ``fps``."""
@@ -160,9 +175,12 @@ class Animation:
     def save_obj(self, path) -> list[Path]:
         """One OBJ per frame: OUT_0000.obj ... (or FOLDER/frame_0000.obj)."""
         from amm_lightning.io import write_obj_frames
+        from amm_lightning.io.sequence import obj_frame_paths
 
         out: list[Path] = []
-        for k, p in enumerate(self.paths(path)):
+        paths = output_paths(path, len(self.prompts), self.num_samples)
+        self._refuse_inputs([q for p in paths for q in obj_frame_paths(p, self.vertices.shape[1])])
+        for k, p in enumerate(paths):
             out += write_obj_frames(p, self.frames(k), self.faces)
         return out
 
@@ -173,8 +191,10 @@ class Animation:
         size = check_number("preview size", size, MIN_PREVIEW_SIZE, MAX_PREVIEW_SIZE, integer=True)
         check_cost({"preview": preview_bytes(self.vertices.shape[1], size)}, self.memory_limit_gib,
                    f"a {size} px preview of {self.vertices.shape[1]} frames")
+        from amm_lightning.render.preview import contact_sheet_path
+
         out: list[Path] = []
-        for k, p in enumerate(self.paths(path)):
+        for k, p in enumerate(self.paths(path, derived=(contact_sheet_path,))):
             frames = self.frames(k)
             rest = np.broadcast_to(self.mesh.vertices, frames.shape)
             video = render_comparison([("input", rest), (self.prompt(k)[:40], frames)], self.faces, size=size)
@@ -259,19 +279,22 @@ class Animator:
                           f"reads the first {self.text_encoder.max_length} tokens, the rest is ignored",
                           PromptTruncatedWarning, stacklevel=2)
         bar = _StepBar(int(num_steps), callback) if progress else None
+        dbar = _StepBar(len(prompts) * int(num_samples), None, "decoding prompts x samples") if progress else None
+        on_decode = decode_callback if dbar is None else dbar.decoded(decode_callback)
         try:
             out = animate(self.vae, self.sgtt, self.text_encoder, mesh.vertices, mesh.faces, prompts,
                           int(num_frames), latent_stats=self.latent_stats, steps=int(num_steps),
                           guidance=float(guidance), sampler=sampler, seed=int(seed), generator=generator,
                           num_samples=int(num_samples), device=self.device,
-                          callback=bar if bar is not None else callback, decode_callback=decode_callback)
+                          callback=bar if bar is not None else callback, decode_callback=on_decode)
         except NonFiniteError as e:
             raise SampleError(f"{self.name}: {_one_line(e)}") from None
         except ValueError as e:  # animate's own checks (e.g. a holistic VAE's frame limit)
             raise SampleError(f"cannot animate {mesh.source or 'the mesh'}: {_one_line(e)}") from None
         finally:
-            if bar is not None:
-                bar.close()
+            for b in (bar, dbar):
+                if b is not None:
+                    b.close()
         return Animation(out.numpy(), mesh, prompts, int(num_samples), int(seed), self.memory_limit_gib)
 
 
@@ -281,12 +304,19 @@ class _StepBar:
     def __init__(self, total: int, callback: Callable | None = None, desc: str = "ODE steps"):
         from tqdm.auto import tqdm
 
-        self.bar, self.callback = tqdm(total=total, desc=desc, unit="step", leave=False), callback
+        self.bar, self.callback = tqdm(total=total, desc=desc, leave=False), callback
 
     def __call__(self, step: int, steps: int, t: float, x) -> None:
         self.bar.update(1)
         if self.callback is not None:
             self.callback(step, steps, t, x)
+
+    def decoded(self, callback: Callable | None):
+        def on_decode(i: int, total: int) -> None:
+            self.bar.update(1)
+            if callback is not None:
+                callback(i, total)
+        return on_decode
 
     def close(self) -> None:
         self.bar.close()

@@ -85,6 +85,9 @@ def test_saves_and_progress_bar(animator, ball, tmp_path, capsys):
     previews = res.save_preview(tmp_path / "p" / "r.gif", size=32)
     assert len(previews) == 4 and all(p.is_file() for p in previews)  # gif + sheet per sample
     assert len(res.metrics()) == 2
+    assert len(res.save_obj(tmp_path / "objs")) == 2 * 16
+    with pytest.raises(sample.SampleError, match="is the input mesh"):  # the API never overwrites its input
+        animator(ball, "a ball", num_frames=16, num_steps=1).save_npz(ball.with_suffix(".obj"))
     with pytest.raises(sample.SampleError, match="guidance nan"):
         animator(ball, "a ball", guidance=float("nan"))
     with pytest.raises(sample.SampleError, match="over the 0.001 GiB limit"):
