@@ -131,6 +131,14 @@ def _case(root: Path, bundle: Path, name: str):
         "too_many_results": lambda: ([*a("--num-samples", "6000"), "--prompt", "b"], "at most 10000 per run"),
         "memory_limit_nan": lambda: (a("--memory-limit", "nan"), "--memory-limit nan"),
         "memory_limit_0": lambda: (a("--memory-limit", "0"), "--memory-limit 0"),
+    }
+    cases.update(_value_cases(root, bundle, base, out, a))
+    return cases[name]()
+
+
+def _value_cases(root: Path, bundle: Path, base: list, out: Path, a) -> dict:
+    """Bad numbers, devices, meshes and bundles."""
+    return {
         # ---- numbers
         "guidance_nan": lambda: (a("--guidance", "nan"), "--guidance nan: must be a finite number"),
         "guidance_inf": lambda: (a("--guidance", "inf"), "--guidance inf: must be a finite number"),
@@ -172,7 +180,6 @@ def _case(root: Path, bundle: Path, name: str):
         "text_encoder_bad_device": lambda: _bundle_case(root, bundle, base, out, "text_device"),
         "text_encoder_unknown": lambda: _bundle_case(root, bundle, base, out, "text_name"),
     }
-    return cases[name]()
 
 
 def _textured_gltf(root: Path) -> Path:

@@ -134,6 +134,17 @@ def bundle_hash_matches(bundle_dir: str | os.PathLike, recorded: str | None) -> 
     return True
 
 
+def recorded_hash_matches(saved: str | None, current: str | None, folder: str | None) -> bool:
+    """A hash recorded in a checkpoint vs the one of the VAE bundle in use (``folder``): equal,
+    or a pre-v2 record of that same bundle."""
+    if saved == current:
+        return True
+    try:
+        return bool(folder) and Path(folder).is_dir() and bundle_hash_matches(folder, saved)
+    except FileNotFoundError:
+        return False
+
+
 @dataclass
 class LatentSample:
     key: str

@@ -387,22 +387,14 @@ class SGTTLitModule(BaseLitModule):
         check_conditioning(checkpoint.get(CONDITIONING_CHECKPOINT_KEY), self.conditioning, "checkpoint")
 
 
-def _legacy_record(saved: dict, current: dict) -> bool:
-    """A checkpoint from before the v2 bundle hash, of the VAE bundle in use."""
-    from amm_lightning.data.latent_shards import bundle_hash_matches
-
-    folder = current.get("vae_bundle")
-    try:
-        return bool(folder) and Path(folder).is_dir() and bundle_hash_matches(folder, saved.get("vae_bundle_hash"))
-    except FileNotFoundError:
-        return False
-
-
 def check_conditioning(saved: dict | None, current: dict, where: str) -> None:
     """Refuse weights trained with another VAE bundle or text encoder (ConditioningMismatchError)."""
+    from amm_lightning.data.latent_shards import recorded_hash_matches
+
     if not saved:
         return
-    if saved.get("vae_bundle_hash") != current.get("vae_bundle_hash") and not _legacy_record(saved, current):
+    if not recorded_hash_matches(saved.get("vae_bundle_hash"), current.get("vae_bundle_hash"),
+                                 current.get("vae_bundle")):
         raise ConditioningMismatchError(
             f"{where} was trained on VAE bundle {saved.get('vae_bundle')!r} (hash "
             f"{str(saved.get('vae_bundle_hash'))[:12]}...) but model.vae_bundle={current.get('vae_bundle')!r} has hash "
