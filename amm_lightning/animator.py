@@ -299,24 +299,30 @@ class Animator:
 
 
 class _StepBar:
-    """A tqdm bar over ODE steps that also forwards to the user's callback."""
+    """A tqdm bar (opened on its first update) that also forwards to the user's callback."""
 
     def __init__(self, total: int, callback: Callable | None = None, desc: str = "ODE steps"):
-        from tqdm.auto import tqdm
+        self.total, self.desc, self.callback, self.bar = total, desc, callback, None
 
-        self.bar, self.callback = tqdm(total=total, desc=desc, leave=False), callback
+    def _update(self) -> None:
+        if self.bar is None:
+            from tqdm.auto import tqdm
+
+            self.bar = tqdm(total=self.total, desc=self.desc, leave=False)
+        self.bar.update(1)
 
     def __call__(self, step: int, steps: int, t: float, x) -> None:
-        self.bar.update(1)
+        self._update()
         if self.callback is not None:
             self.callback(step, steps, t, x)
 
     def decoded(self, callback: Callable | None):
         def on_decode(i: int, total: int) -> None:
-            self.bar.update(1)
+            self._update()
             if callback is not None:
                 callback(i, total)
         return on_decode
 
     def close(self) -> None:
-        self.bar.close()
+        if self.bar is not None:
+            self.bar.close()

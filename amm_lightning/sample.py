@@ -78,9 +78,16 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(2)
 
 
+class _Help(argparse.ArgumentDefaultsHelpFormatter):
+    def _get_help_string(self, action):  # defaults that say something only (not None / False)
+        if action.default is None or action.default is False:
+            return action.help
+        return super()._get_help_string(action)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog=PROG, description="static mesh + text prompt -> animated mesh (SGTT + DyMeshVAE-Flex)",
-                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                formatter_class=_Help)
     p.add_argument("--bundle", required=True, help="SGTT bundle folder (holds or names its VAE bundle)")
     p.add_argument("--mesh", required=True, help="input mesh: .glb .gltf .obj .ply .off .stl")
     p.add_argument("--prompt", action="append", required=True,
@@ -90,11 +97,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output file (.glb / .npz / .obj) or folder (obj)")
     p.add_argument("--format", choices=FORMATS, default=None,
                    help="output format (default: from --out's suffix)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="noise seed (the same seed gives the same result)")
     p.add_argument("--guidance", type=float, default=3.0,
                    help=f"classifier-free guidance scale (0 to {MAX_GUIDANCE:g})")
     p.add_argument("--steps", type=int, default=64, help=f"ODE steps (paper: 64; at most {MAX_STEPS})")
-    p.add_argument("--sampler", choices=("euler", "midpoint", "heun"), default="euler")
+    p.add_argument("--sampler", choices=("euler", "midpoint", "heun"), default="euler", help="ODE solver")
     p.add_argument("--num-samples", type=int, default=1, help="samples per prompt")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, mps")
     p.add_argument("--fps", type=float, default=30.0, help=f"playback rate of the GLB (data: 30; at most {MAX_FPS:g})")
