@@ -91,7 +91,7 @@ def animate(vae, sgtt, text_encoder, vertices, faces, prompts: str | Sequence[st
             latent_stats: dict, steps: int = 64, guidance: float = 3.0, sampler: str = "euler", seed: int = 0,
             num_samples: int = 1, device: Any = "cpu", anchor_first_frame: bool = True,
             generator: torch.Generator | None = None, callback: Callable | None = None,
-            decode_callback: Callable | None = None) -> torch.Tensor:
+            decode_callback: Callable | None = None, check_finite: bool = False) -> torch.Tensor:
     """Animate one mesh with each prompt ``num_samples`` times.
 
     vertices (N, 3), faces (M, 3): arrays or tensors in the mesh's own coordinates (welded).
@@ -99,8 +99,9 @@ def animate(vae, sgtt, text_encoder, vertices, faces, prompts: str | Sequence[st
     (all samples of prompt 0 first), in the input's coordinates. Deterministic for a seed
     (or for a CPU ``generator``, which replaces the seed). ``callback(step, steps, t, x)``
     after each ODE step (x: the latents, normalised); ``decode_callback(i, total)`` after
-    each decoded sample. NonFiniteError when the networks produce NaN/Inf (checked after
-    the shape encoding, after the first ODE step, and after each decode)."""
+    each decoded sample. ``check_finite``: NonFiniteError when the networks produce NaN/Inf
+    (checked after the shape encoding, after the first ODE step, and after each decode; off
+    for the training runs' periodic sampling, whose metrics then show NaN)."""
     if isinstance(prompts, str):
         prompts = [prompts]
     prompts = list(prompts)
@@ -125,7 +126,7 @@ def animate(vae, sgtt, text_encoder, vertices, faces, prompts: str | Sequence[st
         if m.shape[-1:] != (D,) or sd.shape[-1:] != (D,):
             raise ValueError(f"latent_stats[{name!r}] has {m.shape[-1] if m.ndim else 1} mean / "
                              f"{sd.shape[-1] if sd.ndim else 1} std channels, the VAE's latents have {D}")
-    if not torch.isfinite(shape.v0_latent).all():
+    if check_finite and not torch.isfinite(shape.v0_latent).all():
         raise NonFiniteError("the VAE's shape encoding is NaN/Inf (non-finite VAE weights?)")
     m_v, s_v = stats["vertex"]
     shape_lat = ((shape.v0_latent.float() - m_v) / s_v).expand(P * S, n, D)
@@ -143,7 +144,7 @@ def animate(vae, sgtt, text_encoder, vertices, faces, prompts: str | Sequence[st
                                scale=guidance, shape_latent=shape_lat, token_mask=token_mask, chunk_mask=chunk_mask)
 
     def on_step(i: int, t: float, x: torch.Tensor) -> None:
-        if i == 0 and not torch.isfinite(x).all():  # once: a broken network fails in one step
+        if check_finite and i == 0 and not torch.isfinite(x).all():  # once: a broken network fails in one step
             raise NonFiniteError(f"the SGTT's output is NaN/Inf after the first ODE step "
                                  f"(guidance {guidance}; non-finite SGTT weights?)")
         if callback is not None:
@@ -159,7 +160,7 @@ def animate(vae, sgtt, text_encoder, vertices, faces, prompts: str | Sequence[st
     for i in range(P * S):  # one decode at a time bounds memory on large meshes
         with torch.autocast(device_type=device.type, enabled=False):
             traj = vae.decode(shape, z[i:i + 1], num_frames)[0].float()  # (T, N, 3)
-        if not torch.isfinite(traj).all():
+        if check_finite and not torch.isfinite(traj).all():
             raise NonFiniteError(f"the VAE decoded NaN/Inf for sample {i} (non-finite VAE weights?)")
         if anchor_first_frame:
             traj = traj - traj[:1]

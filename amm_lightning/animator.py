@@ -286,7 +286,8 @@ class Animator:
                           int(num_frames), latent_stats=self.latent_stats, steps=int(num_steps),
                           guidance=float(guidance), sampler=sampler, seed=int(seed), generator=generator,
                           num_samples=int(num_samples), device=self.device,
-                          callback=bar if bar is not None else callback, decode_callback=on_decode)
+                          callback=bar if bar is not None else callback, decode_callback=on_decode,
+                          check_finite=True)
         except NonFiniteError as e:
             raise SampleError(f"{self.name}: {_one_line(e)}") from None
         except ValueError as e:  # animate's own checks (e.g. a holistic VAE's frame limit)
