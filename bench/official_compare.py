@@ -85,13 +85,15 @@ def worker(model: str, case: str, steps: int, threads: int, official_repo: str |
 
     if model == "ours":
         from amm_lightning.models.dymesh_vae import DyMeshVAEFlex
+        from amm_lightning.modules.losses import gaussian_kl
 
         net = DyMeshVAEFlex("paper")
         plan = net.plta_plan(vm, batch["edge_index"])  # what a loader worker hands over
 
         def step_loss():
             out = net(verts, vm, batch["edge_index"], normals=batch["normals"], plan=plan)
-            return l2_loss(out.vertices_rec) + 1e-6 * net.kl_loss(out).mean()
+            kl = gaussian_kl(out.mu, out.logvar, out.token_mask, out.chunk_mask)
+            return l2_loss(out.vertices_rec) + 1e-6 * kl.mean()
         desc = f"PLTA {plan.mode}"
     else:
         if official_repo is None:
