@@ -236,7 +236,9 @@ class Animator:
         return {"vae_width": getattr(vae, "width", 512), "tokens": tokens,
                 "chunk_size": getattr(vae, "L_C", 24), "sgtt_width": getattr(sgtt, "width", 512),
                 "sgtt_heads": getattr(sgtt, "heads", 8), "latent_dim": getattr(sgtt, "latent_dim", 32),
-                "text_len": getattr(self.text_encoder, "max_length", 77)}
+                "text_len": getattr(self.text_encoder, "max_length", 77),
+                "attn_elems": min(getattr(getattr(vae, "cfg", None), "attn_max_elems", 1 << 26),
+                                  float(num_vertices) ** 2)}
 
     def estimate(self, mesh, num_frames: int, num_outputs: int) -> dict[str, float]:
         """Bytes per part that animating ``mesh`` would take (see sampling.animation_bytes)."""

@@ -89,7 +89,7 @@ def preview_bytes(num_frames: int, size: int, panels: int = 2) -> float:
 def animation_bytes(num_vertices: int, raw_vertices: int, num_frames: int, num_outputs: int,
                     dims: dict) -> dict[str, float]:
     """Peak working memory of animating (bytes per part), from the networks' sizes ``dims``
-    (vae_width, tokens, latent_dim, chunk_size, sgtt_width, sgtt_heads, text_len). Upper
+    (vae_width, tokens, latent_dim, chunk_size, sgtt_width, sgtt_heads, text_len, attn_elems). Upper
     bounds plus a margin (measured peaks: see below)."""
     N, R, T, B = float(num_vertices), float(raw_vertices), float(num_frames), float(num_outputs)
     K = math.ceil(T / 16)
@@ -103,6 +103,8 @@ def animation_bytes(num_vertices: int, raw_vertices: int, num_frames: int, num_o
         # torch 2.13 CPU, +20 MB where the score matrix would be 2 GB)
         "flow": flow_batch * seq * dims["sgtt_width"] * 4 * 16 + B * K * n * dims["latent_dim"] * 4 * 6,
         "decode": K * N * (dims["vae_width"] * 4 * 8 + dims["chunk_size"] * 3 * 4 * 3),
+        # shape encoding: per-vertex features plus one attention score block (the VAE bounds it)
+        "encode": N * dims["vae_width"] * 4 * 8 + dims.get("attn_elems", 0) * 4,
         "write": T * (N * 3 * 8 * 2 + R * 3 * 4 * 4),  # float64 frames, raw frames, GLB targets
     }
     # measured peaks were up to 5% above the sum (tiny models, 162-10242 vertices, 64-4096 frames)

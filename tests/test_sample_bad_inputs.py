@@ -236,6 +236,8 @@ def test_corpus_has_at_least_40_cases():
 
 @pytest.mark.parametrize("name", CASES)
 def test_bad_sampling_input(name, tmp_path, capsys, tiny_sampling_bundle):
+    if "proc" in name and not Path("/proc/self").is_dir():
+        pytest.skip("needs Linux /proc (a folder no file can be created in)")
     root = tmp_path / "case"
     root.mkdir()
     argv, needle = _case(root, tiny_sampling_bundle, name)
