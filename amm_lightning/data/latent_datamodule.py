@@ -27,7 +27,7 @@ import torch
 
 from amm_lightning.data.datamodule import MeshDataModule
 from amm_lightning.data.latent_shards import (MANIFEST_NAME, LatentSample, LatentShardError, _is_subset_name,
-                                              bundle_hash, check_latent_shards, decode_latent_sample,
+                                              bundle_hash, check_latent_shards, decode_latent_sample, legacy_bundle_hash,
                                               encode_command, read_latent_manifest)
 from amm_lightning.data.pipeline import MeshStream, SkipCounter, StreamSpec
 from amm_lightning.data.sources import _join
@@ -162,7 +162,9 @@ class SGTTDataModule(MeshDataModule):
         urls: list[str] = []
         for key in list(self._urls):
             urls.extend(self._urls[key])
-        self.manifests = check_latent_shards(urls, self.vae_hash, self.text_encoder_id, self.vae_bundle)
+        accepted = None if self.vae_bundle is None else (self.vae_hash, legacy_bundle_hash(self.vae_bundle))
+        self.manifests = check_latent_shards(urls, accepted, self.text_encoder_id,  # accepted: pre-v2 latents too
+                                             self.vae_bundle)
 
     def _resolve(self, spec) -> list[str]:
         """Latent specs: a folder named by its subset name must hold a latent manifest
