@@ -11,6 +11,10 @@ REAL_DATA ?= ../shared/data/real
 DEMO_DATA ?= data/demo
 DEMO_STEPS ?= 800
 DEMO_CLIPS ?= 120
+# the VAE trains on more shapes than the procedural seven: the procedural motions on the first
+# frame of each real animated file (never on static/, whose meshes the ladder keeps unseen)
+DEMO_MESHES ?= $(wildcard $(REAL_DATA)/*.glb $(REAL_DATA)/*.gltf $(REAL_DATA)/*/*.gltf)
+DEMO_MESH_CLIPS ?= 12
 
 .PHONY: venv test demo demo-data clean-demo
 
@@ -30,6 +34,7 @@ test: venv
 $(DEMO_DATA)/.done: | venv
 	$(call say,1/6,"prepare the bundled data -> $(DEMO_DATA)")
 	$(BIN)/python -m data_prep $(wildcard $(REAL_DATA)) --synthetic $(DEMO_CLIPS) --synthetic-seed 0 \
+	  $(if $(DEMO_MESHES),--synthetic-meshes $(DEMO_MESHES) --synthetic-mesh-clips $(DEMO_MESH_CLIPS)) \
 	  --windows 16 32 --subsets 4096 -j 2 --out $(DEMO_DATA)
 	touch $@
 
@@ -56,7 +61,7 @@ say = @printf '\n\033[1m[demo %s] %s\033[0m\n' $(1) $(2)
 
 $(VAE_BUNDLE)/.done: $(DEMO_DATA)/.done
 	$(call say,2/6,"train the tiny VAE ($(DEMO_STEPS) steps) and export $(VAE_BUNDLE)")
-	$(BIN)/python -m amm_lightning.train +experiment=vae_tiny trainer.max_steps=$(DEMO_STEPS) export=true export_overwrite=true \
+	$(BIN)/python -m amm_lightning.train +experiment=vae_demo trainer.max_steps=$(DEMO_STEPS) export=true export_overwrite=true \
 	  data.data_dir=$(DEMO_DATA) $(call bundle_args,$(VAE_BUNDLE)) $(VAE_ARGS)
 	touch $@
 

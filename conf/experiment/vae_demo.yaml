@@ -1,0 +1,22 @@
+# @package _global_
+# The VAE that `make demo` trains (issue 17, bench/vae_recipe_bench.py): vae_tiny plus what
+# learned best on meshes it never saw within the demo's CPU budget. Each line is one override
+# away from the paper's recipe (vae_tiny keeps it):
+#   data=demo_mix ............ 16- and 32-frame windows in one stage (later chunks are trained too)
+#   data.motion_augment ...... a random rigid motion on half the clips (data/augment.py)
+#   model.net.traj_bands ..... 4 Fourier bands for the chunk trajectories (paper: 10; the high
+#                              bands are hash-like for small motions and slow a tiny model down)
+#   model.optimizer.lr ....... 2e-3
+defaults:
+  - vae_tiny
+  - override /data: demo_mix
+  - _self_
+
+task_name: vae_demo
+data:
+  motion_augment: 0.5
+model:
+  net:
+    traj_bands: 4
+  optimizer:
+    lr: 2.0e-3
