@@ -16,8 +16,9 @@ reconstruction above it tears or crumples the mesh). ``--out`` writes one contac
 (mesh, motion, frames): ground truth | reconstruction, 8 evenly spaced frames.
 
 The motions are written in the rest pose's own frame (y up, as glTF), with the mesh scaled
-so its widest axis spans 1; sway/bend/twist/wave are data_prep.synthetic's procedural
-motions (one cycle per clip), the rest are defined here.
+so its widest axis spans 1, and run at one speed: a cycle spans 32 frames (about 1 s at
+30 fps) whatever the clip length; sway/bend/twist/wave are data_prep.synthetic's procedural
+motions, the rest are defined here.
 """
 
 from __future__ import annotations
@@ -109,13 +110,19 @@ MOTIONS: dict[str, MotionFn] = {
 }
 RIGID = frozenset(k for k in MOTIONS if k.startswith(("translate", "rotate", "spin")) or k in ("hop", "sway"))
 DEFAULT_FRAMES = (16, 32, 64)
+CYCLE_FRAMES = 32  # one cycle of every motion: about 1 s at 30 fps
 
 
 def motion_clip(name: str, rest: np.ndarray, frames: int) -> np.ndarray:
-    """Ground-truth clip (T, N, 3) float64 of motion ``name`` on a rest pose (N, 3)."""
+    """Ground-truth clip (T, N, 3) float64 of motion ``name`` on a rest pose (N, 3).
+
+    Every motion runs at one speed whatever the clip length: its cycle (a half turn, two
+    hops, one swing) spans CYCLE_FRAMES frames, so a 16-frame clip shows half of it and a
+    64-frame one two cycles. (Stretching one cycle over any length would make the 16-frame
+    rungs twice as fast as anything in the training data, and the 64-frame ones half as fast.)"""
     if name not in MOTIONS:
         raise ValueError(f"unknown motion {name!r}; choose from {', '.join(MOTIONS)}")
-    u = np.linspace(0.0, 1.0, int(frames))
+    u = np.arange(int(frames)) / (CYCLE_FRAMES - 1)
     rest = np.asarray(rest, np.float64)
     clip = MOTIONS[name](rest, u)
     # frame 0 is the given mesh (synthetic's wave starts displaced): the displacement is relative to it

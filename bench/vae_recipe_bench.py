@@ -80,6 +80,23 @@ def format_table(results: list[dict], motions=("translate_x", "hop", "spin_y", "
     return "\n".join(lines)
 
 
+def report(out: Path, only: list[str] | None) -> int:
+    """The table of finished rows (their eval.json + ladder.json), in --only order or by name."""
+    names = only or sorted(p.name for p in out.iterdir() if (p / "ladder.json").is_file())
+    results = []
+    for name in names:
+        d = out / name
+        if not ((d / "eval.json").is_file() and (d / "ladder.json").is_file()):
+            print(f"vae_recipe_bench: {d}: not finished, left out", file=sys.stderr)
+            continue
+        ev = json.loads((d / "eval.json").read_text())["metrics"]
+        results.append({"row": name, "test_ave": ev["ave"], "test_static": ev["static_ave"],
+                        "test_rho2": ev["rho_abn_2"], "train_seconds": 0.0,
+                        "ladder": json.loads((d / "ladder.json").read_text())["summary"]})
+    print(format_table(results))
+    return 0 if results else 1
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -97,8 +114,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=42)
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--retrain", action="store_true", help="train again even where a bundle exists")
+    p.add_argument("--report", action="store_true",
+                   help="no runs: the table of the rows already under --out (all, or --only)")
     p.add_argument("extra", nargs="*", help="more Hydra overrides for every row (after --)")
     args = p.parse_args(argv)
+    if args.report:
+        return report(args.out, args.only)
     rows = dict(ROWS)
     for spec in args.rows:
         name, _, ov = spec.partition("=")

@@ -43,8 +43,13 @@ def test_motion_starts_at_rest_and_moves(alien, motion):
 
 
 def test_spin_is_a_half_turn_about_y(alien):
+    """One speed for every length: a half turn over the 32-frame cycle, a quarter in 16 frames."""
     _, v, _ = alien
-    clip = ladder.motion_clip("spin_y", v, 16)
+    quarter = ladder.motion_clip("spin_y", v, 16)[-1] - v.mean(0)
+    a, rel = 15 / 31 * np.pi, v - v.mean(0)  # frame 15 of the 32-frame cycle
+    np.testing.assert_allclose(quarter[:, 0], np.cos(a) * rel[:, 0] + np.sin(a) * rel[:, 2], atol=1e-9)
+    np.testing.assert_allclose(ladder.motion_clip("spin_y", v, 64)[:32], ladder.motion_clip("spin_y", v, 32))
+    clip = ladder.motion_clip("spin_y", v, 32)
     c = v.mean(0)
     last = clip[-1] - c
     np.testing.assert_allclose(last[:, 0], -(v - c)[:, 0], atol=1e-9)
