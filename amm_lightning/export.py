@@ -125,7 +125,8 @@ def export_bundle(ckpt_path: str | Path, out_dir: str | Path, config_path: str |
     if name == "SGTT":  # GEN-MODULE: record (and copy in) the VAE bundle the SGTT was trained on
         from amm_lightning.modules.sgtt_module import complete_sgtt_bundle
 
-        complete_sgtt_bundle(out, checkpoint.get("sgtt_conditioning"))
+        complete_sgtt_bundle(out, checkpoint.get("sgtt_conditioning"),
+                             latent_stats=checkpoint.get("sgtt_latent_stats"))  # its own statistics
     load_bundle(out)  # what we wrote must load under the user-side rules
     return out
 

@@ -213,7 +213,8 @@ def load_sampling_bundle(bundle_dir: str | Path, vae_bundle: str | None = None, 
         if int(encoder.dim) != int(getattr(sgtt, "text_dim", encoder.dim)):
             raise SampleError(f"{bundle}: SGTT text_dim {sgtt.text_dim} != text encoder "
                               f"{encoder.name!r} dim {encoder.dim}")
-    return {"sgtt": sgtt, "vae": vae, "text_encoder": encoder, "config": config, "vae_dir": vae_dir}
+    return {"sgtt": sgtt, "vae": vae, "text_encoder": encoder, "config": config, "vae_dir": vae_dir,
+            "latent_stats": loaded.latent_stats}  # the SGTT's own (or for old bundles the VAE's)
 
 
 # ----------------------------------------------------------------------------- timing
@@ -313,7 +314,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     t = time.perf_counter()
     try:
         out = animate(loaded["vae"].net, loaded["sgtt"], encoder, mesh.vertices, mesh.faces,
-                      prompts, num_frames, latent_stats=loaded["vae"].latent_stats, steps=args.steps,
+                      prompts, num_frames, latent_stats=loaded["latent_stats"], steps=args.steps,
                       guidance=args.guidance, sampler=args.sampler, seed=args.seed,
                       num_samples=args.num_samples, device=device)
     except ValueError as e:  # animate's own argument checks (e.g. a holistic VAE's frame limit)

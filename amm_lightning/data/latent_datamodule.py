@@ -162,6 +162,25 @@ class SGTTDataModule(MeshDataModule):
             urls.extend(self._urls[key])
         self.manifests = check_latent_shards(urls, self.vae_hash, self.text_encoder_id)
 
+    def latent_stats_batches(self, max_batches: int | None = None) -> Iterator[dict]:
+        """One read (no shuffling, this rank's share) of every stage's training subset, for
+        the SGTT's own latent statistics; at most ``max_batches`` in all, split evenly over
+        the stages so every chunk count of the curriculum counts."""
+        seen: set = set()
+        stages = [st for st in self.stages if repr(st.train) not in seen and not seen.add(repr(st.train))]
+        per_stage = None if max_batches is None else max(1, int(max_batches) // max(1, len(stages)))
+        r, w = self._rank_world()
+        for st in stages:
+            spec = StreamSpec(urls=self._resolve(st.train), frames=st.frames, vertex_buckets=self.vertex_buckets,
+                              batch_size=st.batch_size, max_tokens=st.max_tokens, train=False, seed=self.seed,
+                              rank=r, world_size=w, min_frames=self.min_frames, max_vertices=self.max_vertices,
+                              compute_normals=self.compute_normals, stage_name=st.name, normalise=self.normalise)
+            stream = MeshStream(spec) if self.source == "raw" else self._latent_stream(spec)
+            for i, batch in enumerate(stream):
+                if per_stage is not None and i >= per_stage:
+                    break
+                yield batch
+
     def _latent_stream(self, spec: StreamSpec) -> LatentStream:
         return LatentStream(replace(spec, vertex_buckets=self.token_buckets))
 

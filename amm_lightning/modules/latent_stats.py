@@ -125,3 +125,57 @@ def read_latent_stats(path: str | Path) -> dict[str, dict]:
     """Read the JSON written by write_latent_stats -> {name: {count, mean, std}}."""
     return json.loads(Path(path).read_text())
 
+
+
+# ----------------------------------------------------------- the generator's own statistics
+
+SGTT_STATS_NAMES = ("vertex", "traj", "traj_mu")
+
+
+class SGTTStatsAccumulator:
+    """Statistics of what the SGTT models, over its own training latents in its own
+    coordinates: "vertex" (V0^n), "traj_mu" (posterior means) and "traj" (posterior samples
+    Z = mu + sigma eps, exactly: mean(mu), var(mu) + mean(sigma^2); no sampling noise)."""
+
+    def __init__(self):
+        self.stats: dict[str, RunningStats] = {}
+
+    def update(self, lat: dict) -> "SGTTStatsAccumulator":
+        """lat: shape_latent (B, n, D), mu / logvar (B, C, n, D), token_mask, chunk_mask."""
+        tm, cm = lat["token_mask"].bool(), lat["chunk_mask"].bool()
+        real = cm[:, :, None] & tm[:, None, :]
+        parts = {"vertex": lat["shape_latent"][tm], "traj_mu": lat["mu"][real],
+                 "sigma2": lat["logvar"][real].double().exp()}
+        for name, x in parts.items():
+            if name not in self.stats:
+                self.stats[name] = RunningStats.empty(x.shape[-1], x.device)
+            self.stats[name].update(x)
+        return self
+
+    def result(self, merge_ranks: bool = True) -> dict[str, RunningStats]:
+        """{"vertex", "traj", "traj_mu"}; merged over DDP ranks (call on every rank)."""
+        if not self.stats:
+            raise ValueError("no latents seen: cannot compute the SGTT's latent statistics")
+        stats = {k: (all_gather_merge(v) if merge_ranks else v) for k, v in self.stats.items()}
+        mu, s2 = stats["traj_mu"], stats["sigma2"]
+        traj = RunningStats(mu.count.clone(), mu.mean.clone(), mu.m2 + s2.mean * s2.count)
+        return {"vertex": stats["vertex"], "traj": traj, "traj_mu": mu}
+
+
+def stats_to_plain(stats: dict[str, RunningStats]) -> dict[str, dict]:
+    """{name: {count, mean, std}} with float lists (checkpoint- and JSON-safe)."""
+    return {name: s.to_dict() for name, s in stats.items()}
+
+
+def plain_to_tensors(plain: dict) -> dict[str, dict[str, torch.Tensor]]:
+    """{name: {mean, std}} lists -> float32 tensors, checked (positive, finite std)."""
+    out = {}
+    for name, entry in plain.items():
+        if not (isinstance(entry, dict) and "mean" in entry and "std" in entry):
+            continue
+        mean = torch.tensor(entry["mean"], dtype=torch.float32)
+        std = torch.tensor(entry["std"], dtype=torch.float32)
+        if not (torch.isfinite(std).all() and (std > 0).all() and torch.isfinite(mean).all()):
+            raise ValueError(f"latent statistics {name!r}: non-finite mean or non-positive std")
+        out[name] = {"mean": mean, "std": std}
+    return out

@@ -8,8 +8,10 @@ Per training step (flow convention of amm_lightning/flow: Z_t = (1 - t) Z + t ep
     Z         = mu + sigma * eps_z  (latent_sample="posterior", default: the VAE's latent
               statistics are those of posterior samples, and sampling must produce what the
               decoder saw in training) or mu ("mean")
-    normalise Z with the bundle's statistics of what is modelled ("traj" for posterior samples,
-              "traj_mu" for means), V0^n with its "vertex" statistics
+    normalise Z with the SGTT's own statistics of what is modelled ("traj" for posterior
+              samples, "traj_mu" for means), V0^n with its "vertex" statistics: computed
+              once at fit start over its own training latents, in its own (rest-pose)
+              coordinates, saved in checkpoints and bundles (fit_latent_stats)
     t         ~ logit-tan (timestep_schedule), eps ~ N(0, I)
     text      frozen encoder states (cached in the shards or computed here), replaced by the
               null condition with probability cfg_dropout (0.1)
@@ -29,13 +31,14 @@ data latents (``val/sample_amd``, ``val/sample_amd_ref``).
 from __future__ import annotations
 
 import functools
+import json
 import shutil
 import zlib
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Iterable, Sequence
 
 import torch
-from lightning.pytorch.utilities import rank_zero_info
+from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
 from torch import nn
 
 from amm_lightning.encode_latents import FrozenVAE, encode_mesh_batch, load_frozen_vae
@@ -44,6 +47,7 @@ from amm_lightning.flow import (cfg_dropout, flow_loss, interpolate, latent_mask
 from amm_lightning.modules.base import HPARAMS_IGNORE, BaseLitModule
 
 CONDITIONING_CHECKPOINT_KEY = "sgtt_conditioning"
+STATS_CHECKPOINT_KEY = "sgtt_latent_stats"
 DEFAULT_VAL_TIMESTEPS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 
 
@@ -103,6 +107,8 @@ class SGTTLitModule(BaseLitModule):
         preview_size: the first animated sample (rank 0) is also logged as a video + contact
             sheet, VAE decoding of its data latents | generation, to TensorBoard / wandb
             (modules/previews.py), at this many pixels per panel; null or 0: no preview.
+        stats_max_batches: bound on the training batches the latent statistics are computed
+            over at fit start (all training latents when fewer; split over the stages).
     """
 
     def __init__(
@@ -123,6 +129,7 @@ class SGTTLitModule(BaseLitModule):
         sample_guidance: float = 3.0,
         sample_sampler: str = "euler",
         preview_size: int | None = 128,
+        stats_max_batches: int | None = 256,
         ema_decay: float | None = 0.999,
         ema_start_step: int = 0,
         ema_eval: bool = True,
@@ -153,6 +160,9 @@ class SGTTLitModule(BaseLitModule):
         self._frozen: dict[str, Any] | None = None
         self._val_count = 0
         self._samples_left = 0
+        self.stats_max_batches = None if stats_max_batches is None else int(stats_max_batches)
+        self._own_stats: dict | None = None  # plain {name: {count, mean, std}} (fit_latent_stats)
+        self._warned_stats = False
 
     # ------------------------------------------------------------ frozen parts
     def _load_frozen(self) -> dict[str, Any]:
@@ -197,10 +207,49 @@ class SGTTLitModule(BaseLitModule):
     @property
     def latent_stats(self) -> dict[str, dict[str, torch.Tensor]]:
         """{"vertex", "traj"} statistics as animate() takes them; "traj" is the statistics of
-        what this module models (posterior samples, or the means with latent_sample="mean")."""
-        stats = self.vae.latent_stats
-        key = "traj_mu" if self.latent_sample == "mean" and "traj_mu" in stats else "traj"
-        return {"vertex": stats["vertex"], "traj": stats[key]}
+        what this module models (posterior samples, or the means with latent_sample="mean").
+        The module's own (fit_latent_stats); before those exist, the VAE bundle's, with a warning."""
+        if self._own_stats is not None:
+            return select_modelled(self._own_tensors, self.latent_sample)
+        if not self._warned_stats:
+            self._warned_stats = True
+            rank_zero_warn("SGTT latent statistics not computed yet (fit_latent_stats runs at fit start): "
+                           "using the VAE bundle's, which describe its own validation data")
+        return select_modelled(self.vae.latent_stats, self.latent_sample)
+
+    def set_latent_stats(self, plain: dict) -> None:
+        """Install statistics {name: {count, mean, std}} (from fit_latent_stats or a checkpoint)."""
+        from amm_lightning.modules.latent_stats import plain_to_tensors
+
+        tensors = plain_to_tensors(plain)
+        missing = {"vertex", "traj"} - set(tensors)
+        if missing:
+            raise ValueError(f"SGTT latent statistics lack {sorted(missing)}")
+        self._own_stats, self._own_tensors = dict(plain), tensors
+
+    @torch.no_grad()
+    def fit_latent_stats(self, batches: Iterable[dict], max_batches: int | None = None) -> dict:
+        """Statistics of this module's training latents (latent or mesh batches, encoded as in
+        training), merged over DDP ranks; installed and returned as plain lists."""
+        from amm_lightning.modules.latent_stats import SGTTStatsAccumulator, stats_to_plain
+
+        acc = SGTTStatsAccumulator()
+        for i, batch in enumerate(batches):
+            if max_batches is not None and i >= max_batches:
+                break
+            if "mu" in batch:
+                lat = {k: batch[k].to(self.device) for k in ("shape_latent", "mu", "logvar", "token_mask",
+                                                              "chunk_mask")}
+            else:
+                lat = encode_mesh_batch(self.vae.net, self.to_device(batch))
+            acc.update(lat)
+        plain = stats_to_plain(acc.result())
+        self.set_latent_stats(plain)
+        rank_zero_info(f"[sgtt] latent statistics over {plain['traj']['count']} training latent rows: "
+                       f"traj std {sum(plain['traj']['std']) / len(plain['traj']['std']):.3f}, "
+                       f"vertex std {sum(plain['vertex']['std']) / len(plain['vertex']['std']):.3f}")
+        return plain
+
 
     def _stats(self, name: str) -> tuple[torch.Tensor, torch.Tensor]:
         s = self.latent_stats[name]
@@ -369,6 +418,8 @@ class SGTTLitModule(BaseLitModule):
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         super().on_save_checkpoint(checkpoint)
         checkpoint[CONDITIONING_CHECKPOINT_KEY] = dict(self.conditioning)
+        if self._own_stats is not None:
+            checkpoint[STATS_CHECKPOINT_KEY] = dict(self._own_stats)
 
     def on_fit_start(self) -> None:
         super().on_fit_start()
@@ -381,10 +432,35 @@ class SGTTLitModule(BaseLitModule):
                 raise ConditioningMismatchError(
                     f"latent shards {m.get('subset')!r} cache text states of encoder {cached.get('name')!r}, "
                     f"the model uses {ours.get('name')!r} with other weights; re-encode the latents")
+            if m.get("normalise", "rest") != "rest":
+                raise ConditioningMismatchError(
+                    f"latent shards {m.get('subset')!r} were encoded in {m.get('normalise')!r} coordinates; "
+                    "sampling normalises by the rest pose: re-encode with encode_latents --normalise rest")
+        if getattr(dm, "normalise", "rest") != "rest":
+            raise ConditioningMismatchError(
+                f"data.normalise={dm.normalise!r}: the SGTT must train in the rest-pose coordinates sampling "
+                "uses (data.normalise=rest, the SGTTDataModule default)")
+        # a resumed run keeps the statistics of its checkpoint (restored before this hook)
+        if self._own_stats is None and hasattr(dm, "latent_stats_batches"):
+            self.fit_latent_stats(dm.latent_stats_batches(self.stats_max_batches))
+
+    def on_train_start(self) -> None:
+        super().on_train_start()
+        loader = getattr(self.trainer, "train_dataloader", None)
+        if self._own_stats is None and loader is not None:  # no datamodule: the loader Lightning set up
+            self.fit_latent_stats(loader, self.stats_max_batches)
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         super().on_load_checkpoint(checkpoint)
         check_conditioning(checkpoint.get(CONDITIONING_CHECKPOINT_KEY), self.conditioning, "checkpoint")
+        if checkpoint.get(STATS_CHECKPOINT_KEY):
+            self.set_latent_stats(checkpoint[STATS_CHECKPOINT_KEY])
+
+
+def select_modelled(stats: dict, latent_sample: str | None) -> dict:
+    """{"vertex", "traj"} for animate(): "traj" = the statistics of what the SGTT models."""
+    key = "traj_mu" if latent_sample == "mean" and "traj_mu" in stats else "traj"
+    return {"vertex": stats["vertex"], "traj": stats[key]}
 
 
 def check_conditioning(saved: dict | None, current: dict, where: str) -> None:
@@ -410,12 +486,16 @@ def check_conditioning(saved: dict | None, current: dict, where: str) -> None:
 # Loading checks the VAE folder's hash against the recorded one.
 
 SGTT_VAE_FOLDER = "vae"
+SGTT_STATS_NAME = "latent_stats.json"  # the SGTT's own statistics (older bundles: none)
 _VAE_FILES = ("model.safetensors", "config.json", "latent_stats.json", "latent_stats.safetensors")
 
 
-def complete_sgtt_bundle(bundle_dir: str | Path, conditioning: dict | None, copy_vae: bool = True) -> Path:
+def complete_sgtt_bundle(bundle_dir: str | Path, conditioning: dict | None, copy_vae: bool = True,
+                         latent_stats: dict | None = None) -> Path:
     """Add the VAE reference and text encoder id to an exported SGTT bundle (export.py calls
-    this). ``copy_vae``: copy the VAE bundle into ``<bundle>/vae`` so the bundle is whole."""
+    this). ``copy_vae``: copy the VAE bundle into ``<bundle>/vae`` so the bundle is whole.
+    ``latent_stats``: the SGTT's own statistics (checkpoint[STATS_CHECKPOINT_KEY]), written
+    as the bundle's latent_stats.json: the ones sampling uses."""
     from amm_lightning.bundle import BundleError, read_bundle_config, write_bundle_config
     from amm_lightning.data.latent_shards import bundle_hash
 
@@ -428,6 +508,15 @@ def complete_sgtt_bundle(bundle_dir: str | Path, conditioning: dict | None, copy
                           "export needs it to make a usable bundle")
     if bundle_hash(src) != conditioning["vae_bundle_hash"]:
         raise BundleError(f"{out}: VAE bundle {src} changed since the SGTT was trained on it (hash differs)")
+    if latent_stats:
+        from amm_lightning.modules.latent_stats import plain_to_tensors
+
+        plain_to_tensors(latent_stats)  # refuse broken statistics before writing them
+        doc = {**latent_stats, "meta": {"source": "sgtt", "latent_sample": conditioning.get("latent_sample"),
+                                        "coordinates": "rest"}}
+        tmp = out / f".{SGTT_STATS_NAME}.tmp"
+        tmp.write_text(json.dumps(doc, indent=1))
+        tmp.replace(out / SGTT_STATS_NAME)
     if copy_vae:
         dst = out / SGTT_VAE_FOLDER
         dst.mkdir(parents=True, exist_ok=True)
@@ -455,13 +544,42 @@ class SGTTBundle:
 
     def __init__(self, path: Path, sgtt: nn.Module, vae: FrozenVAE, text_id: dict | None, config: dict):
         self.path, self.sgtt, self.vae, self.text_id, self.config = path, sgtt, vae, text_id, config
+        self._stats: dict | None = None
+
+    @property
+    def own_latent_stats(self) -> dict | None:
+        """The SGTT's own statistics (<bundle>/latent_stats.json) as tensors; None in bundles
+        exported before they existed."""
+        from amm_lightning.bundle import BundleError, read_json
+        from amm_lightning.modules.latent_stats import plain_to_tensors
+
+        f = Path(self.path) / SGTT_STATS_NAME
+        if not f.is_file():
+            return None
+        doc = read_json(f, "latent stats")
+        try:
+            stats = plain_to_tensors(doc if isinstance(doc, dict) else {})
+        except ValueError as e:
+            raise BundleError(f"{f}: {e}") from None
+        if not {"vertex", "traj"} <= set(stats):
+            raise BundleError(f"{f}: needs 'vertex' and 'traj' statistics")
+        return stats
 
     @property
     def latent_stats(self) -> dict:
-        """What animate(latent_stats=...) needs for this SGTT ("traj" = what it was trained on)."""
-        stats = self.vae.latent_stats
-        key = "traj_mu" if self.config.get("latent_sample") == "mean" and "traj_mu" in stats else "traj"
-        return {"vertex": stats["vertex"], "traj": stats[key]}
+        """What animate(latent_stats=...) needs for this SGTT ("traj" = what it was trained on):
+        its own statistics; for older bundles the VAE's, with a warning."""
+        if self._stats is None:
+            stats = self.own_latent_stats
+            if stats is None:
+                import warnings
+
+                warnings.warn(f"{self.path}: SGTT bundle without its own latent statistics (exported before "
+                              "they existed): using the VAE bundle's; re-export or retrain for the right scaling",
+                              stacklevel=2)
+                stats = self.vae.latent_stats
+            self._stats = select_modelled(stats, self.config.get("latent_sample"))
+        return self._stats
 
     def text_encoder(self, device: str | torch.device = "cpu"):
         from amm_lightning.bundle import BundleError

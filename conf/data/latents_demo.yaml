@@ -1,11 +1,14 @@
-# Cached latents of the demo shards (the tiny SGTT on the laptop):
+# Cached latents of the demo shards (the tiny SGTT on the laptop), 16- and 32-frame windows
+# (conf/data/demo_sgtt.yaml):
 #   python -m amm_lightning.encode_latents --bundle exports/vae_tiny --data-dir data/demo \
-#       --shards DM_4096v_16f_train DM_4096v_16f_val DM_4096v_16f_test --out data/latents/demo
+#       --shards DM_4096v_{16,32}f_{train,val,test} \
+#       --out data/latents/demo
 # Shards made by another VAE bundle than model.vae_bundle are refused at setup.
 defaults:
-  - demo
+  - demo_sgtt
   - _self_
-_target_: amm_lightning.data.latent_datamodule.SGTTDataModule
 source: latents
 data_dir: ${paths.data_dir}/latents/demo
-vae_bundle: ${oc.select:model.vae_bundle,null}
+stages:
+  - {name: 16f+32f, frames: 32, train: [DM_4096v_16f_train, DM_4096v_32f_train],
+     val: [DM_4096v_16f_val, DM_4096v_32f_val], test: [DM_4096v_16f_test, DM_4096v_32f_test]}

@@ -98,12 +98,12 @@ def encode(bundle: Path, data_dir: Path, subsets: list[str], out: Path, *extra: 
 
 @pytest.fixture(scope="session")
 def latent_root(gen_data_root, tiny_vae_bundle, tmp_path_factory) -> Path:
-    """<root>/latents/demo/DM_4096v_16f_{train,val} + DM_4096v_32f_val (what conf/data/latents_demo.yaml
+    """<root>/latents/demo/DM_4096v_{16,32}f_{train,val} (what conf/data/latents_demo.yaml
     reads under paths.data_dir=<root>) and <root>/latents/DM_8192v_{16,32,64}f_{train,val,test}
     (the paper experiments' folder names, linked to small folders) with the tiny bundle."""
     root = tmp_path_factory.mktemp("latent_root")
     demo = root / "latents" / "demo"
-    subsets = ["DM_4096v_16f_train", "DM_4096v_16f_val", "DM_4096v_32f_val"]
+    subsets = ["DM_4096v_16f_train", "DM_4096v_16f_val", "DM_4096v_32f_train", "DM_4096v_32f_val"]
     encode(tiny_vae_bundle, gen_data_root / "demo", subsets, demo)
     for f, src in ((16, "DM_4096v_16f_val"), (32, "DM_4096v_32f_val"), (64, "DM_4096v_32f_val")):
         for split in ("train", "val", "test"):
