@@ -109,27 +109,34 @@ def test_old_bundle_falls_back_to_the_vae_stats_with_a_warning(latent_root, skew
     torch.testing.assert_close(stats["traj"]["std"], vae.latent_stats["traj_mu"]["std"])
 
 
+def tiny_sgtt_bundle(vae: Path, out: Path, latent_sample: str = "posterior", latent_stats: dict | None = None) -> Path:
+    """An untrained tiny SGTT exported as a bundle on ``vae`` (no own statistics unless given)."""
+    from safetensors.torch import save_file
+
+    from amm_lightning.bundle import write_bundle_config
+    from amm_lightning.data.latent_shards import bundle_hash
+    from amm_lightning.models.sgtt import SGTT, SGTT_PRESETS
+    from amm_lightning.modules.sgtt_module import (build_text_encoder_from_config, complete_sgtt_bundle,
+                                                   text_encoder_id)
+
+    kwargs = dict(SGTT_PRESETS["tiny"])
+    out.mkdir(parents=True)
+    torch.manual_seed(0)
+    save_file({k: v.contiguous() for k, v in SGTT(**kwargs).state_dict().items()}, str(out / "model.safetensors"))
+    write_bundle_config(out, "SGTT", kwargs, ema=False, global_step=0, source_checkpoint="")
+    return complete_sgtt_bundle(out, {"vae_bundle": str(vae), "vae_bundle_hash": bundle_hash(vae),
+                                      "text_encoder": text_encoder_id(build_text_encoder_from_config("minilm")),
+                                      "latent_sample": latent_sample}, latent_stats=latent_stats)
+
+
 def test_sample_cli_hands_animate_the_bundle_stats(monkeypatch, skewed_vae, tmp_path):
     """sample.py passes SGTTBundle.latent_stats (traj_mu for a mean bundle), not the VAE's traj."""
     import trimesh
 
     from amm_lightning import sample
-    from amm_lightning.bundle import write_bundle_config
-    from amm_lightning.data.latent_shards import bundle_hash
     from amm_lightning.encode_latents import load_frozen_vae
-    from amm_lightning.models.sgtt import SGTT, SGTT_PRESETS
-    from amm_lightning.modules.sgtt_module import (build_text_encoder_from_config, complete_sgtt_bundle,
-                                                   text_encoder_id)
-    from safetensors.torch import save_file
 
-    kwargs = dict(SGTT_PRESETS["tiny"])
-    out = tmp_path / "sgtt"
-    out.mkdir()
-    save_file({k: v.contiguous() for k, v in SGTT(**kwargs).state_dict().items()}, str(out / "model.safetensors"))
-    write_bundle_config(out, "SGTT", kwargs, ema=False, global_step=0, source_checkpoint="")
-    complete_sgtt_bundle(out, {"vae_bundle": str(skewed_vae), "vae_bundle_hash": bundle_hash(skewed_vae),
-                               "text_encoder": text_encoder_id(build_text_encoder_from_config("minilm")),
-                               "latent_sample": "mean"})  # an old bundle: no own statistics
+    out = tiny_sgtt_bundle(skewed_vae, tmp_path / "sgtt", "mean")  # an old bundle: no own statistics
     mesh = tmp_path / "ball.obj"
     trimesh.creation.icosphere(subdivisions=1).export(mesh)
     seen = {}

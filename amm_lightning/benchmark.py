@@ -1,0 +1,317 @@
+"""Text-alignment benchmark of an SGTT bundle on meshes no split trained on:
+
+    python -m amm_lightning.benchmark --bundle exports/sgtt_tiny [--out DIR] [--frames 32]
+
+Held-out meshes: the repository's static meshes (``--static-dir``, default
+../shared/data/real/static) and procedural shapes (data_prep.synthetic) at resolutions the
+synthetic clip generator never draws, in their own coordinates (y up). For every motion word
+of the demo vocabulary (data_prep.synthetic.MOTIONS) the prompt is a paraphrase that is not
+one of the training captions. Each generated motion is classified by its nearest ground-truth
+motion of that mesh over all words (the procedural motion applied to the mesh; mean per-vertex
+L2 between relative trajectories in the rest pose's unit-cube coordinates): accuracy (chance
+1 / #words) and the confusion matrix, also "up to a global rotation" (Kabsch-aligned: the
+procedural training clips are randomly rotated, so the data does not say where "up" is).
+Printed next to the ground-truth and static rows: AMD, rho_abn^2, LRE, SIR
+(modules/generation_metrics.py), the chunk-boundary continuity (how close to the rest pose
+the motion comes at frames 16, 32, ...) and, per word, the centre lift and the turn about the
+vertical axis. One contact sheet per (mesh, word): ground truth | generated.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from data_prep.synthetic import CAPTIONS, MOTIONS, OBJECT_NAMES, animate as synth_motion, make_shape
+
+FPS, AMP, FREQ = 30.0, 0.8, 1.0  # the middle of data_prep.synthetic's amplitude / frequency draws
+CHUNK = 16
+# resolutions data_prep.synthetic.clip_spec never draws (it picks from 3, 4, 6, 8, 12, 16, 24, 32)
+HELD_OUT_SHAPES = (("sphere", 10), ("box", 5), ("cylinder", 10), ("torus", 7), ("figure", 5), ("limb", 5),
+                   ("flag", 10))
+STATIC_MESHES = ("alien", "dragon")
+# one paraphrase per word, none of them a training caption (tests/generator/test_benchmark.py)
+PARAPHRASES = {
+    "jump": "the {obj} springs upward again and again",
+    "spin": "the {obj} whirls round and round on the spot",
+    "sway": "the {obj} leans to the left, then to the right",
+    "bend": "the {obj} folds forward and straightens up again",
+    "twist": "the {obj} screws its top half one way and back",
+    "wave": "ripples travel along the {obj}",
+    "pulse": "the {obj} swells up and shrinks back",
+    "walk": "the {obj} strides on the spot without moving forward",
+    "flap": "the {obj} beats its sides like a flying bird",
+}
+METRIC_KEYS = ("amd", "rho_abn2", "lre", "sir", "sir_faces")
+
+
+class BenchmarkError(ValueError):
+    """A bad argument of the benchmark (one line; the CLI exits 2)."""
+
+
+def training_captions() -> set[str]:
+    """Every caption data_prep.synthetic can write (all templates x object names), lower case."""
+    return {t.format(obj=o).lower() for temps in CAPTIONS.values() for t in temps
+            for names in OBJECT_NAMES.values() for o in names}
+
+
+def prompt_for(word: str, obj: str) -> str:
+    return PARAPHRASES[word].format(obj=obj)
+
+
+# ------------------------------------------------------------------------------- meshes
+
+def held_out_meshes(static_dir: Path | None, names: list[str] | None = None) -> list[dict]:
+    """[{name, obj, vertices (N, 3), faces (M, 3), labels (N,), kind}] (kind: the motion's
+    shape argument: figure / limb / flag get their own motions, anything else the generic ones)."""
+    meshes = []
+    if static_dir is not None:
+        from amm_lightning.io.mesh_input import load_static_mesh
+
+        for n in STATIC_MESHES:
+            path = Path(static_dir) / f"{n}.glb"
+            if path.is_file():
+                m = load_static_mesh(path)
+                meshes.append({"name": n, "obj": n, "vertices": np.asarray(m.vertices, np.float64),
+                               "faces": np.asarray(m.faces, np.int64), "labels": np.zeros(len(m.vertices), int),
+                               "kind": "mesh"})
+    for shape, res in HELD_OUT_SHAPES:
+        v, f, labels = make_shape(shape, res)
+        v = v * 1.7 + np.array([0.4, -0.3, 0.2])  # own coordinates, still y up
+        meshes.append({"name": f"{shape}{res}", "obj": OBJECT_NAMES[shape][0], "vertices": v,
+                       "faces": np.asarray(f, np.int64), "labels": labels, "kind": shape})
+    if names:
+        unknown = set(names) - {m["name"] for m in meshes}
+        if unknown:
+            raise BenchmarkError(f"--meshes: unknown or missing mesh(es) {sorted(unknown)}; "
+                                 f"have {[m['name'] for m in meshes]}")
+        meshes = [m for m in meshes if m["name"] in names]
+    return meshes
+
+
+def ground_truth(mesh: dict, word: str, frames: int) -> np.ndarray:
+    t = np.arange(frames) / FPS
+    return synth_motion(word, mesh["vertices"], mesh["labels"], t, AMP, FREQ, mesh["kind"])
+
+
+# ----------------------------------------------------------------------------- measures
+
+def _normalised(x: np.ndarray, rest: np.ndarray) -> np.ndarray:
+    from amm_lightning.geometry import rest_pose_frame
+
+    center, scale = rest_pose_frame(np.asarray(rest, np.float64))
+    return (np.asarray(x, np.float64) - center) / scale
+
+
+def relative(x: np.ndarray, rest: np.ndarray) -> np.ndarray:
+    """Trajectories relative to the rest pose, in its unit-cube coordinates (T, N, 3)."""
+    return _normalised(x, rest) - _normalised(rest, rest)[None]
+
+
+def distance(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.linalg.norm(a - b, axis=-1).mean())
+
+
+def aligned_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """distance after the global rotation R that best maps a's displacements onto b's."""
+    A, B = a.reshape(-1, 3), b.reshape(-1, 3)
+    u, _, vt = np.linalg.svd(A.T @ B)
+    d = np.sign(np.linalg.det(u @ vt)) or 1.0
+    r = u @ np.diag([1.0, 1.0, d]) @ vt
+    return distance((A @ r).reshape(a.shape), b)
+
+
+def boundary_continuity(rel: np.ndarray) -> dict[str, float]:
+    """At the chunk boundaries t = 16, 32, ...: displacement from rest relative to the mean
+    displacement ("return", ~0 = the motion goes back to the rest pose every chunk) and the
+    step into the boundary frame relative to the mean step ("step", ~1 = smooth)."""
+    T = rel.shape[0]
+    bounds = [b for b in range(CHUNK, T, CHUNK)]
+    if not bounds:
+        return {"return": float("nan"), "step": float("nan")}
+    disp = np.linalg.norm(rel, axis=-1).mean(-1)  # (T,)
+    steps = np.linalg.norm(np.diff(rel, axis=0), axis=-1).mean(-1)  # (T-1,)
+    return {"return": float(disp[bounds].mean() / max(disp[1:].mean(), 1e-12)),
+            "step": float(steps[[b - 1 for b in bounds]].mean() / max(steps.mean(), 1e-12))}
+
+
+def lift_and_turn(frames: np.ndarray, rest: np.ndarray) -> tuple[float, float]:
+    """(max rise of the centroid / rest height, max |turn| about +y in degrees)."""
+    x = np.asarray(frames, np.float64)
+    height = max(float(np.ptp(rest[:, 1])), 1e-12)
+    lift = float((x[:, :, 1].mean(1) - rest[:, 1].mean()).max() / height)
+    p0 = (rest - rest.mean(0))[:, [0, 2]]
+    angles = []
+    for f in x:
+        p = (f - f.mean(0))[:, [0, 2]]
+        h = p0.T @ p  # 2D Kabsch: angle of the best rotation p0 -> p
+        angles.append(np.arctan2(h[0, 1] - h[1, 0], h[0, 0] + h[1, 1]))
+    turn = float(np.degrees(np.abs(np.unwrap(np.asarray(angles)))).max())
+    return lift, turn
+
+
+def motion_metrics(frames: np.ndarray, faces: np.ndarray, rest: np.ndarray) -> dict[str, float]:
+    from amm_lightning.modules.generation_metrics import generation_metrics
+
+    out = generation_metrics(frames, faces, rest=rest)
+    return {k: out[k] for k in METRIC_KEYS}
+
+
+# ------------------------------------------------------------------------------ running
+
+def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames: int = 32, steps: int = 32,
+                  guidance: float = 3.0, seed: int = 0, out_dir: Path | None = None, meshes: list[str] | None = None,
+                  device: str = "cpu", sheets: bool = True, log=print) -> dict:
+    """Generate every (mesh, word) once and measure; returns the JSON-able report."""
+    import torch
+
+    from amm_lightning.animate import animate
+    from amm_lightning.modules.sgtt_module import load_sgtt_bundle
+
+    bundle = load_sgtt_bundle(bundle_dir, device)
+    encoder = bundle.text_encoder(device)
+    stats = bundle.latent_stats
+    words = list(MOTIONS)
+    W = len(words)
+    confusion = np.zeros((W, W), int)
+    confusion_rot = np.zeros((W, W), int)
+    rows, t0 = [], time.time()
+    torch.manual_seed(seed)
+    for mesh in held_out_meshes(static_dir, meshes):
+        rest = mesh["vertices"]
+        gts = {w: ground_truth(mesh, w, frames) for w in words}
+        rel_gt = {w: relative(g, rest) for w, g in gts.items()}
+        prompts = [prompt_for(w, mesh["obj"]) for w in words]
+        gen = animate(bundle.vae.net, bundle.sgtt, encoder, rest.astype(np.float32), mesh["faces"], prompts,
+                      frames, latent_stats=stats, steps=steps, guidance=guidance, seed=seed,
+                      device=device).numpy().astype(np.float64)
+        for i, w in enumerate(words):
+            rel = relative(gen[i], rest)
+            d = [distance(rel, rel_gt[v]) for v in words]
+            d_rot = [aligned_distance(rel, rel_gt[v]) for v in words]
+            pred, pred_rot = int(np.argmin(d)), int(np.argmin(d_rot))
+            confusion[i, pred] += 1
+            confusion_rot[i, pred_rot] += 1
+            lift, turn = lift_and_turn(gen[i], rest)
+            gt_lift, gt_turn = lift_and_turn(gts[w], rest)
+            rows.append({"mesh": mesh["name"], "word": w, "prompt": prompts[i], "pred": words[pred],
+                         "pred_rot": words[pred_rot], "d_own": d[i], "d_nearest": min(d),
+                         "generated": motion_metrics(gen[i], mesh["faces"], rest),
+                         "ground_truth": motion_metrics(gts[w], mesh["faces"], rest),
+                         "continuity": boundary_continuity(rel), "continuity_gt": boundary_continuity(rel_gt[w]),
+                         "lift": lift, "turn_deg": turn, "lift_gt": gt_lift, "turn_deg_gt": gt_turn})
+            if sheets and out_dir is not None:
+                write_sheet(Path(out_dir) / "sheets" / f"{mesh['name']}_{w}.png", gts[w], gen[i], mesh["faces"],
+                            prompts[i])
+        log(f"[benchmark] {mesh['name']}: {len(rest)} vertices, {W} words "
+            f"({sum(r['pred'] == r['word'] for r in rows if r['mesh'] == mesh['name'])}/{W} right, "
+            f"{time.time() - t0:.0f}s)")
+    report = {"bundle": str(bundle_dir), "words": words, "frames": frames, "steps": steps, "guidance": guidance,
+              "seed": seed, "rows": rows, "confusion": confusion.tolist(), "confusion_rot": confusion_rot.tolist(),
+              "accuracy": float(np.trace(confusion) / max(confusion.sum(), 1)),
+              "accuracy_rot": float(np.trace(confusion_rot) / max(confusion_rot.sum(), 1)),
+              "chance": 1.0 / W, "seconds": time.time() - t0}
+    if out_dir is not None:
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        (Path(out_dir) / "benchmark.json").write_text(json.dumps(report, indent=1))
+        (Path(out_dir) / "benchmark.txt").write_text(format_report(report) + "\n")
+    return report
+
+
+def write_sheet(path: Path, gt: np.ndarray, gen: np.ndarray, faces: np.ndarray, prompt: str, size: int = 112) -> None:
+    """8 evenly spaced frames, ground truth | generated side by side, one shared camera."""
+    from amm_lightning.render.preview import contact_sheet, render_comparison, write_png
+
+    pick = np.unique(np.linspace(0, len(gen) - 1, 8).round().astype(int))
+    frames = render_comparison([("ground truth", gt[pick]), (f"generated: {prompt[:28]}", gen[pick])], faces,
+                               size=size)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_png(path, contact_sheet(frames, max_frames=8, columns=4))
+
+
+# ------------------------------------------------------------------------------- report
+
+def _mean(rows: list[dict], key: str, sub: str | None = None) -> float:
+    vals = [r[key][sub] if sub else r[key] for r in rows]
+    vals = [v for v in vals if v == v]  # drop NaN (no chunk boundary)
+    return float(np.mean(vals)) if vals else float("nan")
+
+
+def format_report(report: dict) -> str:
+    from amm_lightning.modules.generation_metrics import PAPER_REFERENCE
+
+    words, rows = report["words"], report["rows"]
+    W = len(words)
+    n = sum(map(sum, report["confusion"]))
+    lines = [f"text alignment on {len({r['mesh'] for r in rows})} held-out meshes x {W} words, paraphrased prompts, "
+             f"{report['frames']} frames, {report['steps']} steps, CFG {report['guidance']}",
+             f"accuracy {report['accuracy']:.3f} ({int(round(report['accuracy'] * n))}/{n}; chance {report['chance']:.3f})"
+             f"; up to a global rotation {report['accuracy_rot']:.3f}",
+             "confusion (rows: prompted word, columns: nearest ground-truth motion):",
+             " " * 7 + "".join(f"{w[:5]:>6}" for w in words)]
+    for i, w in enumerate(words):
+        lines.append(f"{w:<7}" + "".join(f"{c:>6}" for c in report["confusion"][i]))
+    lines.append(f"{'metric':<18}{'generated':>11}{'ground truth':>13}{'static':>8}{'paper':>9}")
+    for key in METRIC_KEYS:
+        # paper values only where ours is computed the same way (sir_faces is ours only)
+        ref = PAPER_REFERENCE.get(key) if key != "sir_faces" else None
+        lines.append(f"{key:<18}{_mean(rows, 'generated', key):>11.4g}{_mean(rows, 'ground_truth', key):>13.4g}"
+                     f"{0.0:>8.3g}" + (f"{ref:>9.4g}" if ref is not None else f"{'-':>9}"))
+    lines.append(f"{'chunk return':<18}{_mean(rows, 'continuity', 'return'):>11.3f}"
+                 f"{_mean(rows, 'continuity_gt', 'return'):>13.3f}{'-':>8}{'-':>9}   (disp. at t=16,32.. / mean)")
+    lines.append(f"{'chunk step':<18}{_mean(rows, 'continuity', 'step'):>11.3f}"
+                 f"{_mean(rows, 'continuity_gt', 'step'):>13.3f}{'-':>8}{'-':>9}   (step into t=16,32.. / mean)")
+    for mesh in sorted({r["mesh"] for r in rows} & set(STATIC_MESHES)):
+        for w in ("jump", "spin"):
+            r = next((r for r in rows if r["mesh"] == mesh and r["word"] == w), None)
+            if r:
+                lines.append(f"{mesh} '{r['prompt']}': centre lift {r['lift']:.1%} of height (gt {r['lift_gt']:.1%}), "
+                             f"turn {r['turn_deg']:.0f} deg (gt {r['turn_deg_gt']:.0f})")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m amm_lightning.benchmark", description=__doc__.split("\n\n")[0])
+    p.add_argument("--bundle", required=True, help="SGTT bundle folder")
+    p.add_argument("--static-dir", default=None,
+                   help="folder with alien.glb / dragon.glb (default ../shared/data/real/static when present)")
+    p.add_argument("--no-static", action="store_true", help="procedural held-out shapes only")
+    p.add_argument("--meshes", nargs="+", default=None, help="only these held-out meshes (names as printed)")
+    p.add_argument("--frames", type=int, default=32)
+    p.add_argument("--steps", type=int, default=32)
+    p.add_argument("--guidance", type=float, default=3.0)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--out", default=None, help="folder for benchmark.json / .txt and sheets/ (default: <bundle>/benchmark)")
+    p.add_argument("--no-sheets", action="store_true")
+    args = p.parse_args(argv)
+    from amm_lightning.bundle import BundleError
+
+    try:
+        if args.frames < 1 or args.steps < 1:
+            raise BenchmarkError(f"--frames and --steps must be >= 1, got {args.frames}, {args.steps}")
+        static = None
+        if not args.no_static:
+            static = Path(args.static_dir or "../shared/data/real/static")
+            if args.static_dir and not static.is_dir():
+                raise BenchmarkError(f"--static-dir {static}: folder not found")
+            static = static if static.is_dir() else None
+        out = Path(args.out) if args.out else Path(args.bundle) / "benchmark"
+        report = run_benchmark(args.bundle, static, args.frames, args.steps, args.guidance, args.seed, out,
+                               args.meshes, args.device, sheets=not args.no_sheets,
+                               log=lambda s: print(s, file=sys.stderr))
+    except (BenchmarkError, BundleError, FileNotFoundError) as e:
+        print(f"benchmark: error: {' '.join(str(e).split())}", file=sys.stderr)
+        return 2
+    print(format_report(report))
+    print(f"(sheets and JSON: {out})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,75 @@
+"""The text-alignment benchmark (issue 18): held-out meshes and paraphrased prompts really are
+held out, its classifier and measures are right on the ground-truth motions, and the CLI
+runs end to end on a tiny bundle."""
+
+from __future__ import annotations
+
+import json
+import warnings
+
+import numpy as np
+import pytest
+
+from amm_lightning import benchmark as bm
+from data_prep.synthetic import CAPTIONS, MOTIONS, clip_spec
+
+
+def test_prompts_are_paraphrases_not_in_the_training_captions():
+    captions = bm.training_captions()
+    assert len(captions) > 100
+    assert set(bm.PARAPHRASES) == set(MOTIONS)
+    for mesh in bm.held_out_meshes(None) + [{"obj": o} for o in bm.STATIC_MESHES]:
+        for w in MOTIONS:
+            assert bm.prompt_for(w, mesh["obj"]).lower() not in captions
+    templates = {t for temps in CAPTIONS.values() for t in temps}
+    assert not templates & set(bm.PARAPHRASES.values())
+
+
+def test_held_out_shapes_are_never_drawn_by_the_clip_generator():
+    drawn = {(s["shape"], s["res"]) for s in (clip_spec(seed, i) for seed in range(3) for i in range(400))}
+    assert not drawn & set(bm.HELD_OUT_SHAPES)
+
+
+def test_measures_on_ground_truth_motions():
+    frames = 48
+    for mesh in bm.held_out_meshes(None, ["sphere10", "figure5", "flag10"]):
+        rest = mesh["vertices"]
+        rel = {w: bm.relative(bm.ground_truth(mesh, w, frames), rest) for w in MOTIONS}
+        for w in MOTIONS:  # each ground truth is nearest to itself, also up to a rotation
+            d = [bm.distance(rel[w], rel[v]) for v in MOTIONS]
+            assert int(np.argmin(d)) == MOTIONS.index(w)
+            assert bm.aligned_distance(rel[w], rel[w]) < 1e-9
+        lift, _ = bm.lift_and_turn(bm.ground_truth(mesh, "jump", 32), rest)
+        _, turn = bm.lift_and_turn(bm.ground_truth(mesh, "spin", 32), rest)
+        assert lift > 0.2 and turn > 90
+    # a motion that goes back to the rest pose at every chunk boundary is caught
+    t = np.arange(48)
+    pulse = np.sin(np.pi * (t % 16) / 16)[:, None, None] * np.ones((1, 5, 3))
+    assert bm.boundary_continuity(pulse)["return"] < 0.05
+    smooth = (t / 47.0)[:, None, None] * np.ones((1, 5, 3))
+    assert bm.boundary_continuity(smooth)["return"] > 0.9
+
+
+def test_rotated_motion_is_recognised_only_up_to_rotation():
+    mesh = bm.held_out_meshes(None, ["box5"])[0]
+    rel = bm.relative(bm.ground_truth(mesh, "jump", 32), mesh["vertices"])
+    c, s = np.cos(1.2), np.sin(1.2)
+    r = np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+    assert bm.aligned_distance(rel @ r.T, rel) < 1e-6 < bm.distance(rel @ r.T, rel)
+
+
+def test_cli_end_to_end_on_a_tiny_bundle(tiny_vae_bundle, tmp_path, capsys):
+    from test_sgtt_stats import tiny_sgtt_bundle
+
+    bundle = tiny_sgtt_bundle(tiny_vae_bundle, tmp_path / "sgtt")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rc = bm.main(["--bundle", str(bundle), "--no-static", "--meshes", "sphere10", "--frames", "20",
+                      "--steps", "1", "--out", str(tmp_path / "b")])
+    out = capsys.readouterr().out
+    assert rc == 0 and "accuracy" in out and "confusion" in out and "rho_abn2" in out
+    report = json.loads((tmp_path / "b" / "benchmark.json").read_text())
+    assert np.asarray(report["confusion"]).shape == (9, 9) and np.asarray(report["confusion"]).sum() == 9
+    assert len(list((tmp_path / "b" / "sheets").glob("sphere10_*.png"))) == 9
+    assert bm.main(["--bundle", str(bundle), "--static-dir", str(tmp_path / "nope")]) == 2
+    assert "benchmark: error:" in capsys.readouterr().err
