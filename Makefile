@@ -28,7 +28,7 @@ test: venv
 
 # real sample files (when present) + procedural clips, 16/32-frame windows, <= 4096 vertices
 $(DEMO_DATA)/.done: | venv
-	$(call say,1/6,"prepare the bundled data -> $(DEMO_DATA)")
+	$(call say,1/7,"prepare the bundled data -> $(DEMO_DATA)")
 	$(BIN)/python -m data_prep $(wildcard $(REAL_DATA)) --synthetic $(DEMO_CLIPS) --synthetic-seed 0 \
 	  --windows 16 32 --subsets 4096 -j 2 --out $(DEMO_DATA)
 	touch $@
@@ -55,24 +55,24 @@ bundle_args = paths.export_dir=$(patsubst %/,%,$(dir $(1))) task_name=$(notdir $
 say = @printf '\n\033[1m[demo %s] %s\033[0m\n' $(1) $(2)
 
 $(VAE_BUNDLE)/.done: $(DEMO_DATA)/.done
-	$(call say,2/6,"train the tiny VAE ($(DEMO_STEPS) steps) and export $(VAE_BUNDLE)")
+	$(call say,2/7,"train the tiny VAE ($(DEMO_STEPS) steps) and export $(VAE_BUNDLE)")
 	$(BIN)/python -m amm_lightning.train +experiment=vae_tiny trainer.max_steps=$(DEMO_STEPS) export=true \
 	  data.data_dir=$(DEMO_DATA) $(call bundle_args,$(VAE_BUNDLE)) $(VAE_ARGS)
 	touch $@
 
 $(VAE_BUNDLE)/eval_DM_4096v_16f_test.json: $(VAE_BUNDLE)/.done
-	$(call say,3/6,"evaluate the VAE on the test split (AVE next to the static baseline) + GLBs + previews")
+	$(call say,3/7,"evaluate the VAE on the test split (AVE next to the static baseline) + GLBs + previews")
 	$(BIN)/python -m amm_lightning.evaluate --bundle $(VAE_BUNDLE) --shards $(DEMO_DATA)/DM_4096v_16f_test \
 	  --json $@.tmp --write-glb $(VAE_BUNDLE)/glb --num-glb 2 --preview && mv $@.tmp $@
 
 $(LATENTS)/.done: $(VAE_BUNDLE)/.done
-	$(call say,4/6,"encode the 16- and 32-frame demo shards once with the frozen VAE -> $(LATENTS)")
+	$(call say,4/7,"encode the 16- and 32-frame demo shards once with the frozen VAE -> $(LATENTS)")
 	$(BIN)/python -m amm_lightning.encode_latents --bundle $(VAE_BUNDLE) --data-dir $(DEMO_DATA) \
 	  --shards $(foreach f,16 32,$(foreach s,train val test,DM_4096v_$(f)f_$(s))) --text-encoder minilm --out $(LATENTS)
 	touch $@
 
 $(SGTT_BUNDLE)/.done: $(LATENTS)/.done
-	$(call say,5/6,"train the tiny SGTT on the cached latents ($(SGTT_STEPS) steps) and export $(SGTT_BUNDLE)")
+	$(call say,5/7,"train the tiny SGTT on the cached latents ($(SGTT_STEPS) steps) and export $(SGTT_BUNDLE)")
 	$(BIN)/python -m amm_lightning.train +experiment=sgtt_tiny data=latents_demo trainer.max_steps=$(SGTT_STEPS) export=true \
 	  data.data_dir=$(LATENTS) model.vae_bundle=$(VAE_BUNDLE) $(call bundle_args,$(SGTT_BUNDLE)) $(SGTT_ARGS)
 	touch $@
@@ -82,12 +82,21 @@ $(DEMO_MESH_FALLBACK): | venv
 	$(BIN)/python -c "import trimesh; trimesh.creation.icosphere(subdivisions=3).export('$@')"
 
 $(SAMPLES)/.done: $(SGTT_BUNDLE)/.done $(DEMO_MESH)
-	$(call say,6/6,"animate $(DEMO_MESH) with two prompts -> GLB + GIF preview + metrics")
+	$(call say,6/7,"animate $(DEMO_MESH) with two prompts -> GLB + GIF preview + metrics")
 	$(BIN)/python -m amm_lightning.sample --bundle $(SGTT_BUNDLE) --mesh $(DEMO_MESH) $(DEMO_PROMPTS) \
 	  --frames 32 --steps $(SAMPLE_STEPS) --seed 0 --out $(SAMPLES)/demo.glb --preview $(SAMPLES)/demo.gif
 	touch $@
 
-demo: venv demo-data $(VAE_BUNDLE)/eval_DM_4096v_16f_test.json $(SAMPLES)/.done
+# text alignment on held-out meshes with paraphrased prompts (amm_lightning/benchmark.py)
+BENCH_OUT   ?= $(SGTT_BUNDLE)/benchmark
+BENCH_STEPS ?= $(SAMPLE_STEPS)
+BENCH_ARGS  ?=
+$(BENCH_OUT)/benchmark.txt: $(SGTT_BUNDLE)/.done
+	$(call say,7/7,"text-alignment benchmark (held-out meshes x 9 words; paraphrased prompts) -> $(BENCH_OUT)")
+	$(BIN)/python -m amm_lightning.benchmark --bundle $(SGTT_BUNDLE) --out $(BENCH_OUT) --steps $(BENCH_STEPS) \
+	  $(if $(wildcard $(REAL_DATA)/static/alien.glb),--static-dir $(REAL_DATA)/static,--no-static) $(BENCH_ARGS)
+
+demo: venv demo-data $(VAE_BUNDLE)/eval_DM_4096v_16f_test.json $(SAMPLES)/.done $(BENCH_OUT)/benchmark.txt
 	@printf '\n\033[1mdemo finished\033[0m\n'
 	@echo "  shards:          $(DEMO_DATA)/DM_4096v_*  (manifest.json per subset)"
 	@echo "  VAE bundle:      $(VAE_BUNDLE)  (eval: $(VAE_BUNDLE)/eval_DM_4096v_16f_test.json, GLBs + GIFs: $(VAE_BUNDLE)/glb)"
@@ -95,6 +104,8 @@ demo: venv demo-data $(VAE_BUNDLE)/eval_DM_4096v_16f_test.json $(SAMPLES)/.done
 	@echo "  latents:         $(LATENTS)"
 	@echo "  SGTT bundle:     $(SGTT_BUNDLE)"
 	@echo "  animations:      $(SAMPLES)/  (*.glb, *.gif previews, *_sheet.png, *_metrics.json)"
+	@echo "  benchmark:       $(BENCH_OUT)/  (benchmark.txt / .json, sheets/<mesh>_<word>.png: ground truth | generated)"
+	@cat $(BENCH_OUT)/benchmark.txt
 	@echo "  re-run 'make demo' to redo nothing; 'make clean-demo' to start over"
 
 clean-demo:

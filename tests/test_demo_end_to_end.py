@@ -20,7 +20,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 REAL_DATA = REPO.parent / "shared" / "data" / "real"
-STAGE_MARK = "[demo "  # every stage prints "[demo k/6] ..." before it runs
+STAGE_MARK = "[demo "  # every stage prints "[demo k/7] ..." before it runs
 
 pytestmark = pytest.mark.skipif(shutil.which("make") is None, reason="needs GNU make")
 
@@ -42,6 +42,7 @@ def demo_vars(tmp: Path) -> dict[str, str]:
         # no validation pass in the 2-step runs (the eval stage measures the VAE)
         "VAE_ARGS": "trainer.limit_val_batches=0 data.batch_size=2",
         "SGTT_ARGS": "trainer.limit_val_batches=0",
+        "BENCH_ARGS": "--meshes sphere10",  # one held-out shape x 9 words
     }
 
 
@@ -82,7 +83,8 @@ def test_make_demo_end_to_end_then_rerun_redoes_nothing(tmp_path):
     proc, first_s = run_make(tmp_path, "demo", v)
     out = proc.stdout + proc.stderr
     assert proc.returncode == 0, out[-6000:]
-    assert out.count(STAGE_MARK) == 6, out[-3000:]
+    assert out.count(STAGE_MARK) == 7, out[-3000:]
+    assert "accuracy" in out and "confusion" in out  # the benchmark table ends the demo
     # stage outputs land where the variables say, nothing in the repo's default folders
     stamps = [Path(v["DEMO_DATA"]) / ".done", Path(v["VAE_BUNDLE"]) / ".done",
               Path(v["LATENTS"]) / ".done", Path(v["SGTT_BUNDLE"]) / ".done",
@@ -123,5 +125,5 @@ def test_make_demo_end_to_end_then_rerun_redoes_nothing(tmp_path):
         proc3, _ = run_make(tmp_path, f"{real['SAMPLES']}/.done", real)
         out3 = proc3.stdout + proc3.stderr
         assert proc3.returncode == 0, out3[-3000:]
-        assert out3.count(STAGE_MARK) == 1 and "[demo 6/6]" in out3 and str(alien) in out3, out3[-3000:]
+        assert out3.count(STAGE_MARK) == 1 and "[demo 6/7]" in out3 and str(alien) in out3, out3[-3000:]
         check_samples(Path(real["SAMPLES"]), 1)

@@ -13,6 +13,10 @@ Distance: mean per-vertex L2 between relative trajectories (v_t - v_0), in the h
 own coordinates, against the ground-truth jump and spin of that mesh (mid amplitude/frequency).
 Printed per prompt: d_own, d_other and the margin d_other - d_own (asserted > 0).
 
+Multi-chunk case (issue 18): trained on 16- and 32-frame clips (1 and 2 chunks), sampled at
+48 frames (3 chunks, a count training never saw): the margins hold, and the spin keeps turning
+across the chunk boundaries instead of returning to the rest pose (benchmark.boundary_continuity).
+
 Run alone for the figures:  .venv/bin/pytest -q -s tests/generator/test_learning_check.py
 """
 
@@ -37,14 +41,14 @@ HELD_OUT = [("cylinder", 5), ("sphere", 6), ("box", 4)]
 VAE_STEPS, SGTT_STEPS = 150, 300
 
 
-def _clip(shape: str, res: int, word: str, amp: float, freq: float):
+def _clip(shape: str, res: int, word: str, amp: float, freq: float, frames: int = FRAMES, fps: float = FPS):
     v, f, labels = make_shape(shape, res)
-    t = np.arange(FRAMES) / FPS
+    t = np.arange(frames) / fps
     frames = synth_motion(word, v, labels, t, amp, freq, shape)  # (T, N, 3)
     return frames.astype(np.float32), f.astype(np.int64)
 
 
-def _loader_sample(key, frames, faces, caption):
+def _loader_sample(key, frames, faces, caption, num_chunks: int = 1):
     from amm_lightning.animate import normalise_rest
     from amm_lightning.data.collate import LoaderSample
     from amm_lightning.geometry import one_ring_edges, vertex_normals_np
@@ -56,23 +60,25 @@ def _loader_sample(key, frames, faces, caption):
     v = ((frames - center) / scale).astype(np.float32)
     return LoaderSample(key=key, vertices=v, faces=faces, edges=one_ring_edges(faces, v.shape[1]),
                         normals=vertex_normals_np(v[0], faces), caption=caption,
-                        center=np.asarray(center, np.float32), scale=float(scale), num_chunks=1)
+                        center=np.asarray(center, np.float32), scale=float(scale), num_chunks=num_chunks)
 
 
-def _training_batches(rng: np.random.Generator, copies: int = 4):
-    """One collated mesh batch per (shape, word) with `copies` random amplitude/frequency draws."""
+def _training_batches(rng: np.random.Generator, copies: int = 4, lengths=(FRAMES,), fps: float = FPS):
+    """One collated mesh batch per (shape, word, length) with `copies` random amplitude/frequency draws."""
     from amm_lightning.data.collate import collate_samples
 
     batches = []
-    for shape, res in TRAIN_SHAPES:
-        for word in WORDS:
-            group = []
-            for c in range(copies):
-                frames, faces = _clip(shape, res, word, rng.uniform(0.7, 1.0), rng.uniform(0.8, 1.2))
-                obj = OBJECT_NAMES[shape][c % len(OBJECT_NAMES[shape])]
-                caption = CAPTIONS[word][c % len(CAPTIONS[word])].format(obj=obj)
-                group.append(_loader_sample(f"{shape}{res}_{word}_{c}", frames, faces, caption))
-            batches.append(collate_samples(group))
+    for length in lengths:
+        for shape, res in TRAIN_SHAPES:
+            for word in WORDS:
+                group = []
+                for c in range(copies):
+                    frames, faces = _clip(shape, res, word, rng.uniform(0.7, 1.0), rng.uniform(0.8, 1.2), length, fps)
+                    obj = OBJECT_NAMES[shape][c % len(OBJECT_NAMES[shape])]
+                    caption = CAPTIONS[word][c % len(CAPTIONS[word])].format(obj=obj)
+                    group.append(_loader_sample(f"{shape}{res}_{word}_{c}_{length}", frames, faces, caption,
+                                                -(-length // 16)))
+                batches.append(collate_samples(group))
     return batches
 
 
@@ -117,8 +123,11 @@ def _distance(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def run_learning_check(tmp_path, vae_steps: int = VAE_STEPS, sgtt_steps: int = SGTT_STEPS,
-                       latent_sample: str = "mean"):
-    """Train both models, animate the held-out meshes; returns (rows, summary dict) and prints them."""
+                       latent_sample: str = "mean", lengths=(FRAMES,), gen_frames: int = FRAMES, fps: float = FPS):
+    """Train both models on clips of ``lengths`` frames, animate the held-out meshes at
+    ``gen_frames``; returns (rows, summary dict) and prints them. Rows: (mesh, prompt, d_own,
+    d_other, margin, chunk-boundary return of the generated motion)."""
+    from amm_lightning.benchmark import boundary_continuity
     from lightning.pytorch import Trainer
 
     from amm_lightning.animate import animate
@@ -128,7 +137,7 @@ def run_learning_check(tmp_path, vae_steps: int = VAE_STEPS, sgtt_steps: int = S
 
     t0 = time.time()
     rng = np.random.default_rng(0)
-    batches = _training_batches(rng)
+    batches = _training_batches(rng, lengths=lengths, fps=fps)
     vae, kwargs, rec, static = _train_vae(batches, vae_steps)
     t_vae = time.time() - t0
     print(f"\n[learning check] VAE {vae_steps} steps: rec MSE {rec:.2e} vs static {static:.2e} ({t_vae:.0f}s)", flush=True)
@@ -159,34 +168,52 @@ def run_learning_check(tmp_path, vae_steps: int = VAE_STEPS, sgtt_steps: int = S
     for shape, res in HELD_OUT:
         v, f, labels = make_shape(shape, res)
         v = (v * 2.0 + np.array([1.0, 3.0, -2.0])).astype(np.float32)  # own coordinates
-        t = np.arange(FRAMES) / FPS
+        t = np.arange(gen_frames) / fps
         gt = {w: synth_motion(w, v, labels, t, 0.85, 1.0, shape) for w in WORDS}
         obj = OBJECT_NAMES[shape][0]
         for word in WORDS:
             prompt = CAPTIONS[word][0].format(obj=obj)
-            gen = animate(frozen.net, module.net, module.text_encoder, v, f, [prompt], FRAMES,
+            gen = animate(frozen.net, module.net, module.text_encoder, v, f, [prompt], gen_frames,
                           latent_stats=module.latent_stats, steps=16, guidance=3.0, seed=1, num_samples=2).numpy()
             other = WORDS[1 - WORDS.index(word)]
             d_own = float(np.mean([_distance(g, gt[word]) for g in gen]))
             d_other = float(np.mean([_distance(g, gt[other]) for g in gen]))
-            rows.append((f"{shape}{res}", prompt, d_own, d_other, d_other - d_own))
+            ret = float(np.mean([boundary_continuity(_relative(g) / scale_of(v))["return"] for g in gen]))
+            rows.append((f"{shape}{res}", prompt, d_own, d_other, d_other - d_own, ret))
             margins.append(d_other - d_own)
 
     print(f"\nlearning check: VAE {vae_steps} steps (rec MSE {rec:.2e}, static-pose MSE {static:.2e}) "
           f"{t_vae:.0f}s; SGTT tiny {sgtt_steps} steps (final train loss {final_loss:.3f}) {t_sgtt:.0f}s")
-    print(f"{'held-out mesh':<14} {'prompt':<36} {'d_own':>8} {'d_other':>8} {'margin':>8}")
-    for name, prompt, d_own, d_other, margin in rows:
-        print(f"{name:<14} {prompt:<36} {d_own:8.4f} {d_other:8.4f} {margin:8.4f}")
+    print(f"{'held-out mesh':<14} {'prompt':<36} {'d_own':>8} {'d_other':>8} {'margin':>8} {'return':>7}")
+    for name, prompt, d_own, d_other, margin, ret in rows:
+        print(f"{name:<14} {prompt:<36} {d_own:8.4f} {d_other:8.4f} {margin:8.4f} {ret:7.3f}")
     print(f"mean margin {np.mean(margins):.4f}; total {time.time() - t0:.0f}s")
     return rows, {"rec": rec, "static": static, "final_loss": final_loss}
+
+
+def scale_of(v: np.ndarray) -> float:
+    from amm_lightning.geometry import rest_pose_frame
+
+    return float(rest_pose_frame(np.asarray(v, np.float64))[1])
 
 
 @pytest.mark.slow
 def test_generated_motion_follows_its_word(tmp_path):
     rows, info = run_learning_check(tmp_path)
     assert info["rec"] < 0.5 * info["static"], "the VAE did not learn to reconstruct the motions"
-    margins = [r[-1] for r in rows]
+    margins = [r[4] for r in rows]
     assert all(m > 0 for m in margins), f"a prompt generated motion nearer the other word: {rows}"
+
+
+@pytest.mark.slow
+def test_multi_chunk_motion_follows_its_word_across_chunk_boundaries(tmp_path):
+    # 24 fps: the ground-truth jump is not back on the ground at the chunk boundaries either
+    rows, info = run_learning_check(tmp_path, lengths=(16, 32), gen_frames=48, fps=24.0)
+    assert info["rec"] < 0.5 * info["static"], "the VAE did not learn to reconstruct the motions"
+    assert all(r[4] > 0 for r in rows), f"a prompt generated motion nearer the other word: {rows}"
+    spins = [r for r in rows if "spin" in r[1]]
+    # the ground-truth spin is ~1.3 here; a motion that returns to rest at t = 16, 32 is ~0
+    assert all(r[5] > 0.5 for r in spins), f"the spin goes back to the rest pose at chunk boundaries: {spins}"
 
 
 if __name__ == "__main__":  # figures with other step counts: python tests/generator/test_learning_check.py 250 500
