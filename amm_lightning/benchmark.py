@@ -155,6 +155,56 @@ def lift_and_turn(frames: np.ndarray, rest: np.ndarray) -> tuple[float, float]:
     return lift, turn
 
 
+def text_retrieval_accuracy(encoder, objs: list[str]) -> float:
+    """The text side's ceiling: the share of paraphrased prompts whose nearest training caption
+    (cosine of the encoder's mean-pooled token states) is a caption of the same word."""
+    import torch
+
+    caps, cap_words = [], []
+    for w in MOTIONS:
+        for t in CAPTIONS[w]:
+            for names in OBJECT_NAMES.values():
+                caps += [t.format(obj=o) for o in names]
+                cap_words += [w] * len(names)
+
+    def pooled(texts):
+        st = encoder(texts)
+        m = st.mask.float()[..., None]
+        e = (st.tokens.float() * m).sum(1) / m.sum(1).clamp(min=1)
+        return torch.nn.functional.normalize(e, dim=-1)
+
+    cap_e = pooled(caps)
+    hits = []
+    for obj in objs:
+        sim = pooled([prompt_for(w, obj) for w in MOTIONS]) @ cap_e.T
+        hits += [cap_words[int(j)] == w for w, j in zip(MOTIONS, sim.argmax(1))]
+    return float(np.mean(hits))
+
+
+def vae_reconstruction(vae, frames: np.ndarray, faces: np.ndarray, device="cpu") -> np.ndarray:
+    """The VAE's reconstruction (posterior means) of a motion (T, N, 3), encoded in the
+    rest-pose coordinates the SGTT's latents use, mapped back: the best any SGTT on this VAE
+    can do, whatever it learns from the text."""
+    import torch
+
+    from amm_lightning.animate import normalise_rest
+    from amm_lightning.data.collate import LoaderSample, collate_samples
+    from amm_lightning.geometry import one_ring_edges, vertex_normals_np
+
+    _, center, scale = normalise_rest(frames[0])
+    v = ((frames - center) / scale).astype(np.float32)
+    sample = LoaderSample(key="gt", vertices=v, faces=faces, edges=one_ring_edges(faces, v.shape[1]),
+                          normals=vertex_normals_np(v[0], faces), caption="", center=np.asarray(center, np.float32),
+                          scale=float(scale), num_chunks=-(-len(v) // CHUNK))
+    b = {k: (x.to(device) if torch.is_tensor(x) else x) for k, x in collate_samples([sample]).items()}
+    with torch.no_grad(), torch.autocast(device_type=torch.device(device).type, enabled=False):
+        out = vae(b["vertices"], b["vertex_mask"], b["edge_index"], normals=b["normals"], frame_mask=b["frame_mask"],
+                  faces=b["faces"], sample_posterior=False)
+    traj = out.traj_rec[0, :len(v)].float().cpu().numpy()
+    traj = traj - traj[:1]  # as animate() anchors frame 0
+    return (v[:1] + traj) * scale + center
+
+
 def motion_metrics(frames: np.ndarray, faces: np.ndarray, rest: np.ndarray) -> dict[str, float]:
     from amm_lightning.modules.generation_metrics import generation_metrics
 
@@ -180,6 +230,7 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
     W = len(words)
     confusion = np.zeros((W, W), int)
     confusion_rot = np.zeros((W, W), int)
+    confusion_vae = np.zeros((W, W), int)
     rows, t0 = [], time.time()
     torch.manual_seed(seed)
     for mesh in held_out_meshes(static_dir, meshes):
@@ -191,6 +242,9 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
                       frames, latent_stats=stats, steps=steps, guidance=guidance, seed=seed,
                       device=device).numpy().astype(np.float64)
         for i, w in enumerate(words):
+            rec = vae_reconstruction(bundle.vae.net, gts[w], mesh["faces"], device)
+            rel_rec = relative(rec, rest)
+            confusion_vae[i, int(np.argmin([distance(rel_rec, rel_gt[v]) for v in words]))] += 1
             rel = relative(gen[i], rest)
             d = [distance(rel, rel_gt[v]) for v in words]
             d_rot = [aligned_distance(rel, rel_gt[v]) for v in words]
@@ -199,11 +253,14 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
             confusion_rot[i, pred_rot] += 1
             lift, turn = lift_and_turn(gen[i], rest)
             gt_lift, gt_turn = lift_and_turn(gts[w], rest)
-            rows.append({"mesh": mesh["name"], "word": w, "prompt": prompts[i], "pred": words[pred],
+            rows.append({"mesh": mesh["name"], "mesh_obj": mesh["obj"], "word": w, "prompt": prompts[i],
+                         "pred": words[pred],
                          "pred_rot": words[pred_rot], "d_own": d[i], "d_nearest": min(d),
                          "generated": motion_metrics(gen[i], mesh["faces"], rest),
                          "ground_truth": motion_metrics(gts[w], mesh["faces"], rest),
+                         "vae_reconstruction": motion_metrics(rec, mesh["faces"], rest),
                          "continuity": boundary_continuity(rel), "continuity_gt": boundary_continuity(rel_gt[w]),
+                         "continuity_vae": boundary_continuity(rel_rec), "d_vae": distance(rel_rec, rel_gt[w]),
                          "lift": lift, "turn_deg": turn, "lift_gt": gt_lift, "turn_deg_gt": gt_turn})
             if sheets and out_dir is not None:
                 write_sheet(Path(out_dir) / "sheets" / f"{mesh['name']}_{w}.png", gts[w], gen[i], mesh["faces"],
@@ -211,8 +268,12 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
         log(f"[benchmark] {mesh['name']}: {len(rest)} vertices, {W} words "
             f"({sum(r['pred'] == r['word'] for r in rows if r['mesh'] == mesh['name'])}/{W} right, "
             f"{time.time() - t0:.0f}s)")
-    report = {"bundle": str(bundle_dir), "words": words, "frames": frames, "steps": steps, "guidance": guidance,
+    text_acc = text_retrieval_accuracy(encoder, sorted({r["mesh_obj"] for r in rows}))
+    report = {"bundle": str(bundle_dir), "words": words, "text_retrieval_accuracy": text_acc, "frames": frames,
+              "steps": steps, "guidance": guidance,
               "seed": seed, "rows": rows, "confusion": confusion.tolist(), "confusion_rot": confusion_rot.tolist(),
+              "confusion_vae": confusion_vae.tolist(),
+              "accuracy_vae": float(np.trace(confusion_vae) / max(confusion_vae.sum(), 1)),
               "accuracy": float(np.trace(confusion) / max(confusion.sum(), 1)),
               "accuracy_rot": float(np.trace(confusion_rot) / max(confusion_rot.sum(), 1)),
               "chance": 1.0 / W, "seconds": time.time() - t0}
@@ -251,21 +312,26 @@ def format_report(report: dict) -> str:
     lines = [f"text alignment on {len({r['mesh'] for r in rows})} held-out meshes x {W} words, paraphrased prompts, "
              f"{report['frames']} frames, {report['steps']} steps, CFG {report['guidance']}",
              f"accuracy {report['accuracy']:.3f} ({int(round(report['accuracy'] * n))}/{n}; chance {report['chance']:.3f})"
-             f"; up to a global rotation {report['accuracy_rot']:.3f}",
+             f"; up to a global rotation {report['accuracy_rot']:.3f}; VAE reconstruction of the ground truth "
+             f"(the ceiling) {report['accuracy_vae']:.3f}; prompt's nearest training caption of the same word "
+             f"{report['text_retrieval_accuracy']:.3f}",
              "confusion (rows: prompted word, columns: nearest ground-truth motion):",
              " " * 7 + "".join(f"{w[:5]:>6}" for w in words)]
     for i, w in enumerate(words):
         lines.append(f"{w:<7}" + "".join(f"{c:>6}" for c in report["confusion"][i]))
-    lines.append(f"{'metric':<18}{'generated':>11}{'ground truth':>13}{'static':>8}{'paper':>9}")
+    lines.append(f"{'metric':<13}{'generated':>10}{'ground truth':>13}{'VAE rec.':>10}{'static':>7}{'paper':>9}")
     for key in METRIC_KEYS:
         # paper values only where ours is computed the same way (sir_faces is ours only)
         ref = PAPER_REFERENCE.get(key) if key != "sir_faces" else None
-        lines.append(f"{key:<18}{_mean(rows, 'generated', key):>11.4g}{_mean(rows, 'ground_truth', key):>13.4g}"
-                     f"{0.0:>8.3g}" + (f"{ref:>9.4g}" if ref is not None else f"{'-':>9}"))
-    lines.append(f"{'chunk return':<18}{_mean(rows, 'continuity', 'return'):>11.3f}"
-                 f"{_mean(rows, 'continuity_gt', 'return'):>13.3f}{'-':>8}{'-':>9}   (disp. at t=16,32.. / mean)")
-    lines.append(f"{'chunk step':<18}{_mean(rows, 'continuity', 'step'):>11.3f}"
-                 f"{_mean(rows, 'continuity_gt', 'step'):>13.3f}{'-':>8}{'-':>9}   (step into t=16,32.. / mean)")
+        lines.append(f"{key:<13}{_mean(rows, 'generated', key):>10.4g}{_mean(rows, 'ground_truth', key):>13.4g}"
+                     f"{_mean(rows, 'vae_reconstruction', key):>10.4g}{0.0:>7.3g}"
+                     + (f"{ref:>9.4g}" if ref is not None else f"{'-':>9}"))
+    for name, sub, what in (("chunk return", "return", "disp. at t=16,32.. / mean"),
+                            ("chunk step", "step", "step into t=16,32.. / mean")):
+        lines.append(f"{name:<13}{_mean(rows, 'continuity', sub):>10.3f}{_mean(rows, 'continuity_gt', sub):>13.3f}"
+                     f"{_mean(rows, 'continuity_vae', sub):>10.3f}{'-':>7}{'-':>9}   ({what})")
+    lines.append(f"{'distance':<13}{_mean(rows, 'd_own'):>10.4f}{0.0:>13.3g}{_mean(rows, 'd_vae'):>10.4f}"
+                 f"{'-':>7}{'-':>9}   (to the prompted word's ground truth)")
     for mesh in sorted({r["mesh"] for r in rows} & set(STATIC_MESHES)):
         for w in ("jump", "spin"):
             r = next((r for r in rows if r["mesh"] == mesh and r["word"] == w), None)
@@ -287,7 +353,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--guidance", type=float, default=3.0)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
-    p.add_argument("--out", default=None, help="folder for benchmark.json / .txt and sheets/ (default: <bundle>/benchmark)")
+    p.add_argument("--out", default=None,
+                   help="folder for benchmark.json / .txt and sheets/ (default: <bundle>/benchmark)")
     p.add_argument("--no-sheets", action="store_true")
     args = p.parse_args(argv)
     from amm_lightning.bundle import BundleError
