@@ -90,7 +90,8 @@ $(SAMPLES)/.done: $(SGTT_BUNDLE)/.done $(DEMO_MESH)
 # text alignment on held-out meshes with paraphrased prompts (amm_lightning/benchmark.py)
 BENCH_OUT   ?= $(SGTT_BUNDLE)/benchmark
 BENCH_STEPS ?= $(SAMPLE_STEPS)
-BENCH_ARGS  ?=
+# the demo's VAE knows meshes up to 4096 vertices (its subset): dragon.glb (8160) is skipped
+BENCH_ARGS  ?= --max-vertices 4096
 $(BENCH_OUT)/benchmark.txt: $(SGTT_BUNDLE)/.done
 	$(call say,7/7,"text-alignment benchmark (held-out meshes x 9 words; paraphrased prompts) -> $(BENCH_OUT)")
 	$(BIN)/python -m amm_lightning.benchmark --bundle $(SGTT_BUNDLE) --out $(BENCH_OUT) --steps $(BENCH_STEPS) \

@@ -66,7 +66,8 @@ def prompt_for(word: str, obj: str) -> str:
 
 # ------------------------------------------------------------------------------- meshes
 
-def held_out_meshes(static_dir: Path | None, names: list[str] | None = None) -> list[dict]:
+def held_out_meshes(static_dir: Path | None, names: list[str] | None = None, max_vertices: int | None = None,
+                    log=None) -> list[dict]:
     """[{name, obj, vertices (N, 3), faces (M, 3), labels (N,), kind}] (kind: the motion's
     shape argument: figure / limb / flag get their own motions, anything else the generic ones)."""
     meshes = []
@@ -91,6 +92,11 @@ def held_out_meshes(static_dir: Path | None, names: list[str] | None = None) -> 
             raise BenchmarkError(f"--meshes: unknown or missing mesh(es) {sorted(unknown)}; "
                                  f"have {[m['name'] for m in meshes]}")
         meshes = [m for m in meshes if m["name"] in names]
+    if max_vertices is not None:
+        for m in meshes:
+            if len(m["vertices"]) > max_vertices and log is not None:
+                log(f"[benchmark] skipping {m['name']}: {len(m['vertices'])} vertices > --max-vertices {max_vertices}")
+        meshes = [m for m in meshes if len(m["vertices"]) <= max_vertices]
     return meshes
 
 
@@ -216,7 +222,7 @@ def motion_metrics(frames: np.ndarray, faces: np.ndarray, rest: np.ndarray) -> d
 
 def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames: int = 32, steps: int = 32,
                   guidance: float = 3.0, seed: int = 0, out_dir: Path | None = None, meshes: list[str] | None = None,
-                  device: str = "cpu", sheets: bool = True, log=print) -> dict:
+                  device: str = "cpu", sheets: bool = True, log=print, max_vertices: int | None = None) -> dict:
     """Generate every (mesh, word) once and measure; returns the JSON-able report."""
     import torch
 
@@ -233,7 +239,7 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
     confusion_vae = np.zeros((W, W), int)
     rows, t0 = [], time.time()
     torch.manual_seed(seed)
-    for mesh in held_out_meshes(static_dir, meshes):
+    for mesh in held_out_meshes(static_dir, meshes, max_vertices, log):
         rest = mesh["vertices"]
         gts = {w: ground_truth(mesh, w, frames) for w in words}
         rel_gt = {w: relative(g, rest) for w, g in gts.items()}
@@ -348,6 +354,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="folder with alien.glb / dragon.glb (default ../shared/data/real/static when present)")
     p.add_argument("--no-static", action="store_true", help="procedural held-out shapes only")
     p.add_argument("--meshes", nargs="+", default=None, help="only these held-out meshes (names as printed)")
+    p.add_argument("--max-vertices", type=int, default=None,
+                   help="skip held-out meshes with more vertices (the demo: 4096, its subset's bound)")
     p.add_argument("--frames", type=int, default=32)
     p.add_argument("--steps", type=int, default=32)
     p.add_argument("--guidance", type=float, default=3.0)
@@ -371,7 +379,7 @@ def main(argv: list[str] | None = None) -> int:
         out = Path(args.out) if args.out else Path(args.bundle) / "benchmark"
         report = run_benchmark(args.bundle, static, args.frames, args.steps, args.guidance, args.seed, out,
                                args.meshes, args.device, sheets=not args.no_sheets,
-                               log=lambda s: print(s, file=sys.stderr))
+                               log=lambda s: print(s, file=sys.stderr), max_vertices=args.max_vertices)
     except (BenchmarkError, BundleError, FileNotFoundError) as e:
         print(f"benchmark: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2

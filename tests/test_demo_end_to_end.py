@@ -42,7 +42,7 @@ def demo_vars(tmp: Path) -> dict[str, str]:
         # no validation pass in the 2-step runs (the eval stage measures the VAE)
         "VAE_ARGS": "trainer.limit_val_batches=0 data.batch_size=2",
         "SGTT_ARGS": "trainer.limit_val_batches=0",
-        "BENCH_ARGS": "--meshes sphere10",  # one held-out shape x 9 words
+        "BENCH_ARGS": "--meshes sphere10 --max-vertices 4096",  # one held-out shape x 9 words
     }
 
 
