@@ -152,11 +152,14 @@ class SGTTStatsAccumulator:
             self.stats[name].update(x)
         return self
 
-    def result(self, merge_ranks: bool = True) -> dict[str, RunningStats]:
-        """{"vertex", "traj", "traj_mu"}; merged over DDP ranks (call on every rank)."""
-        if not self.stats:
-            raise ValueError("no latents seen: cannot compute the SGTT's latent statistics")
+    def result(self, width: int, merge_ranks: bool = True, device="cpu") -> dict[str, RunningStats]:
+        """{"vertex", "traj", "traj_mu"}; merged over DDP ranks (call on every rank: a rank
+        that saw nothing joins with empty statistics of ``width`` channels)."""
+        for name in ("vertex", "traj_mu", "sigma2"):
+            self.stats.setdefault(name, RunningStats.empty(width, device))
         stats = {k: (all_gather_merge(v) if merge_ranks else v) for k, v in self.stats.items()}
+        if float(stats["traj_mu"].count) == 0 or float(stats["vertex"].count) == 0:
+            raise ValueError("no latents seen: cannot compute the SGTT's latent statistics")
         mu, s2 = stats["traj_mu"], stats["sigma2"]
         traj = RunningStats(mu.count.clone(), mu.mean.clone(), mu.m2 + s2.mean * s2.count)
         return {"vertex": stats["vertex"], "traj": traj, "traj_mu": mu}

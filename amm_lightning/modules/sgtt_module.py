@@ -159,6 +159,7 @@ class SGTTLitModule(BaseLitModule):
         self._samples_left = 0
         self.stats_max_batches = None if stats_max_batches is None else int(stats_max_batches)
         self._own_stats: dict | None = None  # plain {name: {count, mean, std}} (fit_latent_stats)
+        self._own_tensors: dict | None = None
         self._warned_stats = False
 
     # ------------------------------------------------------------ frozen parts
@@ -240,13 +241,12 @@ class SGTTLitModule(BaseLitModule):
             else:
                 lat = encode_mesh_batch(self.vae.net, self.to_device(batch))
             acc.update(lat)
-        plain = stats_to_plain(acc.result())
+        plain = stats_to_plain(acc.result(int(getattr(self.vae.net, "latent_dim", 32)), device=self.device))
         self.set_latent_stats(plain)
         rank_zero_info(f"[sgtt] latent statistics over {plain['traj']['count']} training latent rows: "
                        f"traj std {sum(plain['traj']['std']) / len(plain['traj']['std']):.3f}, "
                        f"vertex std {sum(plain['vertex']['std']) / len(plain['vertex']['std']):.3f}")
         return plain
-
 
     def _stats(self, name: str) -> tuple[torch.Tensor, torch.Tensor]:
         s = self.latent_stats[name]
