@@ -60,8 +60,9 @@ def training_captions() -> set[str]:
             for names in OBJECT_NAMES.values() for o in names}
 
 
-def prompt_for(word: str, obj: str) -> str:
-    return PARAPHRASES[word].format(obj=obj)
+def prompt_for(word: str, obj: str, training_caption: bool = False) -> str:
+    """The held-out paraphrase, or (diagnostic) the word's first training caption template."""
+    return (CAPTIONS[word][0] if training_caption else PARAPHRASES[word]).format(obj=obj)
 
 
 # ------------------------------------------------------------------------------- meshes
@@ -222,7 +223,8 @@ def motion_metrics(frames: np.ndarray, faces: np.ndarray, rest: np.ndarray) -> d
 
 def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames: int = 32, steps: int = 32,
                   guidance: float = 3.0, seed: int = 0, out_dir: Path | None = None, meshes: list[str] | None = None,
-                  device: str = "cpu", sheets: bool = True, log=print, max_vertices: int | None = None) -> dict:
+                  device: str = "cpu", sheets: bool = True, log=print, max_vertices: int | None = None,
+                  training_captions: bool = False) -> dict:
     """Generate every (mesh, word) once and measure; returns the JSON-able report."""
     import torch
 
@@ -243,7 +245,7 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
         rest = mesh["vertices"]
         gts = {w: ground_truth(mesh, w, frames) for w in words}
         rel_gt = {w: relative(g, rest) for w, g in gts.items()}
-        prompts = [prompt_for(w, mesh["obj"]) for w in words]
+        prompts = [prompt_for(w, mesh["obj"], training_captions) for w in words]
         gen = animate(bundle.vae.net, bundle.sgtt, encoder, rest.astype(np.float32), mesh["faces"], prompts,
                       frames, latent_stats=stats, steps=steps, guidance=guidance, seed=seed,
                       device=device).numpy().astype(np.float64)
@@ -277,7 +279,7 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
     text_acc = text_retrieval_accuracy(encoder, sorted({r["mesh_obj"] for r in rows}))
     report = {"bundle": str(bundle_dir), "words": words, "text_retrieval_accuracy": text_acc, "frames": frames,
               "steps": steps, "guidance": guidance,
-              "seed": seed, "rows": rows, "confusion": confusion.tolist(), "confusion_rot": confusion_rot.tolist(),
+              "seed": seed, "training_captions": training_captions, "rows": rows, "confusion": confusion.tolist(), "confusion_rot": confusion_rot.tolist(),
               "confusion_vae": confusion_vae.tolist(),
               "accuracy_vae": float(np.trace(confusion_vae) / max(confusion_vae.sum(), 1)),
               "accuracy": float(np.trace(confusion) / max(confusion.sum(), 1)),
@@ -318,7 +320,8 @@ def format_report(report: dict) -> str:
     words, rows = report["words"], report["rows"]
     W = len(words)
     n = sum(map(sum, report["confusion"]))
-    lines = [f"text alignment on {len({r['mesh'] for r in rows})} held-out meshes x {W} words, paraphrased prompts, "
+    which = "TRAINING captions (diagnostic, not held out)" if report.get("training_captions") else "paraphrased prompts"
+    lines = [f"text alignment on {len({r['mesh'] for r in rows})} held-out meshes x {W} words, {which}, "
              f"{report['frames']} frames, {report['steps']} steps, CFG {report['guidance']}",
              f"accuracy {report['accuracy']:.3f} ({int(round(report['accuracy'] * n))}/{n}; chance {report['chance']:.3f})"
              f"; up to a global rotation {report['accuracy_rot']:.3f}; VAE reconstruction of the ground truth "
@@ -367,6 +370,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=None,
                    help="folder for benchmark.json / .txt and sheets/ (default: <bundle>/benchmark)")
     p.add_argument("--no-sheets", action="store_true")
+    p.add_argument("--training-captions", action="store_true",
+                   help="diagnostic: prompt with the training caption templates instead of the held-out paraphrases")
     args = p.parse_args(argv)
     from amm_lightning.bundle import BundleError
 
@@ -382,7 +387,8 @@ def main(argv: list[str] | None = None) -> int:
         out = Path(args.out) if args.out else Path(args.bundle) / "benchmark"
         report = run_benchmark(args.bundle, static, args.frames, args.steps, args.guidance, args.seed, out,
                                args.meshes, args.device, sheets=not args.no_sheets,
-                               log=lambda s: print(s, file=sys.stderr), max_vertices=args.max_vertices)
+                               log=lambda s: print(s, file=sys.stderr), max_vertices=args.max_vertices,
+                               training_captions=args.training_captions)
     except (BenchmarkError, BundleError, FileNotFoundError) as e:
         print(f"benchmark: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
