@@ -88,11 +88,15 @@ def load_sampling_bundle(bundle_dir: str | Path, vae_bundle: str | None = None, 
     if latent_dim is not None and getattr(sgtt, "latent_dim", latent_dim) != latent_dim:
         raise SampleError(f"VAE/SGTT pair does not belong together: SGTT latent_dim "
                           f"{sgtt.latent_dim} != VAE latent_dim {latent_dim}")
+    # the SGTT's own statistics (<bundle>/latent_stats.json); bundles exported before them: the VAE's
+    from amm_lightning.modules.sgtt_bundle import SGTT_STATS_NAME
+
+    stats_file = bundle / SGTT_STATS_NAME if (bundle / SGTT_STATS_NAME).is_file() else vae_dir / "latent_stats.json"
     try:
         stats = loaded.latent_stats
     except KeyError as e:
-        raise SampleError(f"{vae_dir}/latent_stats.json: no {e} statistics") from None
-    _check_stats(stats, latent_dim, f"{vae_dir}/latent_stats.json")
+        raise SampleError(f"{stats_file}: no {e} statistics") from None
+    _check_stats(stats, latent_dim, str(stats_file))
     encoder = _text_encoder(loaded, bundle, sgtt, device) if text_encoder else None
     return {"sgtt": sgtt, "vae": vae, "text_encoder": encoder, "config": config, "vae_dir": vae_dir,
             "latent_stats": stats}

@@ -53,5 +53,6 @@ def build_sampling_bundle(root: Path) -> Path:
     sgtt_dir = write_net(root / "sgtt", "SGTT", sgtt, sgtt_kwargs)
     encoder = build_text_encoder_from_config("minilm")
     complete_sgtt_bundle(sgtt_dir, {"vae_bundle": str(vae_src), "vae_bundle_hash": bundle_hash(vae_src),
-                                    "text_encoder": text_encoder_id(encoder)})
+                                    "text_encoder": text_encoder_id(encoder)},
+                         latent_stats=stats)  # the SGTT's own statistics, as an export writes them
     return sgtt_dir

@@ -48,9 +48,13 @@ def _copy_bundle(bundle: Path, root: Path) -> Path:
 
 
 def _rehash(sgtt_dir: Path) -> None:
-    """Record the (changed) vae/ folder's hash, as an export of such a model would."""
+    """Record the (changed) vae/ folder's hash and the SGTT's statistics digest, as an export
+    of such a model would."""
+    from amm_lightning.modules.sgtt_bundle import file_sha256
+
     cfg = json.loads((sgtt_dir / "config.json").read_text())
     cfg["vae_bundle"]["hash"] = bundle_hash(sgtt_dir / "vae")
+    cfg["latent_stats_sha256"] = file_sha256(sgtt_dir / "latent_stats.json")
     (sgtt_dir / "config.json").write_text(json.dumps(cfg))
 
 
@@ -61,8 +65,11 @@ def _nan_weights(path: Path) -> None:
 
 
 def _edit_stats(sgtt_dir: Path, fn) -> None:
-    p = sgtt_dir / "vae" / "latent_stats.json"
-    p.write_text(json.dumps(fn(json.loads(p.read_text()))))
+    """The same edit to the VAE's statistics and to the SGTT's own (the ones sampling uses)."""
+    for p in (sgtt_dir / "vae" / "latent_stats.json", sgtt_dir / "latent_stats.json"):
+        doc = json.loads(p.read_text())
+        p.write_text(json.dumps({**fn({k: doc[k] for k in ("vertex", "traj")}),
+                                 **{k: v for k, v in doc.items() if k not in ("vertex", "traj")}}))
 
 
 def _lying_gltf(root: Path) -> Path:
@@ -175,6 +182,7 @@ def _value_cases(root: Path, bundle: Path, base: list, out: Path, a) -> dict:
         "bundle_missing": lambda: ([*base[:1], root / "no_bundle", *base[2:], "--out", out], "bundle folder not found"),
         "stats_wrong_length": lambda: _bundle_case(root, bundle, base, out, "stats_len"),
         "stats_scaled_1e6": lambda: _bundle_case(root, bundle, base, out, "stats_scaled"),
+        "own_stats_scaled_1e6": lambda: _bundle_case(root, bundle, base, out, "own_stats_scaled"),
         "sgtt_weights_nan": lambda: _bundle_case(root, bundle, base, out, "sgtt_nan"),
         "vae_weights_nan": lambda: _bundle_case(root, bundle, base, out, "vae_nan"),
         "text_encoder_bad_device": lambda: _bundle_case(root, bundle, base, out, "text_device"),
@@ -202,6 +210,12 @@ def _bundle_case(root: Path, bundle: Path, base: list, out: Path, kind: str):
     if kind == "stats_scaled":  # tampered after export: the hash covers latent_stats.json
         _edit_stats(b, lambda s: {k: {"mean": v["mean"], "std": [x * 1e6 for x in v["std"]]} for k, v in s.items()})
         return argv, "not the one this SGTT was trained with"
+    if kind == "own_stats_scaled":  # only the SGTT's own statistics, the ones sampling uses
+        p = b / "latent_stats.json"
+        doc = json.loads(p.read_text())
+        doc["traj"]["std"] = [x * 1e6 for x in doc["traj"]["std"]]
+        p.write_text(json.dumps(doc))
+        return argv, "its sha256 differs from config.json's latent_stats_sha256"
     if kind == "sgtt_nan":
         _nan_weights(b / "model.safetensors")
         return argv, "NaN/Inf after the first ODE step"
@@ -226,7 +240,7 @@ CASES = ["out_is_mesh", "symlink_to_mesh", "hardlink_to_mesh", "several_prompts_
          "seed_negative", "seed_too_big", "frames_zero", "frames_inf", "num_samples_zero", "blank_prompt",
          "device_meta", "device_mps", "device_xpu", "device_garbage", "coordinates_1e30", "gltf_data_uri_lies",
          "mesh_missing", "mesh_not_a_mesh", "mesh_nan", "bundle_missing", "stats_wrong_length",
-         "stats_scaled_1e6", "sgtt_weights_nan", "vae_weights_nan", "text_encoder_bad_device",
+         "stats_scaled_1e6", "own_stats_scaled_1e6", "sgtt_weights_nan", "vae_weights_nan", "text_encoder_bad_device",
          "text_encoder_unknown"]
 
 

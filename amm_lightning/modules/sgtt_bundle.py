@@ -12,6 +12,7 @@ against the recorded one.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 from pathlib import Path
@@ -53,6 +54,7 @@ def complete_sgtt_bundle(bundle_dir: str | Path, conditioning: dict | None, copy
         tmp = out / f".{SGTT_STATS_NAME}.tmp"
         tmp.write_text(json.dumps(doc, indent=1))
         tmp.replace(out / SGTT_STATS_NAME)
+    stats_file = out / SGTT_STATS_NAME
     if copy_vae:
         dst = out / SGTT_VAE_FOLDER
         dst.mkdir(parents=True, exist_ok=True)
@@ -67,11 +69,17 @@ def complete_sgtt_bundle(bundle_dir: str | Path, conditioning: dict | None, copy
         raise BundleError(f"{out}: holds a {name}, not an SGTT")
     rest = {k: v for k, v in meta.items()
             if k not in ("format_version", "net", "vae_bundle", "text_encoder", "latent_sample")}
+    if stats_file.is_file():  # config.json records the statistics' digest: loading checks it
+        rest["latent_stats_sha256"] = file_sha256(stats_file)
     write_bundle_config(out, name, kwargs, **rest,
                         vae_bundle={"path": ref, "hash": bundle_hash(src)},  # a legacy record is upgraded
                         text_encoder=conditioning.get("text_encoder"),
                         latent_sample=conditioning.get("latent_sample", "posterior"))
     return out
+
+
+def file_sha256(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 class SGTTBundle:
@@ -92,6 +100,10 @@ class SGTTBundle:
         f = Path(self.path) / SGTT_STATS_NAME
         if not f.is_file():
             return None
+        recorded = self.config.get("latent_stats_sha256")
+        if recorded is not None and recorded != file_sha256(f):
+            raise BundleError(f"{f}: not the one this SGTT was trained with (its sha256 differs from "
+                              "config.json's latent_stats_sha256)")
         doc = read_json(f, "latent stats")
         try:
             stats = plain_to_tensors(doc if isinstance(doc, dict) else {})
