@@ -14,6 +14,8 @@ from pathlib import Path
 import pytest
 
 import amm_lightning.train as train_mod
+# at module level: a lazy "from conftest import" in a test picks whichever conftest module loaded last
+from conftest import encode
 
 TRAIN = "DM_4096v_16f_train"
 
@@ -108,8 +110,6 @@ def test_pipe_shard_spec(monkeypatch, capsys, tiny_vae_bundle, latents, tmp_path
 
 
 def test_cached_text_of_another_text_encoder(monkeypatch, capsys, tiny_vae_bundle, gen_data_root, tmp_path):
-    from conftest import encode
-
     root = tmp_path / "data"
     encode(tiny_vae_bundle, gen_data_root / "demo", [TRAIN, "DM_4096v_16f_val"], root / "latents" / "demo",
            "--text-encoder", "minilm")
