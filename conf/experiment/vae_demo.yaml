@@ -4,9 +4,10 @@
 # away from the paper's recipe (vae_tiny keeps it):
 #   data=demo_mix ............ 16- and 32-frame windows in one stage (later chunks are trained too)
 #   data.motion_augment ...... a random rigid motion on half the clips (data/augment.py)
-#   model.net.traj_bands ..... 4 Fourier bands for the chunk trajectories (paper: 10; the high
-#                              bands are hash-like for small motions and slow a tiny model down)
-#   model.optimizer.lr ....... 2e-3
+#   model.net.traj_bands ..... 2 Fourier bands for the chunk trajectories (paper: 10; the high
+#                              bands are hash-like for small motions: a tiny model on little data
+#                              fits them instead of the motion; 800-step ladder 0.29-0.42 x static
+#                              at 2 bands over two seeds, 0.43 at 4, 0.51 at 10, 0.45 at 0)
 defaults:
   - vae_tiny
   - override /data: demo_mix
@@ -17,6 +18,4 @@ data:
   motion_augment: 0.5
 model:
   net:
-    traj_bands: 4
-  optimizer:
-    lr: 2.0e-3
+    traj_bands: 2
