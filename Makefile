@@ -9,7 +9,7 @@ TORCH  ?= torch==2.13.0
 CONSTRAINTS ?= -c constraints.txt
 REAL_DATA ?= ../shared/data/real
 DEMO_DATA ?= data/demo
-DEMO_STEPS ?= 1500
+DEMO_STEPS ?= 800
 DEMO_CLIPS ?= 120
 # the VAE trains on more shapes than the procedural seven: the procedural motions on the first
 # frame of each real animated file (never on static/, whose meshes the ladder keeps unseen)
