@@ -276,15 +276,9 @@ def _swing_chain(frames: np.ndarray, pivot: np.ndarray, angle: np.ndarray) -> np
 
 # --------------------------------------------------------------------------- clips
 
-def clip_spec(seed: int, index: int) -> dict:
-    """Everything random about clip `index`, cheap to compute (names sources)."""
-    rng = np.random.default_rng([int(seed), int(index)])
-    shape = SHAPES[int(rng.integers(len(SHAPES)))]
-    motion = MOTIONS[int(rng.integers(len(MOTIONS)))]
-    # resolution spans meshes from tens to a few thousand vertices
-    res = int(rng.choice([3, 4, 6, 8, 12, 16, 24, 32]))
+def _clip_draws(rng: np.random.Generator) -> dict:
+    """The draws every clip makes after its shape and motion, in this order."""
     return {
-        "shape": shape, "motion": motion, "res": res,
         "frames": int(rng.integers(24, 121)),
         "amp": float(rng.uniform(0.6, 1.0)),
         "freq": float(rng.uniform(0.6, 1.4)),
@@ -293,6 +287,16 @@ def clip_spec(seed: int, index: int) -> dict:
         "rotation": rng.normal(size=4).tolist(),
         "scale": float(np.exp(rng.uniform(-1.0, 1.0))),
     }
+
+
+def clip_spec(seed: int, index: int) -> dict:
+    """Everything random about clip `index`, cheap to compute (names sources)."""
+    rng = np.random.default_rng([int(seed), int(index)])
+    shape = SHAPES[int(rng.integers(len(SHAPES)))]
+    motion = MOTIONS[int(rng.integers(len(MOTIONS)))]
+    # resolution spans meshes from tens to a few thousand vertices
+    res = int(rng.choice([3, 4, 6, 8, 12, 16, 24, 32]))
+    return {"shape": shape, "motion": motion, "res": res, **_clip_draws(rng)}
 
 
 def source_name(seed: int, index: int) -> str:
@@ -307,16 +311,8 @@ def mesh_clip_spec(seed: int, index: int, mesh: str) -> dict:
     """Everything random about procedural clip ``index`` on the rest pose of file ``mesh``
     (the mesh's name is part of the seed: every mesh gets its own sequence of motions)."""
     rng = np.random.default_rng([int(seed), int(index), zlib.crc32(Path(mesh).name.encode())])
-    return {
-        "shape": "mesh", "mesh": str(mesh), "motion": MOTIONS[int(rng.integers(len(MOTIONS)))],
-        "frames": int(rng.integers(24, 121)),
-        "amp": float(rng.uniform(0.6, 1.0)),
-        "freq": float(rng.uniform(0.6, 1.4)),
-        "caption": int(rng.integers(1 << 30)),
-        "object": int(rng.integers(1 << 30)),
-        "rotation": rng.normal(size=4).tolist(),
-        "scale": float(np.exp(rng.uniform(-1.0, 1.0))),
-    }
+    return {"shape": "mesh", "mesh": str(mesh), "motion": MOTIONS[int(rng.integers(len(MOTIONS)))],
+            **_clip_draws(rng)}
 
 
 def mesh_source_name(seed: int, index: int, mesh: str) -> str:
