@@ -57,6 +57,8 @@ from amm_lightning.sampling import (DEFAULT_MEMORY_LIMIT_GIB, MAX_FPS, MAX_GUIDA
 
 PROG = "amm-sample"
 FORMATS = ("glb", "npz", "obj")
+# = models.chunking.CHUNK_STRIDE (the one definition; not imported here so that argument errors and
+# --help stay torch-free; tests/test_sample_cli.py checks they agree)
 CHUNK_FRAMES = 16
 MAX_RESULTS = 10_000  # result files per run; each is at least a GLB
 __all__ = ["SampleError", "main", "run", "build_parser", "load_sampling_bundle", "resolve_device"]

@@ -189,3 +189,13 @@ def test_end_to_end_two_prompts_48_frames_glb_preview_metrics(tmp_path, capsys, 
     assert data["vertices"].shape == (40, len(mesh.vertices), 3)
     np.testing.assert_allclose(data["vertices"][0], mesh.vertices, atol=1e-4)
     assert np.abs(data["vertices"][1:] - data["vertices"][:1]).max() > 0  # it moves
+
+
+def test_chunk_rule_is_the_models():
+    """sample.py keeps a torch-free copy of the chunk length: it must be the model's."""
+    from amm_lightning.models.chunking import CHUNK_STRIDE, num_chunks_for
+    from amm_lightning.sample import CHUNK_FRAMES, chunk_plan
+
+    assert CHUNK_FRAMES == CHUNK_STRIDE
+    for t in range(1, 130):
+        assert chunk_plan(t) == (num_chunks_for(t), num_chunks_for(t) * CHUNK_STRIDE)
