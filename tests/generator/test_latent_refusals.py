@@ -111,7 +111,8 @@ def test_pipe_shard_spec(monkeypatch, capsys, tiny_vae_bundle, latents, tmp_path
 
 def test_cached_text_of_another_text_encoder(monkeypatch, capsys, tiny_vae_bundle, gen_data_root, tmp_path):
     root = tmp_path / "data"
-    encode(tiny_vae_bundle, gen_data_root / "demo", [TRAIN, "DM_4096v_16f_val"], root / "latents" / "demo",
+    encode(tiny_vae_bundle, gen_data_root / "demo",  # every subset conf/data/latents_demo.yaml reads
+           [TRAIN, "DM_4096v_16f_val", "DM_4096v_32f_train", "DM_4096v_32f_val"], root / "latents" / "demo",
            "--text-encoder", "minilm")
     folder = root / "latents" / "demo" / TRAIN
     cached = json.loads((folder / "manifest.json").read_text())["text_encoder"]
