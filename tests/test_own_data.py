@@ -27,7 +27,7 @@ FILES = ["RiggedFigure.glb", "greenman.glb", "AnimatedMorphCube.glb", "SimpleSki
 # tiny settings appended to each command (last value wins in argparse and Hydra)
 TINY = {
     "data_prep": ["-j", "1"],
-    "vae_tiny": ["trainer.max_steps=3", "data.batch_size=2", "trainer.limit_val_batches=1",
+    "vae_demo": ["trainer.max_steps=3", "data.batch_size=2", "trainer.limit_val_batches=1",
                  "callbacks.latent_stats.max_batches=2"],
     "amm_lightning.encode_latents": ["--batch-size", "4"],
     "sgtt_tiny": ["trainer.max_steps=2", "data.batch_size=2", "trainer.limit_val_batches=1",
