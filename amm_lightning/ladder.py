@@ -35,20 +35,11 @@ import numpy as np
 import torch
 
 from amm_lightning.geometry import one_ring_edges, vertex_normals_np
+from data_prep.synthetic import axis_rotation
 
 # ---------------------------------------------------------------- the motions
 
 MotionFn = Callable[[np.ndarray, np.ndarray], np.ndarray]  # rest (N, 3), u (T,) in [0, 1] -> (T, N, 3)
-
-
-def _rotation(axis: int, angle: np.ndarray) -> np.ndarray:
-    """(T, 3, 3) rotations about coordinate axis ``axis`` (0 x, 1 y, 2 z)."""
-    c, s = np.cos(angle), np.sin(angle)
-    m = np.zeros(np.shape(angle) + (3, 3))
-    i, j = [(1, 2), (2, 0), (0, 1)][axis]
-    m[..., axis, axis] = 1.0
-    m[..., i, i], m[..., i, j], m[..., j, i], m[..., j, j] = c, -s, s, c
-    return m
 
 
 def translate(axis: int, distance: float = 0.4) -> MotionFn:
@@ -75,7 +66,7 @@ def rotate(axis: int, angle: float, progressive: bool) -> MotionFn:
     def motion(v, u):
         a = angle * u if progressive else angle * np.sin(2 * np.pi * u)
         c = v.mean(0)
-        return np.einsum("tij,nj->tni", _rotation(axis, a), v - c) + c
+        return np.einsum("tij,nj->tni", axis_rotation(axis, a), v - c) + c
     return motion
 
 

@@ -173,7 +173,7 @@ def make_shape(name: str, res: int):
 
 # --------------------------------------------------------------------------- motions
 
-def _rot(axis: int, angle: np.ndarray) -> np.ndarray:
+def axis_rotation(axis: int, angle: np.ndarray) -> np.ndarray:
     """(..., 3, 3) rotations about a coordinate axis."""
     c, s = np.cos(angle), np.sin(angle)
     m = np.zeros(np.shape(angle) + (3, 3))
@@ -185,7 +185,7 @@ def _rot(axis: int, angle: np.ndarray) -> np.ndarray:
 
 def _rotate_about(v, pivot, axis, angle):
     """v (N,3), angle (T,) or (T,N) -> (T,N,3)."""
-    r = _rot(axis, angle)
+    r = axis_rotation(axis, angle)
     rel = v - pivot
     if r.ndim == 3:
         return np.einsum("tij,nj->tni", r, rel) + pivot
@@ -270,7 +270,7 @@ def animate(motion: str, v: np.ndarray, labels: np.ndarray, t: np.ndarray, amp: 
 
 def _swing_chain(frames: np.ndarray, pivot: np.ndarray, angle: np.ndarray) -> np.ndarray:
     """Rotate already-animated points (T,n,3) about a fixed pivot by angle (T,)."""
-    r = _rot(0, angle)
+    r = axis_rotation(0, angle)
     return np.einsum("tij,tnj->tni", r, frames - pivot) + pivot
 
 

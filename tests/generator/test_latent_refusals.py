@@ -6,44 +6,23 @@ cached text states of another text encoder, a folder without manifest, a manifes
 from __future__ import annotations
 
 import json
-import logging
 import shutil
-import sys
 from pathlib import Path
 
 import pytest
 
-import amm_lightning.train as train_mod
 # at module level: a lazy "from conftest import" in a test picks whichever conftest module loaded last
 from conftest import encode
+from inprocess_train import run_main  # tests/ (on sys.path through tests/conftest.py)
 
 TRAIN = "DM_4096v_16f_train"
 
 
 def _amm_train(monkeypatch, run_dir: Path, data_root: Path, bundle: Path, *overrides: str) -> int:
     """amm-train's main() in this process on the cached demo latents; returns the exit status."""
-    from hydra.core.global_hydra import GlobalHydra
-
-    monkeypatch.setenv("HYDRA_FULL_ERROR", "")
-    monkeypatch.setenv(train_mod._USER_FULL_ERROR, "")
-    monkeypatch.setattr(train_mod, "_traceback_requested", False)
-    monkeypatch.setattr(sys, "argv", [
-        "amm-train", "+experiment=sgtt_tiny", "data=latents_demo", "debug=fast_dev_run", "logger=csv",
-        f"hydra.run.dir={run_dir}", f"paths.data_dir={data_root}", f"model.vae_bundle={bundle}",
-        "model.sample_steps=2", *overrides])
-    GlobalHydra.instance().clear()
-    handlers, level = list(logging.root.handlers), logging.root.level
-    try:
-        train_mod.main()
-    except SystemExit as e:
-        return int(e.code or 0)
-    finally:
-        GlobalHydra.instance().clear()
-        for h in [h for h in logging.root.handlers if h not in handlers]:  # Hydra's job logging
-            logging.root.removeHandler(h)
-            h.close()
-        logging.root.setLevel(level)
-    return 0
+    return run_main(monkeypatch, "+experiment=sgtt_tiny", "data=latents_demo", "debug=fast_dev_run", "logger=csv",
+                    f"hydra.run.dir={run_dir}", f"paths.data_dir={data_root}", f"model.vae_bundle={bundle}",
+                    "model.sample_steps=2", *overrides)
 
 
 def _error_line(capsys) -> str:
