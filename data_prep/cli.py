@@ -90,6 +90,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "random rotation and scale as every synthetic clip): more shapes for the VAE")
     p.add_argument("--synthetic-mesh-clips", type=int, default=8, metavar="K",
                    help="clips per --synthetic-meshes file")
+    p.add_argument("--synthetic-orientation", choices=("upright", "any"), default="upright",
+                   help="random rotation of procedural clips: about +y only (up stays up, as in "
+                        "captioned data) or any 3-D rotation")
     p.add_argument("--synthetic-seed", type=int, default=0, metavar="S",
                    help="seed of the procedural clips (clip i of seed S is always the same)")
     p.add_argument("--fps", type=float, default=d.fps, help="glTF sampling rate")
@@ -180,7 +183,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         options = dict(
-            fps=args.fps, min_frames=args.min_frames, max_frames=args.max_frames,
+            fps=args.fps, synthetic_orientation=args.synthetic_orientation,
+            min_frames=args.min_frames, max_frames=args.max_frames,
             windows=_flat(args.windows), strides=args.stride, tail_window=args.tail_window,
             reverse=args.reverse, displacement_mode=args.displacement_mode,
             min_displacement=args.min_displacement, max_displacement=args.max_displacement,

@@ -27,6 +27,8 @@ class Rejected(ValueError):
 @dataclass
 class PrepConfig:
     fps: float = 30.0  # glTF sampling rate
+    # procedural clips' random rotation: "upright" (about +y only) or "any" (data_prep.synthetic.clip_rotation)
+    synthetic_orientation: str = "upright"
     min_frames: int = 16  # clips shorter than the smallest window give nothing
     max_frames: int = 200  # longer clips are cut to their first max_frames frames
     windows: tuple[int, ...] = WINDOW_FRAMES
@@ -63,6 +65,8 @@ class PrepConfig:
     shuffle_seed: int | None = 0
 
     def __post_init__(self):
+        if self.synthetic_orientation not in ("upright", "any"):
+            raise ValueError(f"synthetic_orientation must be 'upright' or 'any', got {self.synthetic_orientation!r}")
         if self.displacement_mode not in DISPLACEMENT_MODES:
             raise ValueError(f"displacement_mode must be one of {DISPLACEMENT_MODES}, "
                              f"got {self.displacement_mode!r}")

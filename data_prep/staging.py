@@ -122,7 +122,8 @@ def blob_path(cache_dir: Path, source: str) -> Path:
 def load_source(spec: SourceSpec, cfg: PrepConfig) -> list[AnimatedMesh]:
     if spec.synthetic is not None:
         seed, index, *mesh = spec.synthetic  # (seed, index) or (seed, index, rest-mesh file)
-        return [make_clip(seed, index, fps=cfg.fps, mesh=mesh[0] if mesh else None)]
+        return [make_clip(seed, index, fps=cfg.fps, mesh=mesh[0] if mesh else None,
+                          orientation=cfg.synthetic_orientation)]
     return read_any(spec.path, fps=cfg.fps, max_frames=cfg.max_frames)
 
 

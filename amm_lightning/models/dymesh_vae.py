@@ -24,6 +24,12 @@ what learned best, the additions on):
                           logvar), the vertex-latent head and the output head
     fps_count | min_tokens + fps_ratio .. token-count rule: a fixed count, or
                           min(N, max(min_tokens, ratio N)) (paper: "1/8 of N"; min_tokens=0)
+    global_affine ....... off (paper): besides the per-vertex offsets, the decoder predicts one
+                          affine map per frame from its pooled token features and adds
+                          (A_t - I) V0 + b_t, A_t = I + zero-init head: a motion every vertex
+                          shares (translation, rigid turn, uniform stretch) is then 12 numbers
+                          per frame instead of N x 3 offsets that must all agree (a spin
+                          otherwise crumples; bench/vae_ladder.py measures it)
 
 Every switch is a field of ``DyMeshVAEConfig`` (sizes from PRESETS, checks, the bundle's JSON);
 ``DyMeshVAEFlex(config)`` or, as Hydra and bundles call it, ``DyMeshVAEFlex(preset=..., **fields)``.
@@ -69,6 +75,7 @@ class ShapeEncoding:
     token_idx: torch.Tensor  # (B, n) long, FPS picks (always valid vertices)
     token_mask: torch.Tensor  # (B, n) bool
     v0_latent: torch.Tensor | None = None  # (B, n, latent) deterministic shape latent
+    rest: torch.Tensor | None = None  # (B, N, 3) rest-pose coordinates (the global affine map acts on them)
 
 
 @dataclass
@@ -134,6 +141,7 @@ class DyMeshVAEConfig:
     fps_ratio: float = 0.125
     fps_count: int | None = None
     min_tokens: int = 512
+    global_affine: bool = False
     grad_checkpoint: bool | str = False
     zero_init: str = "head"
     attn_max_elems: int = 1 << 26
@@ -242,6 +250,10 @@ class DyMeshVAEFlex(nn.Module):
         self.dec_cross = SyncDecodeCross(C, cfg.num_heads, cfg.attn_max_elems, residual=cfg.dec_cross_residual)
         self.head_norm = _norm_or_id(C, cfg.out_head_norm)
         self.head = nn.Linear(C, self.L_C * 3)  # 24 x 3 offsets per chunk and vertex
+        self.global_affine = cfg.global_affine
+        if cfg.global_affine:  # pooled chunk features -> 24 frames x (3 x 3 linear part - I, 3 shift)
+            self.affine_norm = nn.LayerNorm(C)
+            self.affine_head = nn.Linear(C, self.L_C * 12)
 
     def zero_init_layers(self) -> list[nn.Linear]:
         """Layers initialised to zero. "head" (default): the output head, so the untrained
@@ -251,7 +263,7 @@ class DyMeshVAEFlex(nn.Module):
         (tiny, 300 steps) it reached AVE 0.0280 (EMA) vs 0.0251 for "head", so it is opt-in."""
         if self.zero_init == "none":
             return []
-        layers = [self.head]
+        layers = [self.head] + ([self.affine_head] if self.global_affine else [])
         if self.zero_init == "head":
             return layers
         for blk in self.plta:
@@ -325,7 +337,7 @@ class DyMeshVAEFlex(nn.Module):
         feat = self.vertex_embed.fuse_after(feat, normals)
         feat = feat.masked_fill(~vertex_mask[..., None], 0.0)  # (B, N, C)
         idx, tmask = farthest_point_sampling(feat, vertex_mask, self.fps_ratio, self.fps_count, self.min_tokens)
-        return ShapeEncoding(feat, vertex_mask, idx, tmask)
+        return ShapeEncoding(feat, vertex_mask, idx, tmask, rest=v0)
 
     def _chunk(self, traj: torch.Tensor) -> torch.Tensor:
         # (B, T, N, 3) -> (B, K, L_C, N, 3)
@@ -392,11 +404,25 @@ class DyMeshVAEFlex(nn.Module):
         o = self._ckpt(self.dec_cross, shape.v0_feat, x, t, shape.token_mask)  # (B, K, N, C)
         h = self.head(o) if isinstance(self.head_norm, nn.Identity) else norm_linear(self.head_norm, self.head, o)
         out = h.view(B, K, N, self.L_C, 3).permute(0, 1, 3, 2, 4)  # (B, K, L_C, N, 3)
+        if self.global_affine:
+            out = out + self._affine_offsets(shape, t)
         if self.chunking == "holistic":
             traj = blend_holistic(out, num_frames)
         else:
             traj = tdgw_blend(out, num_frames, tdgw=self.tdgw, L_S=self.L_S)
         return traj * shape.vertex_mask[:, None, :, None].to(traj.dtype)  # (B, T, N, 3)
+
+    def _affine_offsets(self, shape: ShapeEncoding, t: torch.Tensor) -> torch.Tensor:
+        """(A - I) V0 + b per chunk frame from the decoder's chunk tokens t (B, K, n, C), pooled
+        over the real tokens -> (B, K, L_C, N, 3). Zero-init head: starts at no motion."""
+        if shape.rest is None:
+            raise ValueError("global_affine needs the rest pose in the shape encoding (ShapeEncoding.rest)")
+        B, K = t.shape[:2]
+        m = shape.token_mask[:, None, :, None].to(t.dtype)  # (B, 1, n, 1)
+        pooled = (t * m).sum(2) / m.sum(2).clamp(min=1.0)  # (B, K, C)
+        p = self.affine_head(self.affine_norm(pooled)).view(B, K, self.L_C, 3, 4)
+        rest = shape.rest.to(p.dtype)  # (B, N, 3)
+        return torch.einsum("bkfij,bnj->bkfni", p[..., :3], rest) + p[..., None, :, 3]  # (B, K, L_C, N, 3)
 
     # ---------------------------------------------------------------- full pass
     def forward(self, vertices, vertex_mask, edge_index, normals=None, frame_mask=None,

@@ -26,6 +26,10 @@ concatenation at the input is the literal reading, guidance in every block an ad
     shape_guidance="every_block" V0^n added to every block's modulation condition (per token) only
     shape_guidance="both"        (default) both
 
+Pooled text (``text_pooled``, off by default = the paper): SD3's MMDiT also adds a pooled text
+vector to the timestep embedding, so the text reaches every AdaLN modulation directly and not
+only through the joint attention: c = t_emb + MLP(masked mean of the normalised text states).
+
 Padding: token_mask (B, n), chunk_mask (B, C), text_mask (B, L), bool, True = real. Attention
 uses key-padding masks; a sequence whose keys are all padding attends to everything instead
 (finite garbage, never NaN) and padded positions are zeroed after every block, so a padded
@@ -248,6 +252,7 @@ class SGTTConfig:
     shape_guidance: str = "both"
     rope_base: float = 10000.0
     grad_checkpoint: bool = False
+    text_pooled: bool = False
 
     def __post_init__(self):
         if self.shape_guidance not in SHAPE_GUIDANCE:
@@ -298,6 +303,9 @@ class SGTT(nn.Module):
             self.shape_embed = nn.Sequential(nn.Linear(self.shape_dim, width), nn.SiLU(), nn.Linear(width, width))
         self.text_norm = nn.LayerNorm(text_dim, elementwise_affine=False, eps=1e-6)  # encoders differ in scale
         self.text_embed = nn.Linear(text_dim, width)
+        self.text_pooled = cfg.text_pooled
+        if cfg.text_pooled:
+            self.pool_embed = nn.Sequential(nn.Linear(text_dim, width), nn.SiLU(), nn.Linear(width, width))
         self.blocks = nn.ModuleList(SGTTBlock(width, cfg.heads, cfg.mlp_ratio, text_out=i < cfg.depth - 1)
                                     for i in range(cfg.depth))
         self.final = FinalLayer(width, cfg.latent_dim)
@@ -367,11 +375,16 @@ class SGTT(nn.Module):
             x = z_t
         x = torch.where(real, self.x_embed(x), zero.to(self.x_embed.weight.dtype))  # (B, C, n, W)
         temb = self.t_embed(t)  # (B, W)
+        text_n = self.text_norm(text)  # (B, L, D)
+        if self.text_pooled:  # masked mean over the real text tokens -> (B, D) -> (B, W)
+            m = text_mask[:, :, None].to(text_n.dtype)
+            pooled = (text_n * m).sum(1) / m.sum(1).clamp(min=1.0)
+            temb = temb + self.pool_embed(pooled.to(temb.dtype))
         cond_x = temb[:, None, None, :]  # (B, 1, 1, W)
         if self.shape_in_blocks:
             cond_x = cond_x + self.shape_embed(shape_latent.to(temb.dtype))[:, None]  # (B, 1, n, W)
         cond_c = temb[:, None, :]  # (B, 1, W)
-        ctx = self.text_embed(self.text_norm(text))  # (B, L, W)
+        ctx = self.text_embed(text_n)  # (B, L, W)
         ctx = torch.where(text_mask[:, :, None], ctx, torch.zeros((), dtype=ctx.dtype, device=dev))
         rope = rope_cos_sin(C, self.width // self.heads, self.rope_base, dev)
 
@@ -386,4 +399,4 @@ class SGTT(nn.Module):
 
     def extra_repr(self) -> str:
         return (f"latent_dim={self.latent_dim}, width={self.width}, depth={self.depth}, heads={self.heads}, "
-                f"text_dim={self.text_dim}, shape_guidance={self.shape_guidance!r}")
+                f"text_dim={self.text_dim}, shape_guidance={self.shape_guidance!r}, text_pooled={self.text_pooled}")

@@ -24,6 +24,7 @@ net:
   gamma_learnable: false
   fps_ratio: 0.125
   min_tokens: 512          # token floor: n = min(N, max(min_tokens, round(fps_ratio * N)))
+  global_affine: false     # paper: off; true adds one affine map per frame (models/dymesh_vae.py)
   # additions to the paper's equations, each a switch (false = the paper's form; docs/DESIGN-CHOICES.md lists them)
   plta_mlp: true           # MLP after each PLTA attention (paper: attention + residual only)
   dec_cross_residual: true # residual around the decoder's final cross-attention

@@ -330,9 +330,30 @@ def read_rest_mesh(mesh: str) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(clip.vertices[0], np.float64), np.asarray(clip.faces, np.int64)
 
 
-def make_clip(seed: int, index: int, fps: float = 30.0, mesh: str | None = None) -> AnimatedMesh:
+ORIENTATIONS = ("upright", "any")
+
+
+def clip_rotation(draws: list[float], orientation: str = "upright") -> np.ndarray:
+    """The clip's random rotation (3, 3) from its four normal draws. "upright": a turn about
+    +y only, so "up" stays up (a jump rises, a spin turns about the vertical, as in real
+    captioned data; a generator learns a direction from the words); "any": a uniform 3-D
+    rotation (a jump may go sideways: the words then say nothing about the direction)."""
+    if orientation not in ORIENTATIONS:
+        raise ValueError(f"synthetic orientation must be one of {ORIENTATIONS}, got {orientation!r}")
+    q = np.asarray(draws, np.float64)
+    if orientation == "upright":
+        return axis_rotation(1, np.arctan2(q[1], q[0]))
+    x, y, z, w = q / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def make_clip(seed: int, index: int, fps: float = 30.0, mesh: str | None = None,
+              orientation: str = "upright") -> AnimatedMesh:
     """Procedural clip ``index``: one of SHAPES, or with ``mesh`` (a file path) the rest
-    pose of that file, moved by one of MOTIONS."""
+    pose of that file, moved by one of MOTIONS, then turned (``clip_rotation``), scaled and
+    shifted at random."""
     if mesh is not None:
         s = mesh_clip_spec(seed, index, mesh)
         v, f = read_rest_mesh(str(mesh))
@@ -348,11 +369,7 @@ def make_clip(seed: int, index: int, fps: float = 30.0, mesh: str | None = None)
     t = np.arange(s["frames"]) / fps
     frames = animate(s["motion"], v, labels, t, s["amp"], s["freq"], s["shape"])
     # a random similarity transform, so normalisation has something to undo
-    q = np.asarray(s["rotation"]) / np.linalg.norm(s["rotation"])
-    x, y, z, w = q
-    rot = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                    [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                    [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    rot = clip_rotation(s["rotation"], orientation)
     frames = frames @ rot.T * s["scale"] + np.array([0.3, -0.2, 0.1]) * s["scale"]
     templates = CAPTIONS[s["motion"]]
     caption = templates[s["caption"] % len(templates)].format(obj=obj)

@@ -58,3 +58,31 @@ def test_motions_on_a_real_rest_mesh(real_data_dir, tmp_path):
                  "--out", str(out), "-q"]) == 0
     assert any(out.glob("DM_*_16f_*/*.tar"))
     assert main(["--synthetic-meshes", str(tmp_path / "missing.glb"), "--out", str(out), "-q"]) == 2
+
+
+def test_upright_clips_keep_up_and_any_turns_it():
+    """'upright' (default) turns a clip about +y only: every jump rises along +y; 'any' tilts."""
+    import pytest
+
+    from data_prep.synthetic import clip_rotation, clip_spec
+
+    g = np.random.default_rng(0)
+    for _ in range(20):
+        draws = g.normal(size=4).tolist()
+        for mode in ("upright", "any"):
+            r = clip_rotation(draws, mode)
+            np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
+            assert np.isclose(np.linalg.det(r), 1.0)
+        np.testing.assert_allclose(clip_rotation(draws, "upright")[:, 1], [0.0, 1.0, 0.0], atol=1e-12)
+    tilts = [abs(clip_rotation(g.normal(size=4).tolist(), "any")[1, 1]) for _ in range(20)]
+    assert min(tilts) < 0.9  # some "any" rotation moves +y away from up
+    with pytest.raises(ValueError, match="orientation"):
+        clip_rotation([1.0, 0.0, 0.0, 0.0], "sideways")
+
+    jumps = [i for i in range(200) if clip_spec(0, i)["motion"] == "jump"][:3]
+    assert jumps
+    for i in jumps:  # the centre's largest displacement is vertical
+        clip = make_clip(0, i)
+        d = clip.vertices.mean(1) - clip.vertices[0].mean(0)  # (T, 3)
+        peak = d[np.abs(d).max(1).argmax()]
+        assert abs(peak[1]) > 0.99 * np.abs(peak).max(), (i, peak)

@@ -34,9 +34,10 @@ def _sample(C, n, L, seed):
             torch.randn(1, n, 32, generator=g), torch.randn(1, L, D_TEXT, generator=g))
 
 
-@pytest.mark.parametrize("guidance", ["both", "input", "every_block"])
-def test_padded_batch_equals_each_sample_alone(guidance):
-    net = _net(shape_guidance=guidance)
+@pytest.mark.parametrize("guidance,pooled", [("both", False), ("input", False), ("every_block", False),
+                                             ("both", True)])
+def test_padded_batch_equals_each_sample_alone(guidance, pooled):
+    net = _net(shape_guidance=guidance, text_pooled=pooled)
     sizes = [(2, 7, 5), (1, 4, 3), (3, 5, 6)]  # (chunks, tokens, text length) per sample
     samples = [_sample(*s, seed=i) for i, s in enumerate(sizes)]
     Cm, nm, Lm = (max(s[i] for s in sizes) for i in range(3))
@@ -118,14 +119,31 @@ def test_bf16_autocast_cpu():
                for p in net.parameters())
 
 
-@pytest.mark.parametrize("ckpt", [False, True])
-def test_gradient_reaches_every_parameter(ckpt):
-    net = _net(grad_checkpoint=ckpt).train()
+@pytest.mark.parametrize("ckpt,pooled", [(False, False), (True, False), (False, True)])
+def test_gradient_reaches_every_parameter(ckpt, pooled):
+    net = _net(grad_checkpoint=ckpt, text_pooled=pooled).train()
     zs, ts, ss, xs = _sample(2, 6, 4, seed=7)
     net(zs, ts, ss, xs).square().mean().backward()
     for name, p in net.named_parameters():
         assert p.grad is not None and torch.isfinite(p.grad).all(), name
         assert p.grad.abs().sum() > 0, name
+
+
+def test_pooled_text_reaches_the_modulation_without_attention():
+    # text_pooled: the text changes the output even where the joint attention cannot carry it
+    # (a text stream whose keys and values are zeroed); without it, such a network ignores the text.
+    outs = {}
+    for pooled in (False, True):
+        net = _net(text_pooled=pooled)
+        with torch.no_grad():
+            for blk in net.blocks:
+                kv = 2 * net.width  # the key and value rows of the text stream ([q,] k, v)
+                blk.qkv_c.qkv.weight[-kv:].zero_()
+                blk.qkv_c.qkv.bias[-kv:].zero_()
+            zs, ts, ss, xs = _sample(2, 6, 4, seed=3)
+            other = torch.randn(xs.shape, generator=torch.Generator().manual_seed(4))  # another caption
+            outs[pooled] = (net(zs, ts, ss, xs) - net(zs, ts, ss, other)).abs().max().item()
+    assert outs[False] < 1e-5 < 1e-3 < outs[True], outs
 
 
 def test_fresh_model_trains_output_head():

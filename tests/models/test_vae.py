@@ -29,10 +29,10 @@ def mixed_batch(real_meshes):
     return make_batch([real_meshes["RiggedFigure"], real_meshes["greenman"]], T=32, seed=0)
 
 
-@pytest.mark.parametrize("impl", ["dense", "sparse"])
-def test_padded_batch_matches_single(mixed_batch, impl):
+@pytest.mark.parametrize("impl,affine", [("dense", False), ("sparse", False), ("dense", True)])
+def test_padded_batch_matches_single(mixed_batch, impl, affine):
     torch.manual_seed(0)
-    net = randomize_zero_init(DyMeshVAEFlex("tiny", plta_impl=impl, plta_block=64)).eval()
+    net = randomize_zero_init(DyMeshVAEFlex("tiny", plta_impl=impl, plta_block=64, global_affine=affine)).eval()
     with torch.no_grad():
         out = run(net, mixed_batch, sample_posterior=False)
         assert torch.isfinite(out.traj_rec).all() and torch.isfinite(out.mu).all()
@@ -391,3 +391,31 @@ def test_learnable_gamma_loads_old_weights():
     assert all(torch.allclose(b.attn.band_weights(), w) for b in net.plta)
     with pytest.raises(ValueError, match="gamma must be > 0"):
         DyMeshVAEFlex("tiny", gamma=-0.5)
+
+
+def test_global_affine_head_decodes_the_rigid_motion_it_encodes(mixed_batch):
+    """global_affine: with the per-vertex head at zero, the decoder's output is exactly
+    (A_t - I) V0 + b_t for the affine map the head's bias holds; a rotation keeps every edge."""
+    net = DyMeshVAEFlex("tiny", global_affine=True).eval()
+    assert net.affine_head in net.zero_init_layers()
+    assert run(net, mixed_batch).traj_rec.abs().max() == 0  # zero-init: no motion
+    L_C = net.L_C
+    ang = torch.linspace(0.0, 1.2, L_C)  # a turn about y per chunk frame, and a lift
+    c, s = ang.cos(), ang.sin()
+    R = torch.zeros(L_C, 3, 3)
+    R[:, 0, 0], R[:, 0, 2], R[:, 1, 1], R[:, 2, 0], R[:, 2, 2] = c, s, 1.0, -s, c
+    b = torch.stack([torch.zeros(L_C), 0.1 * ang, torch.zeros(L_C)], dim=-1)  # (L_C, 3)
+    p = torch.cat([R - torch.eye(3), b[:, :, None]], dim=-1)  # (L_C, 3, 4)
+    with torch.no_grad():
+        net.affine_head.bias.copy_(p.reshape(-1))
+        out = net(mixed_batch["vertices"][:, :16], mixed_batch["vertex_mask"], mixed_batch["edge_index"],
+                  normals=mixed_batch["normals"], sample_posterior=False)  # 16 frames: one chunk
+    v0 = mixed_batch["vertices"][:, 0]  # (B, N, 3)
+    want = torch.einsum("fij,bnj->bfni", R, v0) + b[None, :, None] - v0[:, None]  # (B, L_C, N, 3)
+    vm = mixed_batch["vertex_mask"][:, None, :, None]
+    # a chunk's last 16 of its 24 frames are the sequence's 16 (models/chunking.py)
+    torch.testing.assert_close(out.traj_rec, want[:, L_C - 16:] * vm, atol=1e-5, rtol=1e-5)
+    e = mixed_batch["edge_index"]
+    flat = out.vertices_rec.permute(1, 0, 2, 3).reshape(16, -1, 3)  # (T, B*N, 3)
+    lengths = (flat[:, e[0]] - flat[:, e[1]]).norm(dim=-1)  # (T, E)
+    torch.testing.assert_close(lengths, lengths[:1].expand_as(lengths), atol=1e-5, rtol=1e-5)
