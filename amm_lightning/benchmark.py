@@ -9,8 +9,8 @@ of the demo vocabulary (data_prep.synthetic.MOTIONS) the prompt is a paraphrase 
 one of the training captions. Each generated motion is classified by its nearest ground-truth
 motion of that mesh over all words (the procedural motion applied to the mesh; mean per-vertex
 L2 between relative trajectories in the rest pose's unit-cube coordinates): accuracy (chance
-1 / #words) and the confusion matrix, also "up to a global rotation" (Kabsch-aligned: the
-procedural training clips are randomly rotated, so the data does not say where "up" is).
+1 / #words) and the confusion matrix, also "up to a global rotation" (Kabsch-aligned; a
+diagnostic for data whose clips are turned in 3-D, ``data_prep --synthetic-orientation any``).
 Printed next to the ground-truth and static rows: AMD, rho_abn^2, LRE, SIR
 (modules/generation_metrics.py), the chunk-boundary continuity (how close to the rest pose
 the motion comes at frames 16, 32, ...) and, per word, the centre lift and the turn about the
