@@ -7,7 +7,7 @@ text prompt(s) into an ``Animation`` that saves GLB / npz / OBJ frames / preview
     result = animator("dragon.glb", "a dragon flaps its wings", num_frames=32, num_steps=16, seed=0)
     result.save_glb("out/dragon.glb")   # result.vertices: (prompts x samples, T, N, 3) float32
 
-Loading is modules/sgtt_module.load_sgtt_bundle (the VAE folder's hash and the text
+Loading is amm_lightning.bundles.load_sampling_bundle (the VAE folder's hash and the text
 encoder's weights hash are checked); the animation is animate() (amm_lightning/animate.py).
 ``amm-sample`` (amm_lightning/sample.py) is this object plus argument and path checks.
 Refusals are SampleError / BundleError / MeshInputError, each one line.
@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import warnings
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -30,91 +30,6 @@ from amm_lightning.sampling import (DEFAULT_MEMORY_LIMIT_GIB, MAX_PREVIEW_SIZE, 
 
 def _one_line(e: BaseException) -> str:
     return " ".join(str(e).split())
-
-
-def _check_stats(stats: dict, latent_dim: int | None, where: str) -> None:
-    for name in ("vertex", "traj"):
-        entry = stats.get(name) or {}
-        for key in ("mean", "std"):
-            t = entry.get(key)
-            if t is None or (latent_dim is not None and tuple(t.shape) != (latent_dim,)):
-                got = "missing" if t is None else f"shape {tuple(t.shape)}"
-                raise SampleError(f"{where}: latent statistics {name}.{key} is {got}, the VAE's "
-                                  f"latents have {latent_dim} channels")
-
-
-def load_sampling_bundle(bundle_dir: str | Path, vae_bundle: str | None = None, device="cpu",
-                         text_encoder: bool = True) -> dict[str, Any]:
-    """SGTT bundle -> {"sgtt", "vae" (FrozenVAE), "text_encoder", "config", "vae_dir",
-    "latent_stats" (what this SGTT was trained on)}. ``vae_bundle`` replaces the recorded VAE
-    folder (its hash is still checked). Refusals: SampleError / BundleError."""
-    from amm_lightning.bundle import BundleError, load_bundle, read_bundle_config
-    from amm_lightning.data.latent_shards import bundle_hash_matches
-    from amm_lightning.modules.sgtt_module import SGTTBundle, load_frozen_vae, load_sgtt_bundle
-
-    bundle = Path(bundle_dir)
-    if not bundle.is_dir():
-        raise SampleError(f"{bundle}: bundle folder not found")
-    config, net_class, _ = read_bundle_config(bundle)  # format version + network checked first
-    if net_class != "SGTT":
-        raise SampleError(f"{bundle}: is a {net_class} bundle; sampling needs an SGTT bundle "
-                          f"(which holds or names its VAE)")
-    try:
-        if vae_bundle is None:
-            loaded = load_sgtt_bundle(bundle, device)
-            ref = config.get("vae_bundle") or {}
-            vae_dir = Path(ref["path"]) if Path(ref["path"]).is_absolute() else bundle / ref["path"]
-        else:
-            vae_dir = Path(vae_bundle)
-            ref = config.get("vae_bundle")
-            if not (isinstance(ref, dict) and isinstance(ref.get("hash"), str)):
-                raise SampleError(f"{bundle}/config.json: no 'vae_bundle' {{path, hash}} entry")
-            try:
-                same = bundle_hash_matches(vae_dir, ref["hash"])
-            except FileNotFoundError as e:
-                raise SampleError(f"--vae-bundle {vae_dir}: {e}") from None
-            if not same:
-                raise SampleError(f"VAE/SGTT pair does not belong together: {bundle} was trained on "
-                                  f"VAE {ref['hash'][:12]}..., --vae-bundle {vae_dir} is another VAE")
-            sgtt = load_bundle(bundle).net.to(device).eval()
-            loaded = SGTTBundle(bundle, sgtt, load_frozen_vae(vae_dir, device),
-                                config.get("text_encoder"), config)
-    except BundleError:
-        raise
-    except (FileNotFoundError, ValueError, TypeError) as e:  # missing files / bad stats
-        raise SampleError(_one_line(e)) from None
-    sgtt, vae = loaded.sgtt.requires_grad_(False), loaded.vae
-    latent_dim = getattr(vae.net, "latent_dim", None)
-    if latent_dim is not None and getattr(sgtt, "latent_dim", latent_dim) != latent_dim:
-        raise SampleError(f"VAE/SGTT pair does not belong together: SGTT latent_dim "
-                          f"{sgtt.latent_dim} != VAE latent_dim {latent_dim}")
-    # the SGTT's own statistics (<bundle>/latent_stats.json); bundles exported before them: the VAE's
-    from amm_lightning.modules.sgtt_bundle import SGTT_STATS_NAME
-
-    stats_file = bundle / SGTT_STATS_NAME if (bundle / SGTT_STATS_NAME).is_file() else vae_dir / "latent_stats.json"
-    try:
-        stats = loaded.latent_stats
-    except KeyError as e:
-        raise SampleError(f"{stats_file}: no {e} statistics") from None
-    _check_stats(stats, latent_dim, str(stats_file))
-    encoder = _text_encoder(loaded, bundle, sgtt, device) if text_encoder else None
-    return {"sgtt": sgtt, "vae": vae, "text_encoder": encoder, "config": config, "vae_dir": vae_dir,
-            "latent_stats": stats}
-
-
-def _text_encoder(loaded, bundle: Path, sgtt, device):
-    from amm_lightning.bundle import BundleError
-
-    try:
-        encoder = loaded.text_encoder(device)
-    except BundleError:
-        raise
-    except (ValueError, TypeError, OSError, RuntimeError, KeyError) as e:  # RuntimeError: a bad device
-        raise SampleError(f"{bundle}: cannot build its text encoder: {_one_line(e)}") from None
-    if int(encoder.dim) != int(getattr(sgtt, "text_dim", encoder.dim)):
-        raise SampleError(f"{bundle}: SGTT text_dim {sgtt.text_dim} != text encoder "
-                          f"{encoder.name!r} dim {encoder.dim}")
-    return encoder
 
 
 class Animation:
@@ -226,6 +141,8 @@ class Animator:
     def from_bundle(cls, path, device="cpu", vae_bundle: str | None = None,
                     memory_limit_gib: float = DEFAULT_MEMORY_LIMIT_GIB) -> "Animator":
         """Load an SGTT bundle (amm-export's output, holding or naming its VAE bundle)."""
+        from amm_lightning.bundles import load_sampling_bundle
+
         dev = resolve_device(str(device), flag="device")
         b = load_sampling_bundle(path, vae_bundle, device=dev)
         return cls(b["sgtt"], b["vae"].net, b["text_encoder"], b["latent_stats"], dev,

@@ -229,7 +229,7 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
     import torch
 
     from amm_lightning.animate import animate
-    from amm_lightning.modules.sgtt_module import load_sgtt_bundle
+    from amm_lightning.bundles import load_sgtt_bundle
 
     bundle = load_sgtt_bundle(bundle_dir, device)
     encoder = bundle.text_encoder(device)
@@ -373,7 +373,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--training-captions", action="store_true",
                    help="diagnostic: prompt with the training caption templates instead of the held-out paraphrases")
     args = p.parse_args(argv)
-    from amm_lightning.bundle import BundleError
+    from amm_lightning.bundles import BundleError
 
     try:
         if args.frames < 1 or args.steps < 1:

@@ -7,8 +7,8 @@
 One output folder per input shard folder (same name), holding ``<name>-latents-NNNNNN.tar``
 and a ``manifest.json`` that records the VAE bundle hash (see data/latent_shards.py for the
 layout). SGTT then trains with ``data.source=latents data.data_dir=<out>``: no VAE encoder
-pass per step. ``encode_mesh_batch`` is the one mesh-batch -> latent-batch function; the SGTT
-module calls it too when it encodes on the fly, so both paths see the same latents.
+pass per step. ``models.vae_batch.encode_mesh_batch`` is the one mesh-batch -> latent-batch
+function; the SGTT module calls it too when it encodes on the fly, so both paths see the same latents.
 
 Nothing already written is lost, as with data_prep (whose machinery this reuses): each folder
 is written hidden (OUT/.<name>.partial-<pid>), manifest last, and published by rename, so a
@@ -27,97 +27,21 @@ import shutil
 import sys
 import time
 from collections import Counter
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
 import torch
-from torch import nn
 
+from amm_lightning.bundles import FrozenVAE, load_frozen_vae
 from amm_lightning.data.latent_shards import (LATENT_FORMAT_VERSION, LATENT_KIND, MANIFEST_NAME,
-                                              bundle_hash, encode_latent_sample, shard_folder)
-from amm_lightning.models.vae_batch import vae_inputs
+                                              encode_latent_sample, shard_folder)
+from amm_lightning.models.vae_batch import encode_mesh_batch
 from data_prep.lock import OutputBusy, output_lock
 from data_prep.writer import PARTIAL_TAG, ShardTar, clean_stale_folders, replace_folder, write_json_atomic
 
 
 class EncodeError(ValueError):
     """A bad argument or input of encode_latents (one line; the CLI exits 2)."""
-
-
-# ---------------------------------------------------------------------------- the frozen VAE
-
-@dataclass
-class FrozenVAE:
-    """A VAE bundle loaded for SGTT: the network (eval, no grad), its latent statistics as
-    {name: {"mean": (D,), "std": (D,)}} float32 tensors, and the bundle hash."""
-
-    net: nn.Module
-    path: str
-    hash: str
-    config: dict
-    latent_stats: dict[str, dict[str, torch.Tensor]] = field(default_factory=dict)
-
-
-def _stats_tensors(raw: dict | None) -> dict[str, dict[str, torch.Tensor]]:
-    out: dict[str, dict[str, torch.Tensor]] = {}
-    for name, entry in (raw or {}).items():
-        if isinstance(entry, dict) and "mean" in entry and "std" in entry:
-            out[name] = {"mean": torch.tensor(entry["mean"], dtype=torch.float32),
-                         "std": torch.tensor(entry["std"], dtype=torch.float32)}
-    return out
-
-
-def load_frozen_vae(bundle_dir: str | Path, device: str | torch.device = "cpu",
-                    require_stats: bool = True) -> FrozenVAE:
-    """Load a VAE bundle frozen: eval mode, requires_grad False, through amm_lightning.bundle
-    (registry-checked, no code execution; BundleError on anything refused).
-    ``require_stats``: the bundle must hold latent_stats.json with "vertex" and "traj"."""
-    bundle_dir = Path(bundle_dir)
-    if not (bundle_dir / "config.json").is_file() or not (bundle_dir / "model.safetensors").is_file():
-        raise FileNotFoundError(f"VAE bundle {bundle_dir}: needs config.json and model.safetensors "
-                                "(python -m amm_lightning.export <ckpt> --out DIR)")
-    from amm_lightning.bundle import load_bundle
-
-    b = load_bundle(bundle_dir)
-    net, config, raw_stats = b.net, dict(b.config), b.latent_stats
-    stats = _stats_tensors(raw_stats)
-    if require_stats and not {"vertex", "traj"} <= set(stats):
-        raise FileNotFoundError(f"VAE bundle {bundle_dir}: no latent_stats.json with 'vertex' and 'traj' "
-                                "statistics (the LatentStatsCallback writes them at the end of VAE training; "
-                                "export copies them)")
-    for entry in stats.values():
-        if not (torch.isfinite(entry["std"]).all() and (entry["std"] > 0).all()):
-            raise ValueError(f"VAE bundle {bundle_dir}: latent_stats.json has a non-positive or "
-                             "non-finite std")
-    net = net.to(device).eval().requires_grad_(False)
-    return FrozenVAE(net=net, path=str(bundle_dir), hash=bundle_hash(bundle_dir), config=config,
-                     latent_stats=stats)
-
-
-# ------------------------------------------------------------------ mesh batch -> latents
-
-@torch.no_grad()
-def encode_mesh_batch(net: nn.Module, batch: dict) -> dict[str, torch.Tensor]:
-    """Collated mesh batch (docs/CONTRACTS.md) -> the latent batch keys of collate_latents:
-    shape_latent (B, n, D), mu / logvar (B, C, n, D), token_mask (B, n), chunk_mask (B, C).
-    Runs the encoder only (in fp32, whatever the surrounding autocast) on the inputs
-    run_vae gives the full pass (models/vae_batch.vae_inputs)."""
-    (vertices, *graph), kwargs = vae_inputs(batch)
-    with torch.autocast(device_type=vertices.device.type, enabled=False):
-        enc = net.encode(vertices.float(), *graph, **kwargs)
-    tok = enc.shape.token_mask.bool()
-    cm = enc.chunk_mask.bool()
-    valid = (cm[:, :, None] & tok[:, None, :])[..., None]  # (B, C, n, 1)
-    # padded token/chunk slots hold whatever the encoder made of padding: zero them, as the
-    # latent collate does, so both paths give bit-identical batches
-    return {
-        "shape_latent": enc.shape.v0_latent.float() * tok[..., None],
-        "mu": enc.mu.float() * valid,
-        "logvar": enc.logvar.float() * valid,
-        "token_mask": tok,
-        "chunk_mask": cm,
-    }
 
 
 # --------------------------------------------------------------------------------- writing

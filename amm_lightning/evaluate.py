@@ -24,7 +24,7 @@ files, next to the paper's values (Table 1, AnimateAnyMesh++). ``--json -`` prin
 document on stdout (the table then goes to stderr).
 
 Exit status: 0 ok, 1 no sample evaluated, 2 usage errors / missing or refused bundle
-(amm_lightning.bundle: one-line reason, --debug for the traceback) / missing shards / a
+(amm_lightning.bundles: one-line reason, --debug for the traceback) / missing shards / a
 generated file that is missing, not an npz, or holds wrong shapes or non-finite values.
 """
 
@@ -457,7 +457,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.preview is not None and not preview_dir:
         return _usage_error("--preview needs a folder: --preview OUTDIR (or --write-glb OUTDIR)")
     bundle = Path(args.bundle)
-    from amm_lightning.bundle import cli_errors, load_bundle
+    from amm_lightning.bundles import cli_errors, load_bundle
 
     try:
         with cli_errors("amm-eval", args.debug):  # refused bundle: one line, exit 2

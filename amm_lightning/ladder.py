@@ -298,7 +298,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.threads:
         torch.set_num_threads(args.threads)
-    from amm_lightning.bundle import cli_errors, load_bundle
+    from amm_lightning.bundles import cli_errors, load_bundle
     from amm_lightning.io.mesh_input import MeshInputError
 
     with cli_errors(prog, args.debug):

@@ -10,7 +10,7 @@ the bundle, animate() with a progress bar over the ODE steps, off with --quiet) 
 (amm_lightning/io) -> preview (amm_lightning/render) -> generation metrics
 (modules/generation_metrics.py) as a table and JSON.
 
-Bundle: what `amm-export` writes for an SGTT checkpoint (modules/sgtt_module.py,
+Bundle: what `amm-export` writes for an SGTT checkpoint (amm_lightning/bundles/sgtt.py,
 complete_sgtt_bundle): config.json names the SGTT and records "vae_bundle" {path, hash} (the
 VAE bundle copied into BUNDLE/vae) and "text_encoder" {name, weights_hash}. The VAE folder's
 hash and the text encoder's weights hash must match, otherwise the pair is refused;
@@ -61,17 +61,7 @@ FORMATS = ("glb", "npz", "obj")
 # --help stay torch-free; tests/test_sample_cli.py checks they agree)
 CHUNK_FRAMES = 16
 MAX_RESULTS = 10_000  # result files per run; each is at least a GLB
-__all__ = ["SampleError", "main", "run", "build_parser", "load_sampling_bundle", "resolve_device"]
-
-
-def __getattr__(name: str):
-    # the loader lives in animator.py; imported on use so that refusals before loading stay
-    # fast (no torch import)
-    if name == "load_sampling_bundle":
-        from amm_lightning.animator import load_sampling_bundle
-
-        return load_sampling_bundle
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__all__ = ["SampleError", "main", "run", "build_parser", "resolve_device"]
 
 
 class _Parser(argparse.ArgumentParser):
@@ -459,7 +449,7 @@ def _show_warning(message, category, filename, lineno, file=None, line=None) -> 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from amm_lightning.bundle import BundleError
+    from amm_lightning.bundles import BundleError
     from amm_lightning.io import MeshInputError
     from amm_lightning.render import PreviewError
 

@@ -39,9 +39,9 @@ from lightning.pytorch.utilities import rank_zero_only
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig, OmegaConf
 
-from amm_lightning.bundle import BundleError, _annotation_kinds, _json_kind
+from amm_lightning.bundles import BundleError, annotation_kinds, json_kind, read_checkpoint
 from amm_lightning.cluster import (SIGTERM_EXIT_CODE, AppendingCSVLogger, AtomicCheckpointIO,
-                                   SigtermCheckpoint, find_resume_checkpoint, read_checkpoint,
+                                   SigtermCheckpoint, find_resume_checkpoint,
                                    record_run_id, remove_stale_temp_files, run_id_for)
 from amm_lightning.utils.cpu_memory import set_mmap_threshold
 from amm_lightning.utils.instantiate import instantiate_callbacks, instantiate_loggers
@@ -119,21 +119,21 @@ def check_config(cfg: DictConfig) -> None:
     for key, value in trainer_cfg.items():
         if key.startswith("_") or key not in hints or isinstance(value, dict):
             continue  # _target_, and objects built by Hydra (strategy, profiler, ...)
-        kinds = _annotation_kinds(hints[key])
+        kinds = annotation_kinds(hints[key])
         if not kinds or "any" in kinds:
             continue
-        kind = _json_kind(value)
+        kind = json_kind(value)
         if kind in kinds or (kind == "int" and "float" in kinds):
             continue
         raise ConfigError(f"trainer.{key}={value!r} is a {kind}; it must be "
                           f"{' or '.join(sorted(kinds))}")
     for key, kinds in (("seed", ("int",)), ("train", ("bool",)), ("test", ("bool",)),
                        ("export", ("bool",)), ("export_overwrite", ("bool",)), ("ckpt_path", ("str", "null"))):
-        if key in cfg and _json_kind(cfg[key]) not in kinds:
+        if key in cfg and json_kind(cfg[key]) not in kinds:
             raise ConfigError(f"{key}={cfg[key]!r} must be {' or '.join(kinds)}")
     check_vae_bundle(cfg)
     if cfg.get("export", False) is True:  # refused now, not after the training
-        from amm_lightning.export import check_export_target
+        from amm_lightning.bundles import check_export_target
 
         check_export_target(Path(cfg.paths.export_dir) / cfg.task_name, bool(cfg.get("export_overwrite", False)),
                             "pass export_overwrite=true")
@@ -257,7 +257,7 @@ def train(cfg: DictConfig) -> dict:
         _say(f"SIGTERM received at step {trainer.global_step}; exit {SIGTERM_EXIT_CODE}")
         raise SystemExit(SIGTERM_EXIT_CODE)
     if cfg.get("export", False) and trainer.is_global_zero and not trainer.fast_dev_run:
-        from amm_lightning.export import export_bundle
+        from amm_lightning.bundles import export_bundle
 
         ckpt = trainer.checkpoint_callback.last_model_path if trainer.checkpoint_callback else ""
         if ckpt:
@@ -291,7 +291,7 @@ def user_error_types() -> tuple[type[BaseException], ...]:
     from amm_lightning.data.latent_shards import LatentShardError  # VAEMismatchError included
     from amm_lightning.data.pipeline import StreamError
     from amm_lightning.data.sources import DataFolderError  # missing/empty data folder or subset
-    from amm_lightning.modules.sgtt_module import ConditioningMismatchError
+    from amm_lightning.bundles import ConditioningMismatchError
 
     return (ConfigError, BundleError, StreamError, LatentShardError, ConditioningMismatchError,
             CompactHydraException, OmegaConfBaseException, DataFolderError)

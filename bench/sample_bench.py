@@ -25,8 +25,7 @@ from safetensors.torch import save_file
 
 from amm_lightning import sample
 from amm_lightning.animate import animate
-from amm_lightning.bundle import write_bundle_config
-from amm_lightning.encode_latents import bundle_hash
+from amm_lightning.bundles import bundle_hash, load_sampling_bundle, write_bundle_config
 from amm_lightning.io import load_static_mesh
 
 VAE_PRESET = {"tiny": "tiny", "base": "paper"}  # VAE preset paired with each SGTT preset
@@ -35,8 +34,7 @@ VAE_PRESET = {"tiny": "tiny", "base": "paper"}  # VAE preset paired with each SG
 def _bundle(root: Path, preset: str, vae_kwargs: dict) -> Path:
     from amm_lightning.models.dymesh_vae import DyMeshVAEFlex
     from amm_lightning.models.sgtt import SGTT, SGTT_PRESETS
-    from amm_lightning.modules.sgtt_module import (build_text_encoder_from_config,
-                                                   complete_sgtt_bundle, text_encoder_id)
+    from amm_lightning.bundles import build_text_encoder_from_config, complete_sgtt_bundle, text_encoder_id
 
     vae_dir = root / f"vae_{preset}"
     vae_dir.mkdir(parents=True)
@@ -86,7 +84,7 @@ def main() -> None:
             for T in args.frames:
                 t0 = time.perf_counter()
                 mesh = load_static_mesh(mesh_path)
-                loaded = sample.load_sampling_bundle(bundle)
+                loaded = load_sampling_bundle(bundle)
                 load = time.perf_counter() - t0
                 vae, sgtt = loaded["vae"].net, loaded["sgtt"]
                 timer = sample.StageTimer()  # the same split amm-sample prints

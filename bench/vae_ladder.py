@@ -46,7 +46,7 @@ def main() -> int:
 
     import torch
 
-    from amm_lightning.bundle import load_bundle
+    from amm_lightning.bundles import load_bundle
     from amm_lightning.ladder import format_table, run_ladder, summary
 
     torch.set_num_threads(args.threads)

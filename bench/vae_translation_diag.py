@@ -43,7 +43,7 @@ def main() -> int:
 
     from amm_lightning import ladder
     from amm_lightning.animate import normalise_rest
-    from amm_lightning.bundle import load_bundle
+    from amm_lightning.bundles import load_bundle
 
     torch.set_num_threads(args.threads)
     net = load_bundle(args.bundle).net

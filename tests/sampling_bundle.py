@@ -22,7 +22,7 @@ def tiny_vae_kwargs() -> dict:
 
 
 def write_net(out: Path, name: str, net: torch.nn.Module, kwargs: dict, **meta) -> Path:
-    from amm_lightning.bundle import write_bundle_config
+    from amm_lightning.bundles import write_bundle_config
 
     out.mkdir(parents=True, exist_ok=True)
     save_file({k: v.contiguous() for k, v in net.state_dict().items()}, str(out / "model.safetensors"))
@@ -32,11 +32,10 @@ def write_net(out: Path, name: str, net: torch.nn.Module, kwargs: dict, **meta) 
 
 def build_sampling_bundle(root: Path) -> Path:
     """root/sgtt (holding vae/), made the way amm-export makes one; returns the SGTT folder."""
-    from amm_lightning.data.latent_shards import bundle_hash
+    from amm_lightning.bundles import bundle_hash
     from amm_lightning.models.dymesh_vae import DyMeshVAEFlex
     from amm_lightning.models.sgtt import SGTT, SGTT_PRESETS
-    from amm_lightning.modules.sgtt_module import (build_text_encoder_from_config,
-                                                   complete_sgtt_bundle, text_encoder_id)
+    from amm_lightning.bundles import build_text_encoder_from_config, complete_sgtt_bundle, text_encoder_id
 
     torch.manual_seed(0)
     kwargs = tiny_vae_kwargs()

@@ -20,7 +20,7 @@ import trimesh
 
 from amm_lightning import Animator, sample
 from amm_lightning.animate import animate
-from amm_lightning.animator import load_sampling_bundle
+from amm_lightning.bundles import load_sampling_bundle
 from amm_lightning.io import load_static_mesh
 
 REPO = Path(__file__).resolve().parents[1]

@@ -9,7 +9,7 @@ import shutil
 
 import pytest
 
-from amm_lightning.data.latent_shards import bundle_hash, bundle_hash_matches, legacy_bundle_hash
+from amm_lightning.bundles import bundle_hash, bundle_hash_matches, legacy_bundle_hash
 
 
 def _vae(tiny_sampling_bundle, tmp_path):
@@ -43,7 +43,7 @@ def test_legacy_record_matches_with_a_warning(tiny_sampling_bundle, tmp_path):
 
 
 def test_sgtt_bundle_with_a_legacy_record_loads_and_export_upgrades_it(tiny_sampling_bundle, tmp_path):
-    from amm_lightning.modules.sgtt_module import complete_sgtt_bundle, load_sgtt_bundle
+    from amm_lightning.bundles import complete_sgtt_bundle, load_sgtt_bundle
 
     sgtt = tmp_path / "sgtt"
     shutil.copytree(tiny_sampling_bundle, sgtt)

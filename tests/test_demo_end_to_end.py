@@ -98,7 +98,7 @@ def test_make_demo_end_to_end_then_rerun_redoes_nothing(tmp_path):
     m = json.loads(eval_json.read_text())["metrics"]
     assert m["ave"] >= 0 and m["static_ave"] > 0, m
     # stage 5: the SGTT bundle loads with its (hash-checked) VAE
-    from amm_lightning.modules.sgtt_module import load_sgtt_bundle
+    from amm_lightning.bundles import load_sgtt_bundle
 
     b = load_sgtt_bundle(v["SGTT_BUNDLE"])
     assert b.sgtt is not None and b.vae is not None

@@ -11,7 +11,7 @@ from safetensors.torch import save_file
 
 from amm_lightning.data.datamodule import MeshDataModule
 from amm_lightning.evaluate import main
-from amm_lightning.bundle import WEIGHTS_NAME, write_bundle_config
+from amm_lightning.bundles import WEIGHTS_NAME, write_bundle_config
 from amm_lightning.models.dymesh_vae import DyMeshVAEFlex
 from amm_lightning.modules import metrics
 from data_prep.pipeline import prepare

@@ -11,7 +11,7 @@ from safetensors.torch import save_file
 
 from amm_lightning import ladder
 from amm_lightning.animate import normalise_rest
-from amm_lightning.bundle import WEIGHTS_NAME, write_bundle_config
+from amm_lightning.bundles import WEIGHTS_NAME, write_bundle_config
 from amm_lightning.io.mesh_input import load_static_mesh
 from amm_lightning.models.dymesh_vae import DyMeshVAEFlex
 

@@ -19,7 +19,7 @@ import trimesh
 from safetensors.torch import load_file, save_file
 
 from amm_lightning import sample
-from amm_lightning.data.latent_shards import bundle_hash
+from amm_lightning.bundles import bundle_hash
 
 
 def _tree(root: Path) -> dict[str, str]:
@@ -50,7 +50,7 @@ def _copy_bundle(bundle: Path, root: Path) -> Path:
 def _rehash(sgtt_dir: Path) -> None:
     """Record the (changed) vae/ folder's hash and the SGTT's statistics digest, as an export
     of such a model would."""
-    from amm_lightning.modules.sgtt_bundle import file_sha256
+    from amm_lightning.bundles import file_sha256
 
     cfg = json.loads((sgtt_dir / "config.json").read_text())
     cfg["vae_bundle"]["hash"] = bundle_hash(sgtt_dir / "vae")

@@ -17,8 +17,7 @@ from PIL import Image
 from safetensors.torch import save_file
 
 from amm_lightning import sample
-from amm_lightning.bundle import write_bundle_config
-from amm_lightning.encode_latents import bundle_hash
+from amm_lightning.bundles import bundle_hash, write_bundle_config
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -43,8 +42,7 @@ def bundles(tmp_path_factory):
     """(SGTT bundle made by export's complete_sgtt_bundle, holding vae/; another VAE bundle)."""
     from amm_lightning.models.dymesh_vae import DyMeshVAEFlex
     from amm_lightning.models.sgtt import SGTT, SGTT_PRESETS
-    from amm_lightning.modules.sgtt_module import (build_text_encoder_from_config,
-                                                   complete_sgtt_bundle, text_encoder_id)
+    from amm_lightning.bundles import build_text_encoder_from_config, complete_sgtt_bundle, text_encoder_id
 
     root = tmp_path_factory.mktemp("sample_bundles")
     torch.manual_seed(0)

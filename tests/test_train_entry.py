@@ -12,8 +12,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from amm_lightning.bundle import BundleError, load_bundle
-from amm_lightning.export import export_bundle
+from amm_lightning.bundles import BundleError, export_bundle, load_bundle
 
 
 @pytest.fixture(scope="module")

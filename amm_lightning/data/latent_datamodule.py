@@ -26,9 +26,10 @@ import numpy as np
 import torch
 
 from amm_lightning.data.datamodule import MeshDataModule
+from amm_lightning.bundles import bundle_hash, legacy_bundle_hash
 from amm_lightning.data.latent_shards import (MANIFEST_NAME, LatentSample, LatentShardError, _is_subset_name,
-                                              bundle_hash, check_latent_shards, decode_latent_sample, legacy_bundle_hash,
-                                              encode_command, read_latent_manifest)
+                                              check_latent_shards, decode_latent_sample, encode_command,
+                                              read_latent_manifest)
 from amm_lightning.data.pipeline import MeshStream, SkipCounter, StreamSpec
 from amm_lightning.data.sources import _join
 from data_prep.schema import num_chunks

@@ -1,7 +1,7 @@
 """The one place where a collated batch (docs/CONTRACTS.md "Batch") meets a VAE network.
 
 Training (VAELitModule) and evaluation (amm-eval, the ladder) call ``run_vae``, latent
-encoding (encode_latents.encode_mesh_batch) calls ``net.encode`` with the same inputs: the
+encoding (``encode_mesh_batch``: encode_latents and the SGTT module) calls ``net.encode`` with the same inputs: the
 mapping from batch keys to network arguments, ``vae_inputs``, is written once. The network
 must take the DyMeshVAEFlex forward signature
 
@@ -17,6 +17,7 @@ those keys; a batch that carries them needs a net that accepts them.
 
 from __future__ import annotations
 
+import torch
 from torch import nn
 
 # batch key -> forward keyword of the precomputed graph inputs (passed only when present)
@@ -41,3 +42,26 @@ def run_vae(net: nn.Module, batch: dict, *, sample_posterior: bool = True):
     posterior mean (a deterministic reconstruction: validation, test, export checks)."""
     args, kwargs = vae_inputs(batch)
     return net(*args, sample_posterior=sample_posterior, **kwargs)
+
+
+@torch.no_grad()
+def encode_mesh_batch(net: nn.Module, batch: dict) -> dict[str, torch.Tensor]:
+    """Collated mesh batch (docs/CONTRACTS.md) -> the latent batch keys of collate_latents:
+    shape_latent (B, n, D), mu / logvar (B, C, n, D), token_mask (B, n), chunk_mask (B, C).
+    Runs the encoder only (in fp32, whatever the surrounding autocast) on the inputs
+    run_vae gives the full pass (vae_inputs)."""
+    (vertices, *graph), kwargs = vae_inputs(batch)
+    with torch.autocast(device_type=vertices.device.type, enabled=False):
+        enc = net.encode(vertices.float(), *graph, **kwargs)
+    tok = enc.shape.token_mask.bool()
+    cm = enc.chunk_mask.bool()
+    valid = (cm[:, :, None] & tok[:, None, :])[..., None]  # (B, C, n, 1)
+    # padded token/chunk slots hold whatever the encoder made of padding: zero them, as the
+    # latent collate does, so both paths give bit-identical batches
+    return {
+        "shape_latent": enc.shape.v0_latent.float() * tok[..., None],
+        "mu": enc.mu.float() * valid,
+        "logvar": enc.logvar.float() * valid,
+        "token_mask": tok,
+        "chunk_mask": cm,
+    }

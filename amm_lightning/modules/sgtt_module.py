@@ -4,7 +4,7 @@ Text-to-Trajectory Model", "Diffusion Pipeline", "Implementation Details").
 Per training step (flow convention of amm_lightning/flow: Z_t = (1 - t) Z + t eps, t = 1 noise):
 
     latents   cached latent batch (data.source=latents) or the frozen VAE's encoding of a mesh
-              batch (data.source=raw), both through encode_latents.encode_mesh_batch
+              batch (data.source=raw), both through models.vae_batch.encode_mesh_batch
     Z         = mu + sigma * eps_z  (latent_sample="posterior", default: the VAE's latent
               statistics are those of posterior samples, and sampling must produce what the
               decoder saw in training) or mu ("mean")
@@ -38,18 +38,16 @@ import torch
 from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
 from torch import nn
 
-from amm_lightning.encode_latents import FrozenVAE, encode_mesh_batch, load_frozen_vae
+from amm_lightning.bundles import (ConditioningMismatchError, FrozenVAE, build_text_encoder_from_config,
+                                   check_conditioning, load_frozen_vae, select_modelled, text_encoder_id)
 from amm_lightning.flow import (cfg_dropout, flow_loss, interpolate, latent_mask, sample_timesteps,
                                 velocity_target)
+from amm_lightning.models.vae_batch import encode_mesh_batch
 from amm_lightning.modules.base import HPARAMS_IGNORE, BaseLitModule
 
 CONDITIONING_CHECKPOINT_KEY = "sgtt_conditioning"
 STATS_CHECKPOINT_KEY = "sgtt_latent_stats"
 DEFAULT_VAL_TIMESTEPS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
-
-
-class ConditioningMismatchError(ValueError):
-    """A checkpoint or bundle trained with another VAE bundle or text encoder."""
 
 
 def _randn(shape, generator: torch.Generator | None, device) -> torch.Tensor:
@@ -58,34 +56,11 @@ def _randn(shape, generator: torch.Generator | None, device) -> torch.Tensor:
     return torch.randn(tuple(shape), generator=generator, device=gen_device).to(device)
 
 
-# frozen text encoders are read-only: one per configuration and process (tests and tools
-# that build several modules load and hash the weights once)
-_TEXT_ENCODERS: dict[str, Any] = {}
-
-
 def _trim_text(tokens: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Drop the trailing columns that are padding in every sample (encoders pad to 77): the
     keys are masked anyway, so the result is the same, and the joint attention is shorter."""
     keep = int(mask.any(0).nonzero().max()) + 1 if mask.any() else 1
     return tokens[:, :keep], mask[:, :keep]
-
-
-def build_text_encoder_from_config(cfg: Any):
-    """``model.text_encoder``: a name ("minilm") or {name: ..., **kwargs}; None = no encoder."""
-    if cfg is None:
-        return None
-    from amm_lightning.models.text_encoder import build_text_encoder
-
-    cfg = {"name": cfg} if isinstance(cfg, str) else dict(cfg)
-    key = repr(sorted(cfg.items()))
-    if key not in _TEXT_ENCODERS:
-        kwargs = dict(cfg)
-        _TEXT_ENCODERS[key] = build_text_encoder(kwargs.pop("name"), **kwargs)
-    return _TEXT_ENCODERS[key]
-
-
-def text_encoder_id(encoder) -> dict | None:
-    return None if encoder is None else {"name": str(encoder.name), "weights_hash": str(encoder.weights_hash())}
 
 
 class SGTTLitModule(BaseLitModule):
@@ -452,33 +427,3 @@ class SGTTLitModule(BaseLitModule):
         check_conditioning(checkpoint.get(CONDITIONING_CHECKPOINT_KEY), self.conditioning, "checkpoint")
         if checkpoint.get(STATS_CHECKPOINT_KEY):
             self.set_latent_stats(checkpoint[STATS_CHECKPOINT_KEY])
-
-
-def select_modelled(stats: dict, latent_sample: str | None) -> dict:
-    """{"vertex", "traj"} for animate(): "traj" = the statistics of what the SGTT models."""
-    key = "traj_mu" if latent_sample == "mean" and "traj_mu" in stats else "traj"
-    return {"vertex": stats["vertex"], "traj": stats[key]}
-
-
-def check_conditioning(saved: dict | None, current: dict, where: str) -> None:
-    """Refuse weights trained with another VAE bundle or text encoder (ConditioningMismatchError)."""
-    from amm_lightning.data.latent_shards import recorded_hash_matches
-
-    if not saved:
-        return
-    if not recorded_hash_matches(saved.get("vae_bundle_hash"), current.get("vae_bundle_hash"),
-                                 current.get("vae_bundle")):
-        raise ConditioningMismatchError(
-            f"{where} was trained on VAE bundle {saved.get('vae_bundle')!r} (hash "
-            f"{str(saved.get('vae_bundle_hash'))[:12]}...) but model.vae_bundle={current.get('vae_bundle')!r} has hash "
-            f"{str(current.get('vae_bundle_hash'))[:12]}...; use the VAE it was trained with")
-    a, b = saved.get("text_encoder") or {}, current.get("text_encoder") or {}
-    if a and b and (a.get("name"), a.get("weights_hash")) != (b.get("name"), b.get("weights_hash")):
-        raise ConditioningMismatchError(
-            f"{where} was trained with text encoder {a.get('name')!r} (weights {str(a.get('weights_hash'))[:12]}...), "
-            f"the configured one is {b.get('name')!r} (weights {str(b.get('weights_hash'))[:12]}...)")
-
-
-# SGTT bundles live in sgtt_bundle.py; their names stay importable from here
-from amm_lightning.modules.sgtt_bundle import (SGTT_STATS_NAME, SGTT_VAE_FOLDER, SGTTBundle,  # noqa: E402,F401
-                                               complete_sgtt_bundle, load_sgtt_bundle)

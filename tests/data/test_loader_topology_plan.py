@@ -42,7 +42,7 @@ def test_batch_plan_gives_the_same_output(shard_root, workers):
     assert a.vertices_rec.abs().sum() > 0
     # latent encoding maps the batch to the encoder the way run_vae maps it to the full pass
     # (one mapping, models/vae_batch.vae_inputs): the same posterior mean on every real slot
-    from amm_lightning.encode_latents import encode_mesh_batch
+    from amm_lightning.models.vae_batch import encode_mesh_batch
 
     lat = encode_mesh_batch(net, batch)
     real = (lat["chunk_mask"][:, :, None] & lat["token_mask"][:, None, :])[..., None]

@@ -37,8 +37,8 @@ def export_vae_bundle(net: torch.nn.Module, kwargs: dict, out: Path, batches) ->
     """Write net as a bundle (format 2) with latent statistics measured on ``batches``."""
     from safetensors.torch import save_file
 
-    from amm_lightning.bundle import write_bundle_config
-    from amm_lightning.encode_latents import encode_mesh_batch
+    from amm_lightning.bundles import write_bundle_config
+    from amm_lightning.models.vae_batch import encode_mesh_batch
     from amm_lightning.modules.latent_stats import RunningStats, write_latent_stats
 
     out.mkdir(parents=True, exist_ok=True)

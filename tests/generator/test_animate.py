@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from amm_lightning.animate import animate
-from amm_lightning.encode_latents import load_frozen_vae
+from amm_lightning.bundles import load_frozen_vae
 
 
 @pytest.fixture(scope="module")

@@ -12,8 +12,8 @@ import pytest
 import torch
 
 from amm_lightning.data.latent_datamodule import SGTTDataModule, collate_latents
-from amm_lightning.data.latent_shards import (LatentShardError, VAEMismatchError, bundle_hash,
-                                              decode_latent_sample)
+from amm_lightning.bundles import bundle_hash
+from amm_lightning.data.latent_shards import LatentShardError, VAEMismatchError, decode_latent_sample
 from amm_lightning.data.pipeline import SkipCounter, raw_samples
 from amm_lightning.data.sources import resolve_shards
 from conftest import encode, mesh_batches

@@ -70,7 +70,7 @@ def test_experiment_fast_dev_run(name, extra, latent_root, tiny_vae_bundle, tmp_
 
 
 def test_ddp_two_cpu_processes_then_export(latent_root, tiny_vae_bundle, tmp_path):
-    from amm_lightning.modules.sgtt_module import load_sgtt_bundle
+    from amm_lightning.bundles import load_sgtt_bundle
 
     run = tmp_path / "ddp"
     log = _train_cli(run, "+experiment=sgtt_tiny", "data=latents_demo", "trainer=ddp_sim", "trainer.max_steps=2",
@@ -80,7 +80,7 @@ def test_ddp_two_cpu_processes_then_export(latent_root, tiny_vae_bundle, tmp_pat
     assert "MEMBER: 2/2" in log
     ckpt = torch.load(run / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
     assert ckpt["global_step"] == 2
-    from amm_lightning.data.latent_shards import bundle_hash
+    from amm_lightning.bundles import bundle_hash
 
     assert ckpt["sgtt_conditioning"]["vae_bundle_hash"] == bundle_hash(tiny_vae_bundle)
     assert not any(k.startswith(("vae", "_frozen", "text")) for k in ckpt["state_dict"])  # frozen parts not saved
@@ -94,10 +94,10 @@ def test_sgtt_bundle_with_a_foreign_vae_is_refused(tiny_vae_bundle, tmp_path):
 
     from safetensors.torch import load_file, save_file
 
-    from amm_lightning.bundle import BundleError, write_bundle_config
-    from amm_lightning.data.latent_shards import bundle_hash
+    from amm_lightning.bundles import BundleError, write_bundle_config
+    from amm_lightning.bundles import bundle_hash
     from amm_lightning.models.sgtt import SGTT, SGTT_PRESETS
-    from amm_lightning.modules.sgtt_module import load_sgtt_bundle
+    from amm_lightning.bundles import load_sgtt_bundle
 
     out = tmp_path / "sgtt"
     out.mkdir()
@@ -114,7 +114,7 @@ def test_sgtt_bundle_with_a_foreign_vae_is_refused(tiny_vae_bundle, tmp_path):
 
 
 def test_checkpoint_of_another_vae_is_refused():
-    from amm_lightning.modules.sgtt_module import ConditioningMismatchError, check_conditioning
+    from amm_lightning.bundles import ConditioningMismatchError, check_conditioning
 
     current = {"vae_bundle": "a", "vae_bundle_hash": "1" * 64, "text_encoder": {"name": "minilm", "weights_hash": "x"}}
     check_conditioning(dict(current), current, "checkpoint")

@@ -62,8 +62,7 @@ def _direct_stats(batches):
 def test_fit_uses_own_stats_then_checkpoint_and_bundle_keep_them(latent_root, skewed_vae, tmp_path, latent_sample):
     from lightning.pytorch import Trainer
 
-    from amm_lightning.export import export_bundle
-    from amm_lightning.modules.sgtt_module import load_sgtt_bundle
+    from amm_lightning.bundles import export_bundle, load_sgtt_bundle
 
     dm, batches = _latent_batches(latent_root, "DM_4096v_16f_train", skewed_vae)
     module = _module(skewed_vae, text_encoder="minilm", ema_decay=None, sample_every_n_val=0,
@@ -99,8 +98,7 @@ def test_fit_uses_own_stats_then_checkpoint_and_bundle_keep_them(latent_root, sk
 
 
 def test_old_bundle_falls_back_to_the_vae_stats_with_a_warning(latent_root, skewed_vae, tmp_path):
-    from amm_lightning.modules.sgtt_module import SGTTBundle
-    from amm_lightning.encode_latents import load_frozen_vae
+    from amm_lightning.bundles import SGTTBundle, load_frozen_vae
 
     vae = load_frozen_vae(skewed_vae)
     b = SGTTBundle(tmp_path, torch.nn.Identity(), vae, None, {"latent_sample": "mean"})
@@ -113,11 +111,9 @@ def tiny_sgtt_bundle(vae: Path, out: Path, latent_sample: str = "posterior", lat
     """An untrained tiny SGTT exported as a bundle on ``vae`` (no own statistics unless given)."""
     from safetensors.torch import save_file
 
-    from amm_lightning.bundle import write_bundle_config
-    from amm_lightning.data.latent_shards import bundle_hash
+    from amm_lightning.bundles import bundle_hash, write_bundle_config
     from amm_lightning.models.sgtt import SGTT, SGTT_PRESETS
-    from amm_lightning.modules.sgtt_module import (build_text_encoder_from_config, complete_sgtt_bundle,
-                                                   text_encoder_id)
+    from amm_lightning.bundles import build_text_encoder_from_config, complete_sgtt_bundle, text_encoder_id
 
     kwargs = dict(SGTT_PRESETS["tiny"])
     out.mkdir(parents=True)
@@ -134,7 +130,7 @@ def test_sample_cli_hands_animate_the_bundle_stats(monkeypatch, skewed_vae, tmp_
     import trimesh
 
     from amm_lightning import sample
-    from amm_lightning.encode_latents import load_frozen_vae
+    from amm_lightning.bundles import load_frozen_vae
 
     out = tiny_sgtt_bundle(skewed_vae, tmp_path / "sgtt", "mean")  # an old bundle: no own statistics
     mesh = tmp_path / "ball.obj"
@@ -171,7 +167,7 @@ def test_sgtt_tiny_alone_trains_in_rest_coordinates_and_prep_is_refused(gen_data
     import hydra
 
     from amm_lightning.data.datamodule import MeshDataModule
-    from amm_lightning.modules.sgtt_module import ConditioningMismatchError
+    from amm_lightning.bundles import ConditioningMismatchError
 
     cfg = _compose(_experiment_override("sgtt_tiny"), f"paths.data_dir={gen_data_root}")
     dm = hydra.utils.instantiate(cfg.data, _convert_="object")

@@ -9,7 +9,7 @@ import json
 import pytest
 import torch
 
-from amm_lightning import bundle as B
+from amm_lightning import bundles as B
 from amm_lightning.models.dymesh_vae import PRESETS, DyMeshVAEConfig, DyMeshVAEFlex
 from amm_lightning.models.sgtt import SGTT, SGTT_PRESETS, SGTTConfig
 

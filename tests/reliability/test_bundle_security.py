@@ -18,7 +18,7 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from amm_lightning import bundle as B
+from amm_lightning import bundles as B
 from amm_lightning.evaluate import main as eval_main
 from amm_lightning.models.dymesh_vae import DyMeshVAEFlex
 

@@ -16,8 +16,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from amm_lightning.cluster import (AtomicCheckpointIO, find_resume_checkpoint, read_checkpoint,
-                                   remove_stale_temp_files, run_id_for)
+from amm_lightning.bundles import read_checkpoint
+from amm_lightning.cluster import AtomicCheckpointIO, find_resume_checkpoint, remove_stale_temp_files, run_id_for
 from reliability_helpers import pace, run_train, train_cmd, train_env
 
 FAST = ["trainer.limit_val_batches=1", "data.batch_size=2", "data.epoch_steps=1000",
@@ -303,7 +303,7 @@ def test_config_checks_accept_the_shipped_configs(tmp_path, extra):
 
 
 def test_explicit_unreadable_checkpoint_is_one_line(tmp_path):
-    from amm_lightning.cluster import CheckpointError
+    from amm_lightning.bundles import CheckpointError
     from amm_lightning.train import resolve_ckpt_path
 
     bad = tmp_path / "bad.ckpt"

@@ -11,7 +11,7 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from amm_lightning import bundle as B
+from amm_lightning import bundles as B
 from amm_lightning.export import main as export_main
 from amm_lightning.models.dymesh_vae import DyMeshVAEFlex
 

@@ -3,7 +3,7 @@
 silently would orphan them."""
 from __future__ import annotations
 
-from amm_lightning import bundle as B
+from amm_lightning import bundles as B
 from test_export_checkpoints import _export, _run_folder
 
 

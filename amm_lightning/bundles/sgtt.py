@@ -1,13 +1,12 @@
 """SGTT bundles: export completion (the VAE reference, the text encoder id, the SGTT's own
-latent statistics) and loading with the hash-checked VAE. Split from sgtt_module.py, which
-re-exports these names.
+latent statistics) and loading with the hash-checked VAE.
 
-An SGTT bundle is a bundle (amm_lightning/bundle.py) whose config.json also holds
+An SGTT bundle is a bundle (bundles/bundle.py) whose config.json also holds
   "vae_bundle":   {"path": "vae" (a copy inside the bundle) or an absolute folder, "hash": ...}
   "text_encoder": {"name", "weights_hash", "config"} (the frozen encoder; never stored)
 and whose latent_stats.json holds the SGTT's own statistics (bundles exported before they
 existed have none: the VAE's are used, with a warning). Loading checks the VAE folder's hash
-against the recorded one.
+against the recorded one (bundles/pairing.py).
 """
 
 from __future__ import annotations
@@ -15,27 +14,31 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
+import warnings
 from pathlib import Path
 
 import torch
 from torch import nn
 
-from amm_lightning.encode_latents import FrozenVAE, load_frozen_vae
+from amm_lightning.bundles.bundle import load_bundle, read_bundle_config, write_bundle_config
+from amm_lightning.bundles.errors import BundleError
+from amm_lightning.bundles.frozen_vae import FrozenVAE, load_frozen_vae
+from amm_lightning.bundles.hashing import bundle_hash
+from amm_lightning.bundles.jsonio import read_json
+from amm_lightning.bundles.layout import BUNDLE_FILES, CONFIG_NAME, LATENT_STATS_NAME
+from amm_lightning.bundles.pairing import check_latent_dims, check_vae_pair
+from amm_lightning.bundles.text_encoders import build_text_encoder_from_config
 
 SGTT_VAE_FOLDER = "vae"
-SGTT_STATS_NAME = "latent_stats.json"  # the SGTT's own statistics (older bundles: none)
-_VAE_FILES = ("model.safetensors", "config.json", "latent_stats.json", "latent_stats.safetensors")
+SGTT_STATS_NAME = LATENT_STATS_NAME  # the SGTT's own statistics (older bundles: none)
 
 
 def complete_sgtt_bundle(bundle_dir: str | Path, conditioning: dict | None, copy_vae: bool = True,
                          latent_stats: dict | None = None) -> Path:
-    """Add the VAE reference and text encoder id to an exported SGTT bundle (export.py calls
+    """Add the VAE reference and text encoder id to an exported SGTT bundle (export calls
     this). ``copy_vae``: copy the VAE bundle into ``<bundle>/vae`` so the bundle is whole.
     ``latent_stats``: the SGTT's own statistics (checkpoint[STATS_CHECKPOINT_KEY]), written
     as the bundle's latent_stats.json: the ones sampling uses."""
-    from amm_lightning.bundle import BundleError, read_bundle_config, write_bundle_config
-    from amm_lightning.data.latent_shards import bundle_hash, bundle_hash_matches
-
     out = Path(bundle_dir)
     if not conditioning or not conditioning.get("vae_bundle_hash"):
         raise BundleError(f"{out}: the checkpoint records no VAE bundle (not an SGTTLitModule checkpoint?)")
@@ -43,8 +46,8 @@ def complete_sgtt_bundle(bundle_dir: str | Path, conditioning: dict | None, copy
     if not src.is_dir():
         raise BundleError(f"{out}: the VAE bundle the SGTT was trained on, {src}, is gone; "
                           "export needs it to make a usable bundle")
-    if not bundle_hash_matches(src, conditioning["vae_bundle_hash"]):
-        raise BundleError(f"{out}: VAE bundle {src} changed since the SGTT was trained on it (hash differs)")
+    check_vae_pair(src, conditioning["vae_bundle_hash"],
+                   f"{out}: VAE bundle {src} changed since the SGTT was trained on it (hash differs)")
     if latent_stats:
         from amm_lightning.modules.latent_stats import plain_to_tensors
 
@@ -58,7 +61,7 @@ def complete_sgtt_bundle(bundle_dir: str | Path, conditioning: dict | None, copy
     if copy_vae:
         dst = out / SGTT_VAE_FOLDER
         dst.mkdir(parents=True, exist_ok=True)
-        for name in _VAE_FILES:
+        for name in BUNDLE_FILES:
             if (src / name).is_file():
                 shutil.copyfile(src / name, dst / name)
         ref = SGTT_VAE_FOLDER
@@ -82,19 +85,27 @@ def file_sha256(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-class SGTTBundle:
-    """A loaded SGTT bundle: ``sgtt`` (eval), ``vae`` (FrozenVAE, hash-checked), the text
-    encoder id, and ``text_encoder()`` to build that encoder (weights hash checked)."""
+def select_modelled(stats: dict, latent_sample: str | None) -> dict:
+    """{"vertex", "traj"} for animate(): "traj" = the statistics of what the SGTT models."""
+    key = "traj_mu" if latent_sample == "mean" and "traj_mu" in stats else "traj"
+    return {"vertex": stats["vertex"], "traj": stats[key]}
 
-    def __init__(self, path: Path, sgtt: nn.Module, vae: FrozenVAE, text_id: dict | None, config: dict):
+
+class SGTTBundle:
+    """A loaded SGTT bundle: ``sgtt`` (eval), ``vae`` (FrozenVAE, hash-checked) and the folder
+    it came from (``vae_dir``), the text encoder id, and ``text_encoder()`` to build that
+    encoder (weights hash checked)."""
+
+    def __init__(self, path: Path, sgtt: nn.Module, vae: FrozenVAE, text_id: dict | None, config: dict,
+                 vae_dir: Path | None = None):
         self.path, self.sgtt, self.vae, self.text_id, self.config = path, sgtt, vae, text_id, config
+        self.vae_dir = Path(vae.path) if vae_dir is None else Path(vae_dir)
         self._stats: dict | None = None
 
     @property
     def own_latent_stats(self) -> dict | None:
         """The SGTT's own statistics (<bundle>/latent_stats.json) as tensors; None in bundles
         exported before they existed."""
-        from amm_lightning.bundle import BundleError, read_json
         from amm_lightning.modules.latent_stats import plain_to_tensors
 
         f = Path(self.path) / SGTT_STATS_NAME
@@ -114,27 +125,26 @@ class SGTTBundle:
         return stats
 
     @property
+    def latent_stats_file(self) -> Path:
+        """Where ``latent_stats`` comes from: the bundle's own file, else the VAE's."""
+        own = Path(self.path) / SGTT_STATS_NAME
+        return own if own.is_file() else self.vae_dir / LATENT_STATS_NAME
+
+    @property
     def latent_stats(self) -> dict:
         """What animate(latent_stats=...) needs for this SGTT ("traj" = what it was trained on):
         its own statistics; for older bundles the VAE's, with a warning."""
         if self._stats is None:
             stats = self.own_latent_stats
             if stats is None:
-                import warnings
-
                 warnings.warn(f"{self.path}: SGTT bundle without its own latent statistics (exported before "
                               "they existed): using the VAE bundle's; re-export or retrain for the right scaling",
                               stacklevel=2)
                 stats = self.vae.latent_stats
-            from amm_lightning.modules.sgtt_module import select_modelled
-
             self._stats = select_modelled(stats, self.config.get("latent_sample"))
         return self._stats
 
     def text_encoder(self, device: str | torch.device = "cpu"):
-        from amm_lightning.bundle import BundleError
-        from amm_lightning.modules.sgtt_module import build_text_encoder_from_config
-
         if not self.text_id:
             raise BundleError(f"{self.path}: the bundle names no text encoder")
         enc = build_text_encoder_from_config(self.text_id.get("config") or self.text_id["name"])
@@ -144,22 +154,39 @@ class SGTTBundle:
         return enc.to(device) if hasattr(enc, "to") else enc
 
 
-def load_sgtt_bundle(bundle_dir: str | Path, device: str | torch.device = "cpu") -> SGTTBundle:
-    """SGTT bundle folder -> SGTTBundle. BundleError (one line) for a missing or mismatched VAE."""
-    from amm_lightning.bundle import BundleError, load_bundle
-    from amm_lightning.data.latent_shards import bundle_hash_matches
+def paired_vae_dir(path: Path, config: dict, vae_bundle: str | Path | None = None) -> Path:
+    """The VAE folder of SGTT bundle ``path`` (config.json read as ``config``): the recorded
+    one, or ``vae_bundle`` in its place; either way hash-checked against the record."""
+    ref = config.get("vae_bundle")
+    if vae_bundle is not None:
+        vae_dir = Path(vae_bundle)
+        if not (isinstance(ref, dict) and isinstance(ref.get("hash"), str)):
+            raise BundleError(f"{path}/{CONFIG_NAME}: no 'vae_bundle' {{path, hash}} entry")
+        try:
+            check_vae_pair(vae_dir, ref["hash"], f"VAE/SGTT pair does not belong together: {path} was trained on "
+                                                 f"VAE {ref['hash'][:12]}..., --vae-bundle {vae_dir} is another VAE")
+        except FileNotFoundError as e:
+            raise BundleError(f"--vae-bundle {vae_dir}: {e}") from None
+        return vae_dir
+    if not (isinstance(ref, dict) and isinstance(ref.get("path"), str) and isinstance(ref.get("hash"), str)):
+        raise BundleError(f"{path}/{CONFIG_NAME}: no 'vae_bundle' {{path, hash}} entry")
+    vae_dir = Path(ref["path"]) if Path(ref["path"]).is_absolute() else path / ref["path"]
+    if not vae_dir.is_dir():
+        raise BundleError(f"{path}: its VAE bundle {vae_dir} is missing")
+    check_vae_pair(vae_dir, ref["hash"],
+                   f"{path}: VAE bundle {vae_dir} is not the one this SGTT was trained with (hash differs)")
+    return vae_dir
 
+
+def load_sgtt_bundle(bundle_dir: str | Path, device: str | torch.device = "cpu",
+                     vae_bundle: str | Path | None = None) -> SGTTBundle:
+    """SGTT bundle folder -> SGTTBundle. ``vae_bundle`` replaces the recorded VAE folder (its
+    hash is still checked). BundleError (one line) for a missing or mismatched VAE."""
     path = Path(bundle_dir)
     b = load_bundle(path)
     if b.net_class != "SGTT":
         raise BundleError(f"{path}: holds a {b.net_class}, not an SGTT bundle")
-    ref = b.config.get("vae_bundle")
-    if not (isinstance(ref, dict) and isinstance(ref.get("path"), str) and isinstance(ref.get("hash"), str)):
-        raise BundleError(f"{path}/config.json: no 'vae_bundle' {{path, hash}} entry")
-    vae_dir = Path(ref["path"]) if Path(ref["path"]).is_absolute() else path / ref["path"]
-    if not vae_dir.is_dir():
-        raise BundleError(f"{path}: its VAE bundle {vae_dir} is missing")
-    if not bundle_hash_matches(vae_dir, ref["hash"]):
-        raise BundleError(f"{path}: VAE bundle {vae_dir} is not the one this SGTT was trained with (hash differs)")
+    vae_dir = paired_vae_dir(path, b.config, vae_bundle)
     vae = load_frozen_vae(vae_dir, device)
-    return SGTTBundle(path, b.net.to(device).eval(), vae, b.config.get("text_encoder"), b.config)
+    check_latent_dims(b.net, vae.net)
+    return SGTTBundle(path, b.net.to(device).eval(), vae, b.config.get("text_encoder"), b.config, vae_dir)

@@ -1,7 +1,6 @@
-"""The weights side of bundle loading (amm_lightning/bundle.py): safetensors files checked
-without trusting them, a header compared with a network's state_dict, and a budget that
-stops building a network far larger than its weights. ``BundleError`` is defined here and
-re-exported by bundle.py."""
+"""The weights side of bundle loading: safetensors files checked without trusting them, a
+header compared with a network's state_dict, and a budget that stops building a network far
+larger than its weights."""
 
 from __future__ import annotations
 
@@ -13,21 +12,13 @@ from typing import Iterator
 
 import torch
 
+from amm_lightning.bundles.errors import BundleError
+from amm_lightning.bundles.jsonio import reject_constant
+
 MAX_SAFETENSORS_HEADER = 64 << 20
 # dtypes a safetensors header may name -> bytes per element
 _ST_DTYPE_BYTES = {"BOOL": 1, "U8": 1, "I8": 1, "F8_E5M2": 1, "F8_E4M3": 1, "I16": 2, "U16": 2,
                    "F16": 2, "BF16": 2, "I32": 4, "U32": 4, "F32": 4, "I64": 8, "U64": 8, "F64": 8}
-
-
-class BundleError(ValueError):
-    """A bundle (or a checkpoint given to export) that is refused; the message is one line."""
-
-    def __init__(self, message: str):
-        super().__init__(" ".join(str(message).split()))
-
-
-def _reject_constant(name: str):
-    raise ValueError(f"non-finite number {name}")
 
 
 def check_safetensors_file(path: Path) -> dict[str, dict]:
@@ -47,7 +38,7 @@ def check_safetensors_file(path: Path) -> dict[str, dict]:
                               f"{size}; a pickle or zip checkpoint is refused, export it with amm-export)")
         raw = f.read(n)
     try:
-        header = json.loads(raw.decode("utf-8"), parse_constant=_reject_constant)
+        header = json.loads(raw.decode("utf-8"), parse_constant=reject_constant)
     except (UnicodeDecodeError, ValueError, RecursionError):
         raise BundleError(f"{path}: not a safetensors file (header is not JSON)") from None
     if not isinstance(header, dict):
