@@ -294,12 +294,12 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
 
 def write_sheet(path: Path, gt: np.ndarray, gen: np.ndarray, faces: np.ndarray, prompt: str, size: int = 112) -> None:
     """8 evenly spaced frames, ground truth | generated side by side, one shared camera."""
-    from amm_lightning.render.preview import _label, render_comparison, write_png
+    from amm_lightning.render.preview import label_image, render_comparison, write_png
 
     pick = np.unique(np.linspace(0, len(gen) - 1, 8).round().astype(int))
     frames = render_comparison([("ground truth", gt[pick]), (f"generated: {prompt[:28]}", gen[pick])], faces,
                                size=size)
-    frames = [_label(f, f"t={t}", bottom=True) for f, t in zip(frames, pick)]  # the real frame index
+    frames = [label_image(f, f"t={t}", bottom=True) for f, t in zip(frames, pick)]  # the real frame index
     rows = [np.concatenate(frames[i:i + 4], axis=1) for i in range(0, len(frames), 4)]
     rows[-1] = np.pad(rows[-1], ((0, 0), (0, rows[0].shape[1] - rows[-1].shape[1]), (0, 0)), constant_values=255)
     path.parent.mkdir(parents=True, exist_ok=True)

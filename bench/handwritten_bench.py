@@ -70,9 +70,9 @@ def glb_case(n: int, frames: int, reps: int) -> dict:
 
 
 def _copy_bin(b):
-    from amm_lightning.io.glb_writer import _Bin
+    from amm_lightning.io.glb_writer import BinChunk
 
-    c = _Bin()
+    c = BinChunk()
     c.data = bytearray(b.data)
     c.views = [dict(v) for v in b.views]
     c.accessors = [dict(a) for a in b.accessors]

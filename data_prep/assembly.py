@@ -45,7 +45,7 @@ def read_span(path: Path, span: Span) -> np.ndarray:
         data = fh.read(span[1])
     if len(data) != span[1]:
         raise OSError(f"{path}: staging blob is truncated (re-run with --force)")
-    return schema._npy_load(data)  # the reader's fast header parse; never unpickles
+    return schema.npy_load(data)  # the reader's fast header parse; never unpickles
 
 
 def sample_meta(r: SourceRecord, s: StagedWindow, clip: StagedClip, identity: str, split: str,

@@ -118,7 +118,7 @@ class Sample:
     meta: dict[str, Any]
 
 
-def _npy_bytes(a: np.ndarray) -> bytes:
+def npy_bytes(a: np.ndarray) -> bytes:
     buf = io.BytesIO()
     np.lib.format.write_array(buf, np.ascontiguousarray(a), allow_pickle=False)
     return buf.getvalue()
@@ -127,8 +127,8 @@ def _npy_bytes(a: np.ndarray) -> bytes:
 _NPY_HEADER = re.compile(rb"\{'descr': '([<|][fiu][1248])', 'fortran_order': False, 'shape': \(([0-9, ]*)\), \}")
 
 
-def _npy_load(data: bytes) -> np.ndarray:
-    # fast path for what _npy_bytes writes (numpy's own reader parses the header with
+def npy_load(data: bytes) -> np.ndarray:
+    # fast path for what npy_bytes writes (numpy's own reader parses the header with
     # ast.literal_eval, a tenth of the loader's time per sample); anything else goes
     # through numpy with allow_pickle=False: an object array is rejected, never unpickled
     if data[:8] == b"\x93NUMPY\x01\x00" and len(data) >= 10:
@@ -154,8 +154,8 @@ def encode_sample(key: str, vertices: np.ndarray, faces: np.ndarray, meta: dict[
     validate(key, vertices, faces, meta)
     return {
         "__key__": key,
-        VERTICES_KEY: _npy_bytes(vertices.astype(vertex_dtype)),
-        FACES_KEY: _npy_bytes(faces.astype(np.int32)),
+        VERTICES_KEY: npy_bytes(vertices.astype(vertex_dtype)),
+        FACES_KEY: npy_bytes(faces.astype(np.int32)),
         META_KEY: json.dumps(meta, sort_keys=True).encode("utf-8"),
     }
 
@@ -168,8 +168,8 @@ def decode_sample(raw: dict[str, Any]) -> Sample:
     if missing:
         raise SampleError(f"{where}: missing members {missing}")
     try:
-        vertices = _npy_load(raw[VERTICES_KEY]).astype(np.float32)
-        faces = _npy_load(raw[FACES_KEY]).astype(np.int64)
+        vertices = npy_load(raw[VERTICES_KEY]).astype(np.float32)
+        faces = npy_load(raw[FACES_KEY]).astype(np.int64)
         meta = json.loads(raw[META_KEY].decode("utf-8"))
     except Exception as e:  # corrupt member
         raise SampleError(f"{where}: unreadable member ({type(e).__name__}: {e})") from e

@@ -159,7 +159,7 @@ def stage_source(spec: SourceSpec, cfg: PrepConfig, cache_dir: Path) -> SourceRe
     blob = bytearray()
 
     def put(array: np.ndarray) -> Span:
-        data = schema._npy_bytes(array)
+        data = schema.npy_bytes(array)
         span = [len(blob), len(data)]
         blob.extend(data)
         return span

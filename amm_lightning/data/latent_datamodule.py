@@ -27,11 +27,11 @@ import torch
 
 from amm_lightning.data.datamodule import MeshDataModule
 from amm_lightning.bundles import bundle_hash, legacy_bundle_hash
-from amm_lightning.data.latent_shards import (MANIFEST_NAME, LatentSample, LatentShardError, _is_subset_name,
+from amm_lightning.data.latent_shards import (MANIFEST_NAME, LatentSample, LatentShardError,
                                               check_latent_shards, decode_latent_sample, encode_command,
                                               read_latent_manifest)
 from amm_lightning.data.pipeline import MeshStream, SkipCounter, StreamSpec
-from amm_lightning.data.sources import _join
+from amm_lightning.data.sources import is_subset_name, join_path
 from data_prep.schema import num_chunks
 
 # n = N / 8 tokens for the vertex buckets of datamodule.DEFAULT_VERTEX_BUCKETS
@@ -177,12 +177,12 @@ class SGTTDataModule(MeshDataModule):
         parts = [str(x).strip() for item in ([spec] if isinstance(spec, str) else list(spec))
                  for x in str(item).split("::") if str(x).strip()]
         for part in parts:
-            if _is_subset_name(part) and self.data_dir is not None:
-                read_latent_manifest(_join(self.data_dir, part), self.vae_bundle)
+            if is_subset_name(part) and self.data_dir is not None:
+                read_latent_manifest(join_path(self.data_dir, part), self.vae_bundle)
         try:
             urls = super()._resolve(spec)
         except FileNotFoundError as e:
-            folder = _join(self.data_dir or ".", parts[0] if parts else "?")
+            folder = join_path(self.data_dir or ".", parts[0] if parts else "?")
             raise LatentShardError(f"{' '.join(str(e).split())} (encode the latents: "
                                    f"{encode_command(folder, self.vae_bundle)})") from None
         piped = [u for u in urls if u.startswith("pipe:")]

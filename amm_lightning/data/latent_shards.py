@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from data_prep.schema import _npy_bytes, _npy_load
+from data_prep.schema import npy_bytes, npy_load
 
 LATENT_FORMAT_VERSION = 1
 LATENT_KIND = "sgtt_latents"
@@ -112,15 +112,15 @@ def encode_latent_sample(key: str, shape_latent: np.ndarray, mu: np.ndarray, log
     validate_latent_sample(key, sample)
     raw = {
         "__key__": key,
-        SHAPE_KEY: _npy_bytes(sample.shape_latent),
-        MU_KEY: _npy_bytes(sample.mu),
-        LOGVAR_KEY: _npy_bytes(sample.logvar),
-        REST_KEY: _npy_bytes(sample.rest),
-        FACES_KEY: _npy_bytes(sample.faces.astype(np.int32)),
+        SHAPE_KEY: npy_bytes(sample.shape_latent),
+        MU_KEY: npy_bytes(sample.mu),
+        LOGVAR_KEY: npy_bytes(sample.logvar),
+        REST_KEY: npy_bytes(sample.rest),
+        FACES_KEY: npy_bytes(sample.faces.astype(np.int32)),
         META_KEY: json.dumps(sample.meta, sort_keys=True).encode("utf-8"),
     }
     if sample.text is not None:
-        raw[TEXT_KEY] = _npy_bytes(sample.text.astype(np.float16))
+        raw[TEXT_KEY] = npy_bytes(sample.text.astype(np.float16))
     return raw
 
 
@@ -135,13 +135,13 @@ def decode_latent_sample(raw: dict[str, Any]) -> LatentSample:
     try:
         sample = LatentSample(
             key=key,
-            shape_latent=_npy_load(raw[SHAPE_KEY]).astype(np.float32),
-            mu=_npy_load(raw[MU_KEY]).astype(np.float32),
-            logvar=_npy_load(raw[LOGVAR_KEY]).astype(np.float32),
-            rest=_npy_load(raw[REST_KEY]).astype(np.float32),
-            faces=_npy_load(raw[FACES_KEY]).astype(np.int64),
+            shape_latent=npy_load(raw[SHAPE_KEY]).astype(np.float32),
+            mu=npy_load(raw[MU_KEY]).astype(np.float32),
+            logvar=npy_load(raw[LOGVAR_KEY]).astype(np.float32),
+            rest=npy_load(raw[REST_KEY]).astype(np.float32),
+            faces=npy_load(raw[FACES_KEY]).astype(np.int64),
             meta=json.loads(raw[META_KEY].decode("utf-8")),
-            text=_npy_load(raw[TEXT_KEY]).astype(np.float32) if TEXT_KEY in raw else None,
+            text=npy_load(raw[TEXT_KEY]).astype(np.float32) if TEXT_KEY in raw else None,
         )
     except Exception as e:  # corrupt member
         raise LatentShardError(f"{where}: unreadable member ({type(e).__name__}: {e})") from e
@@ -185,12 +185,14 @@ def encode_command(folder: str, vae_bundle: str | None, manifest: dict | None = 
                    text_encoder: str | None = None) -> str:
     """The encode_latents command line that (re)makes latent folder ``folder`` with
     ``vae_bundle``: the mesh shards it came from when its manifest names them."""
+    from amm_lightning.data.sources import is_subset_name
+
     root, name = shard_folder(folder), folder.rstrip("/").rsplit("/", 1)[-1]
     sources = (manifest or {}).get("source_shards") or [None]
     src = shard_folder(sources[0]) if isinstance(sources[0], str) else None
     if src is None:
         shards = f"--data-dir <mesh shard root> --shards {name}"
-    elif _is_subset_name(src.rsplit("/", 1)[-1]):
+    elif is_subset_name(src.rsplit("/", 1)[-1]):
         shards = f"--data-dir {shard_folder(src)} --shards {src.rsplit('/', 1)[-1]}"
     else:
         shards = f"--shards '{src}/*.tar'"
@@ -199,24 +201,14 @@ def encode_command(folder: str, vae_bundle: str | None, manifest: dict | None = 
             f"--out {root}{text}")
 
 
-def _is_subset_name(name: str) -> bool:
-    from data_prep.schema import parse_subset_name
-
-    try:
-        parse_subset_name(name)
-        return True
-    except ValueError:
-        return False
-
-
 def read_latent_manifest(folder: str, vae_bundle: str | None = None) -> dict:
     """manifest.json of a latent folder (local or fsspec URL); LatentShardError, one line
     "<folder>: <problem> (<what to run>)", when it is missing, is not a latent manifest or
     names shards outside its folder. ``vae_bundle`` goes into the suggested command."""
-    from amm_lightning.data.sources import _read_manifest
+    from amm_lightning.data.sources import read_manifest
 
     try:
-        manifest = _read_manifest(folder)
+        manifest = read_manifest(folder)
     except FileNotFoundError as e:  # not JSON
         raise LatentShardError(f"{e} (re-encode: {encode_command(folder, vae_bundle)})") from None
     except Exception as e:  # a URL fsspec cannot open

@@ -25,7 +25,7 @@ def is_remote(url: str) -> bool:
     return len(scheme) > 1 and scheme != "file"  # len > 1: "C:" is a drive, not a scheme
 
 
-def _is_subset_name(spec: str) -> bool:
+def is_subset_name(spec: str) -> bool:
     try:
         schema.parse_subset_name(spec)
         return True
@@ -33,12 +33,12 @@ def _is_subset_name(spec: str) -> bool:
         return False
 
 
-def _join(root: str, *parts: str) -> str:
+def join_path(root: str, *parts: str) -> str:
     return "/".join([root.rstrip("/"), *parts]) if is_remote(root) else os.path.join(root, *parts)
 
 
-def _read_manifest(folder: str) -> dict | None:
-    path = _join(folder, schema.MANIFEST_NAME)
+def read_manifest(folder: str) -> dict | None:
+    path = join_path(folder, schema.MANIFEST_NAME)
     if is_remote(folder):
         import fsspec
 
@@ -72,7 +72,7 @@ def missing_subset_problem(name: str, data_dir: str) -> str:
     if not os.path.isdir(data_dir):
         return f"{data_dir}: no such folder"
     held = sorted(d for d in os.listdir(data_dir)
-                  if _is_subset_name(d) and os.path.isfile(os.path.join(data_dir, d, schema.MANIFEST_NAME)))
+                  if is_subset_name(d) and os.path.isfile(os.path.join(data_dir, d, schema.MANIFEST_NAME)))
     if not held:
         return f"{data_dir}: holds no shard subsets (no DM_*/{schema.MANIFEST_NAME})"
     shown = ", ".join(held[:6]) + (f", ... ({len(held)} in all)" if len(held) > 6 else "")
@@ -84,7 +84,7 @@ def what_to_run(spec, data_dir: str | None, empty: bool = False) -> str:
     (latent folders: SGTTDataModule names the encode_latents command itself)."""
     parts = [p.strip() for item in ([spec] if isinstance(spec, str) else list(spec))
              for p in str(item).split("::")]
-    names = [p for p in parts if _is_subset_name(p)]
+    names = [p for p in parts if is_subset_name(p)]
     if empty:
         return ("data_prep splits by source file: give it more files (or name them with --val-sources / "
                 "--test-sources), or point data.val / data.test at another subset")
@@ -101,8 +101,8 @@ def _resolve_subset(name: str, data_dir: str | None) -> list[str]:
     prep) and its tars are never read."""
     if data_dir is None:
         raise FileNotFoundError(f"shard spec {name!r} is a subset name but data_dir is not set")
-    folder = _join(data_dir, name)
-    manifest = _read_manifest(folder)
+    folder = join_path(data_dir, name)
+    manifest = read_manifest(folder)
     if manifest is None:
         hint = ("; its *.tar without a manifest are an unfinished data_prep run (rerun it, or name "
                 "the tar files as a path/glob to read them anyway)"
@@ -111,9 +111,9 @@ def _resolve_subset(name: str, data_dir: str | None) -> list[str]:
             raise DataFolderError(missing_subset_problem(name, data_dir))
         raise FileNotFoundError(f"subset {name!r}: no {schema.MANIFEST_NAME} under {folder}{hint}")
     if not isinstance(manifest, dict) or not isinstance(manifest.get("shards", []), list):
-        raise FileNotFoundError(f"subset {name!r}: {_join(folder, schema.MANIFEST_NAME)} is not a "
+        raise FileNotFoundError(f"subset {name!r}: {join_path(folder, schema.MANIFEST_NAME)} is not a "
                                 f"subset manifest (no 'shards' list)")
-    shards = [_join(folder, s) for s in manifest.get("shards", [])]
+    shards = [join_path(folder, s) for s in manifest.get("shards", [])]
     if not shards:
         raise DataFolderError(f"{folder}: subset {name} holds no samples ({schema.MANIFEST_NAME} lists "
                               "no shards; data_prep found no source for this split)", empty=True)
@@ -138,7 +138,7 @@ def manifest_sample_counts(urls: Sequence[str]) -> dict[str, int]:
     counts: dict[str, int] = {}
     for folder, members in by_folder.items():
         try:
-            manifest = _read_manifest(folder)
+            manifest = read_manifest(folder)
         except Exception:  # unreadable or not JSON: no counts to check (resolution reports it)
             continue
         if not isinstance(manifest, dict):
@@ -188,7 +188,7 @@ def resolve_shards(spec: str | Sequence[str], data_dir: str | None = None) -> li
             part = part.strip()
             if not part:
                 continue
-            found = (_resolve_subset(part, data_dir) if _is_subset_name(part)
+            found = (_resolve_subset(part, data_dir) if is_subset_name(part)
                      else _expand_pattern(part, data_dir))
             if not found:
                 raise FileNotFoundError(f"no shards match {part!r}"

@@ -1,6 +1,6 @@
 """Vertex animation -> animated glTF 2.0 binary (.glb).
 
-Only the GLB framing (pack_glb / unpack_glb, ~40 lines) and the accessor layout (_Bin) are
+Only the GLB framing (pack_glb / unpack_glb, ~40 lines) and the accessor layout (BinChunk) are
 our own; trimesh writes the input's parts for animated_glb.py and the tests read files back
 with pygltflib. Why not pygltflib for the framing too (bench/handwritten_bench.py, 2-core VM
 under load, 50,176 vertices x 64 frames, 38 MB): it packs the same document and BIN chunk in
@@ -26,14 +26,12 @@ from pathlib import Path
 
 import numpy as np
 
-GLB_MAGIC = 0x46546C67  # "glTF"
-CHUNK_JSON = 0x4E4F534A
-CHUNK_BIN = 0x004E4942
+from data_prep.readers.gltf_container import CHUNK_BIN, CHUNK_JSON, GLB_MAGIC  # the reader's framing constants
 FLOAT, UNSIGNED_INT = 5126, 5125
 ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER = 34962, 34963
 
 
-class _Bin:
+class BinChunk:
     """The BIN chunk under construction: every bufferView starts 4-byte aligned."""
 
     def __init__(self):
@@ -97,7 +95,7 @@ def build_glb(vertices, faces, fps: float = 30.0, name: str = "animation",
         v = v + np.asarray(center, np.float64).reshape(1, 1, 3)
     num_frames = v.shape[0]
 
-    b = _Bin()
+    b = BinChunk()
     base = v[0].astype(np.float32)
     attributes = {"POSITION": b.add(base, "VEC3", ARRAY_BUFFER, min_max=True)}
     base_normals = None
@@ -150,7 +148,7 @@ def build_glb(vertices, faces, fps: float = 30.0, name: str = "animation",
     return pack_glb(doc, b)
 
 
-def pack_glb(doc: dict, b: _Bin) -> bytes:
+def pack_glb(doc: dict, b: BinChunk) -> bytes:
     """GLB container bytes of a document whose single buffer is b (views/accessors set)."""
     pad = (-len(b.data)) % 4
     b.data.extend(b"\0" * pad)
@@ -166,15 +164,15 @@ def pack_glb(doc: dict, b: _Bin) -> bytes:
                      struct.pack("<II", len(b.data), CHUNK_BIN), bytes(b.data)])
 
 
-def unpack_glb(data: bytes) -> tuple[dict, _Bin]:
-    """(document, BIN chunk as a _Bin holding the file's views and accessors) of GLB bytes
+def unpack_glb(data: bytes) -> tuple[dict, BinChunk]:
+    """(document, BIN chunk as a BinChunk holding the file's views and accessors) of GLB bytes
     with one buffer (as written here or by trimesh)."""
     magic, version, length = struct.unpack_from("<III", data, 0)
     if magic != GLB_MAGIC or version != 2 or length != len(data):
         raise ValueError("not a glTF 2.0 binary")
     js_len, js_type = struct.unpack_from("<II", data, 12)
     doc = json.loads(data[20:20 + js_len])
-    b = _Bin()
+    b = BinChunk()
     if 20 + js_len < len(data):
         bin_len, bin_type = struct.unpack_from("<II", data, 20 + js_len)
         if bin_type != CHUNK_BIN:

@@ -45,7 +45,7 @@ def render_frames(vertices, faces, size: int | tuple[int, int] = 256, azimuth: f
     return np.stack([render_mesh(frame, faces, cam, color=color) for frame in v])
 
 
-def _label(img: np.ndarray, text: str, bottom: bool = False) -> np.ndarray:
+def label_image(img: np.ndarray, text: str, bottom: bool = False) -> np.ndarray:
     pil = Image.fromarray(img)
     ImageDraw.Draw(pil).text((4, img.shape[0] - 14 if bottom else 2), text, fill=(0, 0, 0))
     return np.asarray(pil)
@@ -66,7 +66,7 @@ def render_comparison(sequences: Sequence[tuple[str, np.ndarray]], faces,
     panels = []
     for i, (name, v) in enumerate(seqs):
         frames = render_frames(v[:T], faces, camera=cam, color=COMPARE_COLORS[i % 4])
-        panels.append(np.stack([_label(f, name) for f in frames]))
+        panels.append(np.stack([label_image(f, name) for f in frames]))
     return np.concatenate(panels, axis=2)
 
 
@@ -82,7 +82,7 @@ def contact_sheet(frames: np.ndarray, max_frames: int = 8, columns: int = 4,
     sheet = np.full((rows * H, columns * W, 3), 255, np.uint8)
     for k, t in enumerate(pick):
         r, c = divmod(k, columns)
-        sheet[r * H:(r + 1) * H, c * W:(c + 1) * W] = _label(frames[t], f"t={t if frame_ids is None else int(frame_ids[t])}", bottom=True)
+        sheet[r * H:(r + 1) * H, c * W:(c + 1) * W] = label_image(frames[t], f"t={t if frame_ids is None else int(frame_ids[t])}", bottom=True)
     return sheet
 
 

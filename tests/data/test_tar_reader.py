@@ -10,7 +10,7 @@ import pytest
 
 from amm_lightning.data.pipeline import BadSampleWarning, SkipCounter, _opened, _tar_members
 from amm_lightning.data.tar_reader import TarFormatError, iter_regular_members
-from data_prep.schema import _npy_bytes, _npy_load
+from data_prep.schema import npy_bytes, npy_load
 
 
 def _write_tar(path, members, fmt=tarfile.PAX_FORMAT):
@@ -71,19 +71,19 @@ def test_gzip_shard_with_tar_name_falls_back_to_tarfile(tmp_path):
                                np.arange(12, dtype=np.int32).reshape(4, 3), np.zeros((0, 3), np.int32),
                                np.arange(5, dtype=np.int64), np.ones((2, 3), np.float16)])
 def test_fast_npy_matches_numpy(a):
-    b = _npy_bytes(a)
-    got, ref = _npy_load(b), np.lib.format.read_array(io.BytesIO(b), allow_pickle=False)
+    b = npy_bytes(a)
+    got, ref = npy_load(b), np.lib.format.read_array(io.BytesIO(b), allow_pickle=False)
     assert got.dtype == ref.dtype and got.shape == ref.shape and np.array_equal(got, ref)
 
 
 def test_npy_wrong_size_fortran_and_object_arrays():
     with pytest.raises(ValueError, match="payload"):
-        _npy_load(_npy_bytes(np.zeros((4, 3), np.float32))[:-4])
+        npy_load(npy_bytes(np.zeros((4, 3), np.float32))[:-4])
     buf = io.BytesIO()
     f = np.asfortranarray(np.arange(6, dtype=np.float32).reshape(2, 3))
     np.lib.format.write_array(buf, f)
-    assert np.array_equal(_npy_load(buf.getvalue()), f)  # numpy's reader handles the rest
+    assert np.array_equal(npy_load(buf.getvalue()), f)  # numpy's reader handles the rest
     buf = io.BytesIO()
     np.lib.format.write_array(buf, np.array([{"a": 1}], dtype=object), allow_pickle=True)
     with pytest.raises(ValueError):
-        _npy_load(buf.getvalue())  # never unpickled
+        npy_load(buf.getvalue())  # never unpickled

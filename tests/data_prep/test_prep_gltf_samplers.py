@@ -5,7 +5,8 @@ import numpy as np
 import pygltflib
 from scipy.spatial.transform import Rotation
 
-from data_prep.readers.gltf import read_gltf, sample_sampler
+from data_prep.readers.gltf import read_gltf
+from data_prep.readers.gltf_scene import sample_sampler
 
 TRIANGLE = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32)
 

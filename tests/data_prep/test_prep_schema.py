@@ -20,8 +20,8 @@ def sample(vertices):
 
 def raw(vertices, faces, meta):
     """Members as a shard holds them, bypassing encode_sample's own validation."""
-    return {"__key__": "k", schema.VERTICES_KEY: schema._npy_bytes(vertices),
-            schema.FACES_KEY: schema._npy_bytes(faces.astype(np.int32)),
+    return {"__key__": "k", schema.VERTICES_KEY: schema.npy_bytes(vertices),
+            schema.FACES_KEY: schema.npy_bytes(faces.astype(np.int32)),
             schema.META_KEY: json.dumps(meta).encode()}
 
 

@@ -11,8 +11,8 @@ def samples():
     rng = np.random.default_rng(0)
     for i in range(3):
         key = f"{'long-source-name-' * 8}{i}__s00000_16f"  # > 100 characters: PAX headers
-        yield {"__key__": key, schema.VERTICES_KEY: schema._npy_bytes(rng.normal(size=(16, 5, 3))),
-               schema.FACES_KEY: schema._npy_bytes(np.array([[0, 1, 2]], np.int32)),
+        yield {"__key__": key, schema.VERTICES_KEY: schema.npy_bytes(rng.normal(size=(16, 5, 3))),
+               schema.FACES_KEY: schema.npy_bytes(np.array([[0, 1, 2]], np.int32)),
                schema.META_KEY: b'{"a": 1}'}
 
 

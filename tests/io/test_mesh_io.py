@@ -9,7 +9,8 @@ from scipy.spatial import cKDTree
 
 from amm_lightning.io import (MeshInputError, load_static_mesh, static_mesh_from_arrays,
                               write_animated_scene_glb, write_npz, write_obj_frames)
-from data_prep.readers.gltf import GltfFile, read_gltf
+from data_prep.readers.gltf import read_gltf
+from data_prep.readers.gltf_container import GltfFile
 
 FPS = 12.0
 
