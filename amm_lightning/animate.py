@@ -86,6 +86,23 @@ def mesh_latents(vae, vertices, faces, device="cpu"):
     return shape, batch
 
 
+def _check_request(prompts, num_frames, num_samples) -> tuple[list[str], int, int]:
+    """-> (prompts as a list, num_frames, num_samples) as ints; ValueError for a bad one."""
+    if isinstance(prompts, str):
+        prompts = [prompts]
+    prompts = list(prompts)
+    if not prompts:
+        raise ValueError("animate needs at least one prompt")
+    for p in prompts:
+        if not isinstance(p, str) or not p.strip():
+            raise ValueError(f"prompt {p!r} is empty")
+    if isinstance(num_frames, bool) or int(num_frames) != num_frames or int(num_frames) < 1:
+        raise ValueError(f"num_frames must be a whole number >= 1, got {num_frames!r}")
+    if int(num_samples) < 1:
+        raise ValueError(f"num_samples must be >= 1, got {num_samples}")
+    return prompts, int(num_frames), int(num_samples)
+
+
 @torch.no_grad()
 def animate(vae, sgtt, text_encoder, vertices, faces, prompts: str | Sequence[str], num_frames: int, *,
             latent_stats: dict, steps: int = 64, guidance: float = 3.0, sampler: str = "euler", seed: int = 0,
@@ -102,19 +119,8 @@ def animate(vae, sgtt, text_encoder, vertices, faces, prompts: str | Sequence[st
     each decoded sample. ``check_finite``: NonFiniteError when the networks produce NaN/Inf
     (checked after the shape encoding, after the first ODE step, and after each decode; off
     for the training runs' periodic sampling, whose metrics then show NaN)."""
-    if isinstance(prompts, str):
-        prompts = [prompts]
-    prompts = list(prompts)
-    if not prompts:
-        raise ValueError("animate needs at least one prompt")
-    for p in prompts:
-        if not isinstance(p, str) or not p.strip():
-            raise ValueError(f"prompt {p!r} is empty")
-    if isinstance(num_frames, bool) or int(num_frames) != num_frames or int(num_frames) < 1:
-        raise ValueError(f"num_frames must be a whole number >= 1, got {num_frames!r}")
-    if int(num_samples) < 1:
-        raise ValueError(f"num_samples must be >= 1, got {num_samples}")
-    num_frames, S, P = int(num_frames), int(num_samples), len(prompts)
+    prompts, num_frames, S = _check_request(prompts, num_frames, num_samples)
+    P = len(prompts)
     device = torch.device(device)
     v, f = _check_mesh(vertices, faces)
     stats = {k: (m.to(device), s.to(device)) for k, (m, s) in _as_stats(latent_stats).items()}

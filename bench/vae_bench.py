@@ -67,7 +67,7 @@ def make_batch(v, f, B, T):
                 normals=torch.from_numpy(vertex_normals_np(v, f)).unsqueeze(0).repeat(B, 1, 1))
 
 
-def main():
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser()
     p.add_argument("--n", type=int, default=4096)
     p.add_argument("--batch", type=int, default=2)
@@ -82,7 +82,11 @@ def main():
     p.add_argument("--ckpt", default="off", choices=["off", "all", "decoder"], help="gradient checkpointing")
     p.add_argument("--mmap-threshold-mb", type=float, default=None,
                    help="fix glibc's mmap threshold (the train.py key malloc_mmap_threshold_mb)")
-    a = p.parse_args()
+    return p
+
+
+def main():
+    a = build_parser().parse_args()
     set_mmap_threshold(a.mmap_threshold_mb)
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
