@@ -61,7 +61,7 @@ The package (each name below is public; commands and the Lightning modules impor
 from amm_lightning.bundles.bundle import (Bundle, cli_errors, load_bundle, read_bundle_config,
                                           write_bundle_config)
 from amm_lightning.bundles.checkpoint import CheckpointError, read_checkpoint
-from amm_lightning.bundles.errors import BundleError
+from amm_lightning.bundles.errors import BundleError, WrongNetworkError
 from amm_lightning.bundles.export import (RUN_CONFIG_NAME, check_export_target, export_bundle,
                                           find_run_config, read_net_config)
 from amm_lightning.bundles.frozen_vae import FrozenVAE, load_frozen_vae
@@ -83,6 +83,7 @@ from amm_lightning.bundles.weights import check_safetensors_file, load_weights_i
 __all__ = [
     # folders: load / read / write
     "Bundle", "load_bundle", "read_bundle_config", "write_bundle_config", "cli_errors", "BundleError",
+    "WrongNetworkError",
     "BUNDLE_FORMAT_VERSION", "CONFIG_NAME", "WEIGHTS_NAME", "LATENT_STATS_NAME", "LATENT_STATS_WEIGHTS_NAME",
     "BUNDLE_FILES",
     # the networks a bundle may build

@@ -15,7 +15,7 @@ from typing import Any, Iterator
 
 import torch
 
-from amm_lightning.bundles.errors import BundleError
+from amm_lightning.bundles.errors import BundleError, WrongNetworkError
 from amm_lightning.bundles.jsonio import check_plain_json, json_kind, read_json
 from amm_lightning.bundles.layout import (BUNDLE_FORMAT_VERSION, CONFIG_NAME, LATENT_STATS_NAME,
                                           LATENT_STATS_WEIGHTS_NAME, WEIGHTS_NAME)
@@ -65,12 +65,15 @@ def read_bundle_config(bundle_dir: str | Path) -> tuple[dict, str, dict]:
     return meta, name, kwargs
 
 
-def load_bundle(bundle_dir: str | Path, map_location: str = "cpu") -> Bundle:
-    """Folder -> Bundle (network in eval mode). Raises BundleError for anything refused."""
+def load_bundle(bundle_dir: str | Path, map_location: str = "cpu", net_class: str | None = None) -> Bundle:
+    """Folder -> Bundle (network in eval mode). Raises BundleError for anything refused;
+    ``net_class``: the network it must hold (WrongNetworkError before any weight is read)."""
     bundle = Path(bundle_dir)
     if not bundle.is_dir():
         raise BundleError(f"{bundle}: bundle folder not found")
     meta, name, kwargs = read_bundle_config(bundle)
+    if net_class is not None and name != net_class:
+        raise WrongNetworkError(f"{bundle}: holds a {name}, not an {net_class} bundle", name)
     weights = bundle / WEIGHTS_NAME
     header = check_safetensors_file(weights)  # before building: a refused file costs no construction
     net = build_network(name, kwargs, str(bundle / CONFIG_NAME), weights=(weights, header))

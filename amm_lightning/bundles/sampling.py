@@ -7,8 +7,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from amm_lightning.bundles.bundle import read_bundle_config
-from amm_lightning.bundles.errors import BundleError
+from amm_lightning.bundles.errors import BundleError, WrongNetworkError
 from amm_lightning.bundles.sgtt import SGTTBundle, load_sgtt_bundle
 from amm_lightning.sampling import SampleError
 
@@ -37,12 +36,11 @@ def load_sampling_bundle(bundle_dir: str | Path, vae_bundle: str | None = None, 
     bundle = Path(bundle_dir)
     if not bundle.is_dir():
         raise SampleError(f"{bundle}: bundle folder not found")
-    config, net_class, _ = read_bundle_config(bundle)  # format version + network checked first
-    if net_class != "SGTT":
-        raise SampleError(f"{bundle}: is a {net_class} bundle; sampling needs an SGTT bundle "
-                          f"(which holds or names its VAE)")
-    try:
+    try:  # format version + network checked first, then the VAE pairing, then the weights
         loaded = load_sgtt_bundle(bundle, device, vae_bundle)
+    except WrongNetworkError as e:
+        raise SampleError(f"{bundle}: is a {e.net_class} bundle; sampling needs an SGTT bundle "
+                          f"(which holds or names its VAE)") from None
     except BundleError:
         raise
     except (FileNotFoundError, ValueError, TypeError) as e:  # missing files / bad stats
@@ -54,7 +52,7 @@ def load_sampling_bundle(bundle_dir: str | Path, vae_bundle: str | None = None, 
         raise SampleError(f"{loaded.latent_stats_file}: no {e} statistics") from None
     check_sampling_stats(stats, getattr(vae.net, "latent_dim", None), str(loaded.latent_stats_file))
     encoder = _text_encoder(loaded, bundle, sgtt, device) if text_encoder else None
-    return {"sgtt": sgtt, "vae": vae, "text_encoder": encoder, "config": config, "vae_dir": loaded.vae_dir,
+    return {"sgtt": sgtt, "vae": vae, "text_encoder": encoder, "config": loaded.config, "vae_dir": loaded.vae_dir,
             "latent_stats": stats}
 
 

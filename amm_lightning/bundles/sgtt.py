@@ -183,9 +183,7 @@ def load_sgtt_bundle(bundle_dir: str | Path, device: str | torch.device = "cpu",
     """SGTT bundle folder -> SGTTBundle. ``vae_bundle`` replaces the recorded VAE folder (its
     hash is still checked). BundleError (one line) for a missing or mismatched VAE."""
     path = Path(bundle_dir)
-    b = load_bundle(path)
-    if b.net_class != "SGTT":
-        raise BundleError(f"{path}: holds a {b.net_class}, not an SGTT bundle")
+    b = load_bundle(path, net_class="SGTT")  # WrongNetworkError for another network
     vae_dir = paired_vae_dir(path, b.config, vae_bundle)
     vae = load_frozen_vae(vae_dir, device)
     check_latent_dims(b.net, vae.net)
