@@ -99,7 +99,7 @@ class DyMeshVAEConfig:
     plta_heads, dec_blocks, mlp_ratio) left None take the preset's value at construction;
     the checks run there too, so a config that exists is one the network can be built from.
     A bundle's ``net.kwargs`` (and a Hydra ``net:`` block) is a subset of these fields;
-    bundle.py admits exactly these names, typed by the annotations below. (``replace`` keeps
+    bundles/registry.py admits exactly these names, typed by the annotations below. (``replace`` keeps
     the filled-in sizes: to change the preset, build a new config.)"""
 
     preset: str = "paper"
@@ -198,7 +198,7 @@ class DyMeshVAEConfig:
 
 
 class DyMeshVAEFlex(nn.Module):
-    config_class = DyMeshVAEConfig  # bundle.py: the keywords a bundle may pass are its fields
+    config_class = DyMeshVAEConfig  # bundles/registry.py: the keywords a bundle may pass are its fields
 
     def __init__(self, config: DyMeshVAEConfig | str | None = None, **kwargs):
         """``DyMeshVAEFlex(DyMeshVAEConfig(...))``, or the keywords (Hydra, bundles, tests):

@@ -235,7 +235,7 @@ class FinalLayer(nn.Module):
 class SGTTConfig:
     """Every switch of the SGTT (module docstring). ``shape_dim`` None means latent_dim (filled
     in at construction, as are the checks). A bundle's ``net.kwargs`` (and a Hydra ``net:``
-    block) is a subset of these fields; bundle.py admits exactly these names, typed by the
+    block) is a subset of these fields; bundles/registry.py admits exactly these names, typed by the
     annotations below. The presets (SGTT_PRESETS) are sizes: ``SGTTConfig.from_preset``."""
 
     latent_dim: int = 32
@@ -276,7 +276,7 @@ class SGTTConfig:
 class SGTT(nn.Module):
     """The velocity network v_theta(Z_t; V0^n, c_text, t)."""
 
-    config_class = SGTTConfig  # bundle.py: the keywords a bundle may pass are its fields
+    config_class = SGTTConfig  # bundles/registry.py: the keywords a bundle may pass are its fields
 
     def __init__(self, config: SGTTConfig | None = None, **kwargs):
         """``SGTT(SGTTConfig(...))`` or the keywords (Hydra, bundles): ``SGTT(width=64, depth=2)``."""
