@@ -1,7 +1,7 @@
 """Vertex animation -> animated glTF 2.0 binary (.glb).
 
-Only the GLB framing (pack_glb / unpack_glb, ~40 lines) and the accessor layout (BinChunk) are
-our own; trimesh writes the input's parts for animated_glb.py and the tests read files back
+Only the GLB framing (pack_glb; unpack_glb reads with data_prep's parse_glb) and the accessor layout
+(BinChunk) are our own; trimesh writes the input's parts for animated_glb.py and the tests read files back
 with pygltflib. Why not pygltflib for the framing too (bench/handwritten_bench.py, 2-core VM
 under load, 50,176 vertices x 64 frames, 38 MB): it packs the same document and BIN chunk in
 0.22 s vs 0.14 s here at the same peak memory, and round-trips trimesh's document through its
@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from data_prep.readers.gltf_container import CHUNK_BIN, CHUNK_JSON, GLB_MAGIC  # the reader's framing constants
+from data_prep.readers.gltf_container import CHUNK_BIN, CHUNK_JSON, GLB_MAGIC, parse_glb  # the reader's framing
 FLOAT, UNSIGNED_INT = 5126, 5125
 ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER = 34962, 34963
 
@@ -166,18 +166,11 @@ def pack_glb(doc: dict, b: BinChunk) -> bytes:
 
 def unpack_glb(data: bytes) -> tuple[dict, BinChunk]:
     """(document, BIN chunk as a BinChunk holding the file's views and accessors) of GLB bytes
-    with one buffer (as written here or by trimesh)."""
-    magic, version, length = struct.unpack_from("<III", data, 0)
-    if magic != GLB_MAGIC or version != 2 or length != len(data):
-        raise ValueError("not a glTF 2.0 binary")
-    js_len, js_type = struct.unpack_from("<II", data, 12)
-    doc = json.loads(data[20:20 + js_len])
+    with one buffer (as written here or by trimesh). The framing is the reader's (parse_glb,
+    a ValueError for anything malformed)."""
+    doc, bin_chunk = parse_glb(data)
     b = BinChunk()
-    if 20 + js_len < len(data):
-        bin_len, bin_type = struct.unpack_from("<II", data, 20 + js_len)
-        if bin_type != CHUNK_BIN:
-            raise ValueError("second GLB chunk is not BIN")
-        b.data = bytearray(data[28 + js_len:28 + js_len + bin_len])
+    b.data = bytearray(bin_chunk or b"")
     if len(doc.get("buffers", [])) > 1 or any("uri" in buf for buf in doc.get("buffers", [])):
         raise ValueError("GLB with external or several buffers is not supported here")
     b.views = doc.get("bufferViews", [])
