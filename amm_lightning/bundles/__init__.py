@@ -47,12 +47,13 @@ The package (each name below is public; commands and the Lightning modules impor
 - jsonio.py      ``read_json``, ``check_plain_json``, ``json_kind``
 - weights.py     ``check_safetensors_file``, ``read_safetensors``, ``load_weights_into``
 - hashing.py     ``bundle_hash``, ``bundle_hash_matches``, ``legacy_bundle_hash``
-- pairing.py     ``check_vae_pair`` (the one VAE<->SGTT hash check), ``check_latent_dims``,
+- pairing.py     ``check_vae_pair`` (the one VAE<->SGTT hash check), ``check_latent_dims``, ``text_encoder_id``,
                  ``check_conditioning`` (checkpoint vs configured VAE / text encoder),
                  ``VAEPairError``, ``ConditioningMismatchError``
 - frozen_vae.py  ``FrozenVAE``, ``load_frozen_vae``
-- text_encoders.py ``build_text_encoder_from_config``, ``text_encoder_id``
-- sgtt.py        ``SGTTBundle``, ``load_sgtt_bundle``, ``complete_sgtt_bundle``, ``select_modelled``
+- sgtt.py        ``SGTTBundle``, ``load_sgtt_bundle``, ``complete_sgtt_bundle``
+- also here: ``build_text_encoder_from_config`` (models/text_encoder.py), ``select_modelled``
+  (modules/latent_stats.py), kept there so that sampling builds them without Lightning
 - sampling.py    ``load_sampling_bundle`` (SGTT + VAE + statistics + text encoder, checked)
 - checkpoint.py  ``read_checkpoint``, ``CheckpointError`` (the only checkpoint reader)
 - export.py      ``export_bundle`` (checkpoint -> bundle), ``check_export_target``
@@ -70,15 +71,16 @@ from amm_lightning.bundles.jsonio import check_plain_json, json_kind, read_json
 from amm_lightning.bundles.layout import (BUNDLE_FILES, BUNDLE_FORMAT_VERSION, CONFIG_NAME, LATENT_STATS_NAME,
                                           LATENT_STATS_WEIGHTS_NAME, WEIGHTS_NAME)
 from amm_lightning.bundles.pairing import (ConditioningMismatchError, VAEPairError, check_conditioning,
-                                           check_latent_dims, check_vae_pair)
+                                           check_latent_dims, check_vae_pair, text_encoder_id)
 from amm_lightning.bundles.registry import (LEGACY_TARGETS, NETWORK_REGISTRY, NetworkSpec, annotation_kinds,
                                             build_network, check_network_kwargs, network_name_for_target,
                                             parse_network_spec, register_network)
 from amm_lightning.bundles.sampling import load_sampling_bundle
 from amm_lightning.bundles.sgtt import (SGTT_STATS_NAME, SGTT_VAE_FOLDER, SGTTBundle, complete_sgtt_bundle,
-                                        file_sha256, load_sgtt_bundle, select_modelled)
-from amm_lightning.bundles.text_encoders import build_text_encoder_from_config, text_encoder_id
+                                        file_sha256, load_sgtt_bundle)
 from amm_lightning.bundles.weights import check_safetensors_file, load_weights_into, read_safetensors
+from amm_lightning.models.text_encoder import build_text_encoder_from_config
+from amm_lightning.modules.latent_stats import select_modelled
 
 __all__ = [
     # folders: load / read / write

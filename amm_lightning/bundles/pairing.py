@@ -1,7 +1,8 @@
 """Does an SGTT belong with this VAE bundle and text encoder? The one place where the VAE hash
 an SGTT recorded (its bundle's ``vae_bundle.hash``, its checkpoint's conditioning) is compared
 with a VAE bundle folder: loading an SGTT bundle (with its own VAE or a replacement), export
-completing one, and a checkpoint resumed under a config all call ``check_vae_pair``."""
+completing one, and a checkpoint resumed under a config all call ``check_vae_pair``. The text
+encoder pairs by ``text_encoder_id``."""
 
 from __future__ import annotations
 
@@ -9,6 +10,12 @@ import os
 
 from amm_lightning.bundles.errors import BundleError
 from amm_lightning.bundles.hashing import bundle_hash_matches
+
+
+def text_encoder_id(encoder) -> dict | None:
+    """What checkpoints, bundles and latent manifests record of a frozen text encoder, to check
+    that it is the same one later: {name, weights_hash}."""
+    return None if encoder is None else {"name": str(encoder.name), "weights_hash": str(encoder.weights_hash())}
 
 
 class VAEPairError(BundleError):

@@ -27,7 +27,8 @@ from amm_lightning.bundles.hashing import bundle_hash
 from amm_lightning.bundles.jsonio import read_json
 from amm_lightning.bundles.layout import BUNDLE_FILES, CONFIG_NAME, LATENT_STATS_NAME
 from amm_lightning.bundles.pairing import check_latent_dims, check_vae_pair
-from amm_lightning.bundles.text_encoders import build_text_encoder_from_config
+from amm_lightning.models.text_encoder import build_text_encoder_from_config
+from amm_lightning.modules.latent_stats import plain_to_tensors, select_modelled
 
 SGTT_VAE_FOLDER = "vae"
 SGTT_STATS_NAME = LATENT_STATS_NAME  # the SGTT's own statistics (older bundles: none)
@@ -49,8 +50,6 @@ def complete_sgtt_bundle(bundle_dir: str | Path, conditioning: dict | None, copy
     check_vae_pair(src, conditioning["vae_bundle_hash"],
                    f"{out}: VAE bundle {src} changed since the SGTT was trained on it (hash differs)")
     if latent_stats:
-        from amm_lightning.modules.latent_stats import plain_to_tensors
-
         plain_to_tensors(latent_stats)  # refuse broken statistics before writing them
         doc = {**latent_stats, "meta": {"source": "sgtt", "latent_sample": conditioning.get("latent_sample"),
                                         "coordinates": "rest"}}
@@ -85,12 +84,6 @@ def file_sha256(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def select_modelled(stats: dict, latent_sample: str | None) -> dict:
-    """{"vertex", "traj"} for animate(): "traj" = the statistics of what the SGTT models."""
-    key = "traj_mu" if latent_sample == "mean" and "traj_mu" in stats else "traj"
-    return {"vertex": stats["vertex"], "traj": stats[key]}
-
-
 class SGTTBundle:
     """A loaded SGTT bundle: ``sgtt`` (eval), ``vae`` (FrozenVAE, hash-checked) and the folder
     it came from (``vae_dir``), the text encoder id, and ``text_encoder()`` to build that
@@ -106,8 +99,6 @@ class SGTTBundle:
     def own_latent_stats(self) -> dict | None:
         """The SGTT's own statistics (<bundle>/latent_stats.json) as tensors; None in bundles
         exported before they existed."""
-        from amm_lightning.modules.latent_stats import plain_to_tensors
-
         f = Path(self.path) / SGTT_STATS_NAME
         if not f.is_file():
             return None
