@@ -28,17 +28,13 @@ normalised): the trainer normalises them with the VAE bundle's latent statistics
 
 from __future__ import annotations
 
-import hashlib
 import json
-import os
-import warnings
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from data_prep.schema import _npy_bytes, _npy_load
+from data_prep.schema import npy_bytes, npy_load
 
 LATENT_FORMAT_VERSION = 1
 LATENT_KIND = "sgtt_latents"
@@ -81,72 +77,6 @@ class VAEMismatchError(LatentShardError):
     """Latent shards encoded with a different VAE bundle than the one in use."""
 
 
-# every file a bundle loader reads (amm_lightning/bundle.load_bundle): the first two must exist
-BUNDLE_HASH_FILES = ("model.safetensors", "config.json", "latent_stats.json", "latent_stats.safetensors")
-LEGACY_HASH_FILES = ("model.safetensors", "config.json")  # what hashes recorded before v2 cover
-_HASH_TAG = b"amm-bundle-hash-v2\0"  # a v2 hash never equals a legacy one
-_legacy_warned: set[str] = set()
-
-
-def _hash_files(bundle: Path, names: tuple[str, ...], tag: bytes = b"") -> str:
-    h = hashlib.sha256(tag)
-    for name in names:
-        path = bundle / name
-        if not path.is_file():
-            if name in LEGACY_HASH_FILES:
-                raise FileNotFoundError(f"VAE bundle {bundle} lacks {name}")
-            continue
-        h.update(name.encode() + b"\0")
-        with open(path, "rb") as f:
-            for block in iter(lambda: f.read(1 << 20), b""):
-                h.update(block)
-        if tag:  # v2: the length too, so no byte can move from one file to the next
-            h.update(b"\0" + str(path.stat().st_size).encode() + b"\0")
-    return h.hexdigest()
-
-
-def bundle_hash(bundle_dir: str | os.PathLike) -> str:
-    """sha256 over every file of a bundle that a loader reads (weights, config, latent
-    statistics; names and lengths included): two bundles with the same hash decode the same
-    latents the same way and normalise them alike (a latent_stats.json scaled by 1e6 changes it)."""
-    return _hash_files(Path(bundle_dir), BUNDLE_HASH_FILES, _HASH_TAG)
-
-
-def legacy_bundle_hash(bundle_dir: str | os.PathLike) -> str:
-    """The hash recorded before v2 (model.safetensors then config.json only)."""
-    return _hash_files(Path(bundle_dir), LEGACY_HASH_FILES)
-
-
-def bundle_hash_matches(bundle_dir: str | os.PathLike, recorded: str | None) -> bool:
-    """Is ``bundle_dir`` the bundle whose hash was recorded? A record made before v2 (it
-    covers weights and config, not the latent statistics) still matches its bundle, so that
-    existing SGTT bundles, checkpoints and latent shards keep working; a warning says that
-    the statistics are unchecked and that re-exporting records the full hash."""
-    if not isinstance(recorded, str):
-        return False
-    if recorded == bundle_hash(bundle_dir):
-        return True
-    if recorded != legacy_bundle_hash(bundle_dir):
-        return False
-    key = str(Path(bundle_dir).resolve())
-    if key not in _legacy_warned:
-        _legacy_warned.add(key)
-        warnings.warn(f"VAE bundle {bundle_dir} matches a hash recorded before v2, which does not cover "
-                      f"its latent statistics; re-export (amm-export) to record the full hash", stacklevel=2)
-    return True
-
-
-def recorded_hash_matches(saved: str | None, current: str | None, folder: str | None) -> bool:
-    """A hash recorded in a checkpoint vs the one of the VAE bundle in use (``folder``): equal,
-    or a pre-v2 record of that same bundle."""
-    if saved == current:
-        return True
-    try:
-        return bool(folder) and Path(folder).is_dir() and bundle_hash_matches(folder, saved)
-    except FileNotFoundError:
-        return False
-
-
 @dataclass
 class LatentSample:
     key: str
@@ -182,15 +112,15 @@ def encode_latent_sample(key: str, shape_latent: np.ndarray, mu: np.ndarray, log
     validate_latent_sample(key, sample)
     raw = {
         "__key__": key,
-        SHAPE_KEY: _npy_bytes(sample.shape_latent),
-        MU_KEY: _npy_bytes(sample.mu),
-        LOGVAR_KEY: _npy_bytes(sample.logvar),
-        REST_KEY: _npy_bytes(sample.rest),
-        FACES_KEY: _npy_bytes(sample.faces.astype(np.int32)),
+        SHAPE_KEY: npy_bytes(sample.shape_latent),
+        MU_KEY: npy_bytes(sample.mu),
+        LOGVAR_KEY: npy_bytes(sample.logvar),
+        REST_KEY: npy_bytes(sample.rest),
+        FACES_KEY: npy_bytes(sample.faces.astype(np.int32)),
         META_KEY: json.dumps(sample.meta, sort_keys=True).encode("utf-8"),
     }
     if sample.text is not None:
-        raw[TEXT_KEY] = _npy_bytes(sample.text.astype(np.float16))
+        raw[TEXT_KEY] = npy_bytes(sample.text.astype(np.float16))
     return raw
 
 
@@ -205,13 +135,13 @@ def decode_latent_sample(raw: dict[str, Any]) -> LatentSample:
     try:
         sample = LatentSample(
             key=key,
-            shape_latent=_npy_load(raw[SHAPE_KEY]).astype(np.float32),
-            mu=_npy_load(raw[MU_KEY]).astype(np.float32),
-            logvar=_npy_load(raw[LOGVAR_KEY]).astype(np.float32),
-            rest=_npy_load(raw[REST_KEY]).astype(np.float32),
-            faces=_npy_load(raw[FACES_KEY]).astype(np.int64),
+            shape_latent=npy_load(raw[SHAPE_KEY]).astype(np.float32),
+            mu=npy_load(raw[MU_KEY]).astype(np.float32),
+            logvar=npy_load(raw[LOGVAR_KEY]).astype(np.float32),
+            rest=npy_load(raw[REST_KEY]).astype(np.float32),
+            faces=npy_load(raw[FACES_KEY]).astype(np.int64),
             meta=json.loads(raw[META_KEY].decode("utf-8")),
-            text=_npy_load(raw[TEXT_KEY]).astype(np.float32) if TEXT_KEY in raw else None,
+            text=npy_load(raw[TEXT_KEY]).astype(np.float32) if TEXT_KEY in raw else None,
         )
     except Exception as e:  # corrupt member
         raise LatentShardError(f"{where}: unreadable member ({type(e).__name__}: {e})") from e
@@ -255,12 +185,14 @@ def encode_command(folder: str, vae_bundle: str | None, manifest: dict | None = 
                    text_encoder: str | None = None) -> str:
     """The encode_latents command line that (re)makes latent folder ``folder`` with
     ``vae_bundle``: the mesh shards it came from when its manifest names them."""
+    from amm_lightning.data.sources import is_subset_name
+
     root, name = shard_folder(folder), folder.rstrip("/").rsplit("/", 1)[-1]
     sources = (manifest or {}).get("source_shards") or [None]
     src = shard_folder(sources[0]) if isinstance(sources[0], str) else None
     if src is None:
         shards = f"--data-dir <mesh shard root> --shards {name}"
-    elif _is_subset_name(src.rsplit("/", 1)[-1]):
+    elif is_subset_name(src.rsplit("/", 1)[-1]):
         shards = f"--data-dir {shard_folder(src)} --shards {src.rsplit('/', 1)[-1]}"
     else:
         shards = f"--shards '{src}/*.tar'"
@@ -269,24 +201,14 @@ def encode_command(folder: str, vae_bundle: str | None, manifest: dict | None = 
             f"--out {root}{text}")
 
 
-def _is_subset_name(name: str) -> bool:
-    from data_prep.schema import parse_subset_name
-
-    try:
-        parse_subset_name(name)
-        return True
-    except ValueError:
-        return False
-
-
 def read_latent_manifest(folder: str, vae_bundle: str | None = None) -> dict:
     """manifest.json of a latent folder (local or fsspec URL); LatentShardError, one line
     "<folder>: <problem> (<what to run>)", when it is missing, is not a latent manifest or
     names shards outside its folder. ``vae_bundle`` goes into the suggested command."""
-    from amm_lightning.data.sources import _read_manifest
+    from amm_lightning.data.sources import read_manifest
 
     try:
-        manifest = _read_manifest(folder)
+        manifest = read_manifest(folder)
     except FileNotFoundError as e:  # not JSON
         raise LatentShardError(f"{e} (re-encode: {encode_command(folder, vae_bundle)})") from None
     except Exception as e:  # a URL fsspec cannot open
