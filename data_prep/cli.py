@@ -71,18 +71,8 @@ def _names(text: str) -> tuple[str, ...]:
     return tuple(x for x in text.split(",") if x)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    d = PrepConfig()
-    p = argparse.ArgumentParser(
-        prog="amm-prep", formatter_class=DefaultsHelpFormatter,
-        description="Convert animated meshes (glTF/GLB, DeformingThings4D .anime, OBJ/PLY frame "
-                    "folders, .npz, DyMesh .bin) into WebDataset shards DM_<maxv>v_<T>f_<split>.")
-    p.add_argument("inputs", nargs="*", help="files, folders or globs")
-    p.add_argument("--out", required=True, help="output folder (shards, manifests, cache)")
-    p.add_argument("-j", "--jobs", type=int, default=1, help="worker processes")
-    p.add_argument("--captions", action="append", default=[],
-                   help="captions.jsonl sidecar (repeatable; captions.jsonl inside input "
-                        "folders is picked up automatically)")
+def _add_synthetic_args(p: argparse.ArgumentParser) -> None:
+    """The procedural clips (data_prep.synthetic) a run adds to its inputs."""
     p.add_argument("--synthetic", type=int, default=0, metavar="K",
                    help="also add K procedural clips (data_prep.synthetic) to this run")
     p.add_argument("--synthetic-meshes", nargs="+", default=[], metavar="FILE",
@@ -95,6 +85,21 @@ def build_parser() -> argparse.ArgumentParser:
                         "captioned data) or any 3-D rotation")
     p.add_argument("--synthetic-seed", type=int, default=0, metavar="S",
                    help="seed of the procedural clips (clip i of seed S is always the same)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    d = PrepConfig()
+    p = argparse.ArgumentParser(
+        prog="amm-prep", formatter_class=DefaultsHelpFormatter,
+        description="Convert animated meshes (glTF/GLB, DeformingThings4D .anime, OBJ/PLY frame "
+                    "folders, .npz, DyMesh .bin) into WebDataset shards DM_<maxv>v_<T>f_<split>.")
+    p.add_argument("inputs", nargs="*", help="files, folders or globs")
+    p.add_argument("--out", required=True, help="output folder (shards, manifests, cache)")
+    p.add_argument("-j", "--jobs", type=int, default=1, help="worker processes")
+    p.add_argument("--captions", action="append", default=[],
+                   help="captions.jsonl sidecar (repeatable; captions.jsonl inside input "
+                        "folders is picked up automatically)")
+    _add_synthetic_args(p)
     p.add_argument("--fps", type=float, default=d.fps, help="glTF sampling rate")
     p.add_argument("--min-frames", type=int, default=d.min_frames, help="drop shorter clips")
     p.add_argument("--max-frames", type=int, default=d.max_frames, help="cap on clip length")
