@@ -100,6 +100,7 @@ BENCH_ARGS  ?= --max-vertices 4096
 $(BENCH_OUT)/benchmark.txt: $(SGTT_BUNDLE)/.done
 	$(call say,7/7,"text-alignment benchmark (held-out meshes x 9 words; paraphrased prompts) -> $(BENCH_OUT)")
 	$(BIN)/python -m amm_lightning.benchmark --bundle $(SGTT_BUNDLE) --out $(BENCH_OUT) --steps $(BENCH_STEPS) \
+	  --latents $(LATENTS)/DM_4096v_16f_val \
 	  $(if $(wildcard $(REAL_DATA)/static/alien.glb),--static-dir $(REAL_DATA)/static,--no-static) $(BENCH_ARGS)
 
 demo: venv demo-data $(VAE_BUNDLE)/eval_DM_4096v_16f_test.json $(SAMPLES)/.done $(BENCH_OUT)/benchmark.txt

@@ -224,8 +224,9 @@ def motion_metrics(frames: np.ndarray, faces: np.ndarray, rest: np.ndarray) -> d
 def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames: int = 32, steps: int = 32,
                   guidance: float = 3.0, seed: int = 0, out_dir: Path | None = None, meshes: list[str] | None = None,
                   device: str = "cpu", sheets: bool = True, log=print, max_vertices: int | None = None,
-                  training_captions: bool = False) -> dict:
-    """Generate every (mesh, word) once and measure; returns the JSON-able report."""
+                  training_captions: bool = False, latents: str | None = None) -> dict:
+    """Generate every (mesh, word) once and measure; returns the JSON-able report. ``latents``
+    (a latent subset folder): also the text-use check (evaluation/text_use.py)."""
     import torch
 
     from amm_lightning.animate import animate
@@ -285,6 +286,10 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
               "accuracy": float(np.trace(confusion) / max(confusion.sum(), 1)),
               "accuracy_rot": float(np.trace(confusion_rot) / max(confusion_rot.sum(), 1)),
               "chance": 1.0 / W, "seconds": time.time() - t0}
+    if latents:
+        from amm_lightning.evaluation.text_use import text_use
+
+        report["text_use"] = text_use(bundle, latents, device=device)
     if out_dir is not None:
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         (Path(out_dir) / "benchmark.json").write_text(json.dumps(report, indent=1))
@@ -350,6 +355,10 @@ def format_report(report: dict) -> str:
             if r:
                 lines.append(f"{mesh} '{r['prompt']}': centre lift {r['lift']:.1%} of height (gt {r['lift_gt']:.1%}), "
                              f"turn {r['turn_deg']:.0f} deg (gt {r['turn_deg_gt']:.0f})")
+    if report.get("text_use"):
+        from amm_lightning.evaluation.text_use import format_text_use
+
+        lines.append(format_text_use(report["text_use"]))
     return "\n".join(lines)
 
 
@@ -370,6 +379,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=None,
                    help="folder for benchmark.json / .txt and sheets/ (default: <bundle>/benchmark)")
     p.add_argument("--no-sheets", action="store_true")
+    p.add_argument("--latents", default=None, metavar="DIR",
+                   help="a latent subset the SGTT did not train on (e.g. data/latents/demo/DM_4096v_16f_val): "
+                        "also print its flow loss with the own caption / another word's / the null condition")
     p.add_argument("--training-captions", action="store_true",
                    help="diagnostic: prompt with the training caption templates instead of the held-out paraphrases")
     args = p.parse_args(argv)
@@ -388,7 +400,7 @@ def main(argv: list[str] | None = None) -> int:
         report = run_benchmark(args.bundle, static, args.frames, args.steps, args.guidance, args.seed, out,
                                args.meshes, args.device, sheets=not args.no_sheets,
                                log=lambda s: print(s, file=sys.stderr), max_vertices=args.max_vertices,
-                               training_captions=args.training_captions)
+                               training_captions=args.training_captions, latents=args.latents)
     except (BenchmarkError, BundleError, FileNotFoundError) as e:
         print(f"benchmark: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
