@@ -50,7 +50,8 @@ def load_sampling_bundle(bundle_dir: str | Path, vae_bundle: str | None = None, 
     folder (its hash is still checked). Refusals: SampleError / BundleError."""
     from amm_lightning.bundle import BundleError, load_bundle, read_bundle_config
     from amm_lightning.data.latent_shards import bundle_hash_matches
-    from amm_lightning.modules.sgtt_module import SGTTBundle, load_frozen_vae, load_sgtt_bundle
+    from amm_lightning.encode_latents import load_frozen_vae
+    from amm_lightning.modules.sgtt_bundle import SGTTBundle, load_sgtt_bundle  # not sgtt_module: no Lightning
 
     bundle = Path(bundle_dir)
     if not bundle.is_dir():

@@ -314,6 +314,8 @@ class SGTT(nn.Module):
     def initialize_weights(self) -> None:
         """DiT init: Xavier linears, N(0, 0.02) timestep MLP, and every AdaLN modulation and the
         output head at zero (fresh blocks are the identity, a fresh network outputs 0)."""
+        if self.x_embed.weight.is_meta:  # built to receive loaded weights (bundle.py): nothing to fill,
+            return  # and normal_ on meta tensors imports torch._dynamo (~1 s on the sampling path)
         for m in self.modules():
             if isinstance(m, nn.Linear):
                 nn.init.xavier_uniform_(m.weight)

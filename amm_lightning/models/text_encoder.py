@@ -219,3 +219,21 @@ def build_text_encoder(name: str = "minilm", **kw) -> TextEncoder:
     if name not in _BUILDERS:
         raise ValueError(f"unknown text encoder {name!r}; expected one of {TEXT_ENCODERS}")
     return _BUILDERS[name](**kw)
+
+
+# frozen text encoders are read-only: one per configuration and process (tests and tools
+# that build several modules load and hash the weights once)
+_TEXT_ENCODERS: dict[str, TextEncoder] = {}
+
+
+def build_text_encoder_from_config(cfg):
+    """``model.text_encoder``: a name ("minilm") or {name: ..., **kwargs}; None = no encoder.
+    Here rather than in sgtt_module so that sampling builds it without importing Lightning."""
+    if cfg is None:
+        return None
+    cfg = {"name": cfg} if isinstance(cfg, str) else dict(cfg)
+    key = repr(sorted(cfg.items()))
+    if key not in _TEXT_ENCODERS:
+        kwargs = dict(cfg)
+        _TEXT_ENCODERS[key] = build_text_encoder(kwargs.pop("name"), **kwargs)
+    return _TEXT_ENCODERS[key]

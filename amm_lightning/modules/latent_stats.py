@@ -182,3 +182,9 @@ def plain_to_tensors(plain: dict) -> dict[str, dict[str, torch.Tensor]]:
             raise ValueError(f"latent statistics {name!r}: non-finite mean or non-positive std")
         out[name] = {"mean": mean, "std": std}
     return out
+
+
+def select_modelled(stats: dict, latent_sample: str | None) -> dict:
+    """{"vertex", "traj"} for animate(): "traj" = the statistics of what the SGTT models."""
+    key = "traj_mu" if latent_sample == "mean" and "traj_mu" in stats else "traj"
+    return {"vertex": stats["vertex"], "traj": stats[key]}

@@ -126,14 +126,14 @@ class SGTTBundle:
                               "they existed): using the VAE bundle's; re-export or retrain for the right scaling",
                               stacklevel=2)
                 stats = self.vae.latent_stats
-            from amm_lightning.modules.sgtt_module import select_modelled
+            from amm_lightning.modules.latent_stats import select_modelled
 
             self._stats = select_modelled(stats, self.config.get("latent_sample"))
         return self._stats
 
     def text_encoder(self, device: str | torch.device = "cpu"):
         from amm_lightning.bundle import BundleError
-        from amm_lightning.modules.sgtt_module import build_text_encoder_from_config
+        from amm_lightning.models.text_encoder import build_text_encoder_from_config
 
         if not self.text_id:
             raise BundleError(f"{self.path}: the bundle names no text encoder")

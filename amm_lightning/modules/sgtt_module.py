@@ -42,6 +42,10 @@ from amm_lightning.encode_latents import FrozenVAE, encode_mesh_batch, load_froz
 from amm_lightning.flow import (cfg_dropout, flow_loss, interpolate, latent_mask, sample_timesteps,
                                 velocity_target)
 from amm_lightning.modules.base import HPARAMS_IGNORE, BaseLitModule
+# the text encoder builder (and its cache) and select_modelled live where sampling reaches them
+# without Lightning; their names stay importable from here
+from amm_lightning.models.text_encoder import _TEXT_ENCODERS, build_text_encoder_from_config  # noqa: F401
+from amm_lightning.modules.latent_stats import select_modelled  # noqa: F401
 
 CONDITIONING_CHECKPOINT_KEY = "sgtt_conditioning"
 STATS_CHECKPOINT_KEY = "sgtt_latent_stats"
@@ -58,30 +62,11 @@ def _randn(shape, generator: torch.Generator | None, device) -> torch.Tensor:
     return torch.randn(tuple(shape), generator=generator, device=gen_device).to(device)
 
 
-# frozen text encoders are read-only: one per configuration and process (tests and tools
-# that build several modules load and hash the weights once)
-_TEXT_ENCODERS: dict[str, Any] = {}
-
-
 def _trim_text(tokens: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Drop the trailing columns that are padding in every sample (encoders pad to 77): the
     keys are masked anyway, so the result is the same, and the joint attention is shorter."""
     keep = int(mask.any(0).nonzero().max()) + 1 if mask.any() else 1
     return tokens[:, :keep], mask[:, :keep]
-
-
-def build_text_encoder_from_config(cfg: Any):
-    """``model.text_encoder``: a name ("minilm") or {name: ..., **kwargs}; None = no encoder."""
-    if cfg is None:
-        return None
-    from amm_lightning.models.text_encoder import build_text_encoder
-
-    cfg = {"name": cfg} if isinstance(cfg, str) else dict(cfg)
-    key = repr(sorted(cfg.items()))
-    if key not in _TEXT_ENCODERS:
-        kwargs = dict(cfg)
-        _TEXT_ENCODERS[key] = build_text_encoder(kwargs.pop("name"), **kwargs)
-    return _TEXT_ENCODERS[key]
 
 
 def text_encoder_id(encoder) -> dict | None:
@@ -452,12 +437,6 @@ class SGTTLitModule(BaseLitModule):
         check_conditioning(checkpoint.get(CONDITIONING_CHECKPOINT_KEY), self.conditioning, "checkpoint")
         if checkpoint.get(STATS_CHECKPOINT_KEY):
             self.set_latent_stats(checkpoint[STATS_CHECKPOINT_KEY])
-
-
-def select_modelled(stats: dict, latent_sample: str | None) -> dict:
-    """{"vertex", "traj"} for animate(): "traj" = the statistics of what the SGTT models."""
-    key = "traj_mu" if latent_sample == "mean" and "traj_mu" in stats else "traj"
-    return {"vertex": stats["vertex"], "traj": stats[key]}
 
 
 def check_conditioning(saved: dict | None, current: dict, where: str) -> None:

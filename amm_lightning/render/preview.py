@@ -42,7 +42,12 @@ def render_frames(vertices, faces, size: int | tuple[int, int] = 256, azimuth: f
     v = _as_frames(vertices)
     w, h = (size, size) if isinstance(size, int) else size
     cam = camera or fit_camera(v, w, h, azimuth, elevation)
-    return np.stack([render_mesh(frame, faces, cam, color=color) for frame in v])
+    images: list[np.ndarray] = []
+    for t, frame in enumerate(v):
+        # a frame equal to the one before (a still input panel) is the same image: render it once
+        still = t > 0 and np.array_equal(frame, v[t - 1])
+        images.append(images[-1] if still else render_mesh(frame, faces, cam, color=color))
+    return np.stack(images)
 
 
 def _label(img: np.ndarray, text: str, bottom: bool = False) -> np.ndarray:
@@ -66,7 +71,11 @@ def render_comparison(sequences: Sequence[tuple[str, np.ndarray]], faces,
     panels = []
     for i, (name, v) in enumerate(seqs):
         frames = render_frames(v[:T], faces, camera=cam, color=COMPARE_COLORS[i % 4])
-        panels.append(np.stack([_label(f, name) for f in frames]))
+        labelled: list[np.ndarray] = []
+        for t, f in enumerate(frames):  # a repeated frame keeps its labelled copy
+            still = t > 0 and np.array_equal(f, frames[t - 1])
+            labelled.append(labelled[-1] if still else _label(f, name))
+        panels.append(np.stack(labelled))
     return np.concatenate(panels, axis=2)
 
 

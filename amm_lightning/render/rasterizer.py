@@ -100,8 +100,16 @@ def rasterize(screen_tri: np.ndarray, width: int, height: int):
     x1 = np.clip(np.floor(xy[:, :, 0].max(1) - 0.5), -1, width - 1).astype(np.int64)
     y0 = np.clip(np.ceil(xy[:, :, 1].min(1) - 0.5), 0, height).astype(np.int64)
     y1 = np.clip(np.floor(xy[:, :, 1].max(1) - 0.5), -1, height - 1).astype(np.int64)
+    a, b, c = screen_tri[:, 0], screen_tri[:, 1], screen_tri[:, 2]
+    # per-triangle terms of the barycentric formulas, gathered per candidate pixel below (the
+    # same float operations as computing them per candidate, a third of the gathers)
+    ax, ay = a[:, 0], a[:, 1]
+    ebx, eby, ecx, ecy = b[:, 0] - ax, b[:, 1] - ay, c[:, 0] - ax, c[:, 1] - ay
+    d = ebx * ecy - ecx * eby  # signed doubled area; either winding is accepted
+    ok = np.abs(d) > 1e-12
+    inv = np.where(ok, 1.0 / np.where(ok, d, 1.0), 0.0)
     bw, bh = np.maximum(x1 - x0 + 1, 0), np.maximum(y1 - y0 + 1, 0)
-    area = bw * bh  # (M,) candidate pixels per triangle
+    area = np.where(ok, bw * bh, 0)  # (M,) candidate pixels per triangle; degenerate ones cover none
     ends = np.cumsum(area)
     start = 0
     while start < M:
@@ -118,21 +126,17 @@ def rasterize(screen_tri: np.ndarray, width: int, height: int):
         k = np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts)
         px = x0[tri] + k % bw[tri]
         py = y0[tri] + k // bw[tri]
-        cx, cy = px + 0.5, py + 0.5
-        a, b, c = screen_tri[tri, 0], screen_tri[tri, 1], screen_tri[tri, 2]
-        # barycentric coordinates by signed areas; either winding is accepted
-        d = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])
-        ok = np.abs(d) > 1e-12
-        inv = np.where(ok, 1.0 / np.where(ok, d, 1.0), 0.0)
-        w1 = ((cx - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (cy - a[:, 1])) * inv
-        w2 = ((b[:, 0] - a[:, 0]) * (cy - a[:, 1]) - (cx - a[:, 0]) * (b[:, 1] - a[:, 1])) * inv
+        dx, dy = (px + 0.5) - ax[tri], (py + 0.5) - ay[tri]
+        inv_t = inv[tri]
+        w1 = (dx * ecy[tri] - ecx[tri] * dy) * inv_t
+        w2 = (ebx[tri] * dy - dx * eby[tri]) * inv_t
         w0 = 1.0 - w1 - w2
-        inside = ok & (w0 >= 0) & (w1 >= 0) & (w2 >= 0)
+        inside = (w0 >= 0) & (w1 >= 0) & (w2 >= 0)
         if not inside.any():
             continue
-        z = (w0 * a[:, 2] + w1 * b[:, 2] + w2 * c[:, 2])[inside]
+        tri, w0, w1, w2 = tri[inside], w0[inside], w1[inside], w2[inside]
+        z = w0 * a[tri, 2] + w1 * b[tri, 2] + w2 * c[tri, 2]
         pix = (py * width + px)[inside]
-        tri = tri[inside]
         # nearest candidate per pixel: sort by (pixel, -depth), keep each pixel's first
         order = np.lexsort((-z, pix))
         pix, z, tri = pix[order], z[order], tri[order]
