@@ -22,7 +22,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 
-from amm_lightning.sampling import (DEFAULT_MEMORY_LIMIT_GIB, MAX_PREVIEW_SIZE, MIN_PREVIEW_SIZE,
+from amm_lightning.sampling import (DEFAULT_MEMORY_LIMIT_GIB, DEFAULT_STEPS, MAX_PREVIEW_SIZE, MIN_PREVIEW_SIZE,
                                     PromptTruncatedWarning, SampleError, animation_bytes, as_static_mesh,
                                     check_cost, check_number, check_request, output_paths, preview_bytes,
                                     resolve_device)
@@ -263,7 +263,7 @@ class Animator:
         return out
 
     # ------------------------------------------------------------------ sampling
-    def __call__(self, mesh, prompts: str | Sequence[str], num_frames: int = 64, num_steps: int = 64,
+    def __call__(self, mesh, prompts: str | Sequence[str], num_frames: int = 64, num_steps: int = DEFAULT_STEPS,
                  guidance: float = 3.0, seed: int = 0, generator: torch.Generator | None = None,
                  num_samples: int = 1, sampler: str = "euler", callback: Callable | None = None,
                  progress: bool = False, decode_callback: Callable | None = None) -> Animation:

@@ -51,7 +51,7 @@ from typing import Any
 
 import numpy as np
 
-from amm_lightning.sampling import (DEFAULT_MEMORY_LIMIT_GIB, MAX_FPS, MAX_GUIDANCE, MAX_PREVIEW_SIZE,
+from amm_lightning.sampling import (DEFAULT_MEMORY_LIMIT_GIB, DEFAULT_STEPS, MAX_FPS, MAX_GUIDANCE, MAX_PREVIEW_SIZE,
                                     MAX_SEED, MAX_STEPS, MIN_PREVIEW_SIZE, PromptTruncatedWarning,
                                     SampleError, check_cost, check_number, preview_bytes, resolve_device)
 
@@ -102,7 +102,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="noise seed (the same seed gives the same result)")
     p.add_argument("--guidance", type=float, default=3.0,
                    help=f"classifier-free guidance scale (0 to {MAX_GUIDANCE:g})")
-    p.add_argument("--steps", type=int, default=64, help=f"ODE steps (paper: 64; at most {MAX_STEPS})")
+    p.add_argument("--steps", type=int, default=DEFAULT_STEPS,
+                   help=f"ODE steps (paper: 64; {DEFAULT_STEPS} Euler steps match its quality at a quarter "
+                        f"of the time, bench/solver_table.py; at most {MAX_STEPS})")
     p.add_argument("--sampler", choices=("euler", "midpoint", "heun"), default="euler", help="ODE solver")
     p.add_argument("--num-samples", type=int, default=1, help="samples per prompt")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, mps")

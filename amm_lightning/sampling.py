@@ -20,6 +20,10 @@ import numpy as np
 GIB = float(1 << 30)
 MAX_GUIDANCE = 100.0  # paper: 3; beyond ~100 the guided velocity is noise amplified
 MAX_STEPS = 10_000
+# default ODE steps of amm-sample and Animator: 16 Euler steps stay within 3.5% of Euler 64's
+# motion (seed-to-seed: 130%) with the generation metrics within 2.5% (bench/solver_table.py on
+# the demo bundle; the paper samples 64, --steps 64 gives that)
+DEFAULT_STEPS = 16
 MAX_FPS = 1000.0
 MAX_SEED = 2 ** 63 - 1
 MIN_PREVIEW_SIZE = 16  # room for the panel labels

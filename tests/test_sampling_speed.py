@@ -101,3 +101,46 @@ def test_rasterizer_matches_a_per_pixel_reference():
     ref = _reference_rasterize(tri, 12, 10)
     assert (face >= 0).sum() > 20 and (face == 5).sum() == 0
     assert np.array_equal(face, ref), (face != ref).sum()
+
+
+def test_default_steps_stay_near_the_papers_64(tiny_sampling_bundle):
+    # the default (sampling.DEFAULT_STEPS Euler steps, chosen by bench/solver_table.py) must give
+    # nearly the 64-step result: far closer to it than another seed's sample is
+    import trimesh
+
+    from amm_lightning.animator import Animator
+    from amm_lightning.sample import build_parser
+    from amm_lightning.sampling import DEFAULT_STEPS
+
+    args = build_parser().parse_args(["--bundle", "b", "--mesh", "m.obj", "--prompt", "p", "--out", "o.glb"])
+    assert args.steps == DEFAULT_STEPS < 64 and args.sampler == "euler"
+    sphere = trimesh.creation.icosphere(subdivisions=1)
+    animator = Animator.from_bundle(tiny_sampling_bundle)
+    run = lambda steps, seed: animator((sphere.vertices, sphere.faces), "a ball bounces", num_frames=16,  # noqa: E731
+                                       num_steps=steps, seed=seed).vertices[0]
+    ref = run(64, 0)
+    d_default = np.linalg.norm(run(DEFAULT_STEPS, 0) - ref, axis=-1).mean()
+    d_seed = np.linalg.norm(run(64, 1) - ref, axis=-1).mean()
+    d_one = np.linalg.norm(run(1, 0) - ref, axis=-1).mean()
+    # this untrained bundle's flow is nearly straight (one step is already close), so the default
+    # must also show the Euler convergence: 1/16 of the one-step error at 16 steps (0.1 allowed)
+    assert d_seed > 0 and d_default < 0.01 * d_seed, (d_default, d_seed)
+    assert d_default < 0.1 * d_one, (d_default, d_one)
+
+
+def test_text_states_padded_to_the_longest_prompt_equal_the_full_length_ones():
+    import torch
+
+    from amm_lightning.models.text_encoder import build_text_encoder
+
+    enc = build_text_encoder("minilm")
+    prompts = ["a dragon flaps its wings", "", "the torus whirls round and round on the spot " * 3, "go " * 200]
+    states = enc(prompts)
+    full = enc.tokenizer(prompts, padding="max_length", truncation=True, max_length=enc.max_length,
+                         return_tensors="pt")
+    with torch.no_grad():
+        ref = enc.model(input_ids=full["input_ids"], attention_mask=full["attention_mask"]).last_hidden_state
+    mask = full["attention_mask"].bool()
+    assert states.tokens.shape == (4, enc.max_length, enc.dim) and torch.equal(states.mask, mask)
+    assert (states.tokens - ref * mask[..., None]).abs().max() <= 1e-5
+    assert states.mask[3].all() and not states.mask[0].all()  # truncated at 77 / padded

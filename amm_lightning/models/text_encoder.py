@@ -116,12 +116,19 @@ class TextEncoder:
     def __call__(self, prompts: list[str]) -> TextStates:
         if isinstance(prompts, str):
             prompts = [prompts]
-        batch = self.tokenizer(list(prompts), padding="max_length", truncation=True,
+        # padded to the longest prompt for the model (real tokens do not attend to padding, so
+        # their states are the same within float rounding; short captions cost ~5x less than at
+        # 77), then with zeros to max_length: the shape callers and cached latents have
+        batch = self.tokenizer(list(prompts), padding="longest", truncation=True,
                                max_length=self.max_length, return_tensors="pt")
         ids = batch["input_ids"].to(self.device)
-        mask = batch["attention_mask"].to(self.device).bool()  # (B, L)
+        mask = batch["attention_mask"].to(self.device).bool()  # (B, L')
         states = self.model(input_ids=ids, attention_mask=batch["attention_mask"].to(self.device)).last_hidden_state
-        tokens = states.float() * mask[..., None]  # (B, L, D), zeros on padding
+        tokens = states.float() * mask[..., None]  # (B, L', D), zeros on padding
+        pad = self.max_length - tokens.shape[1]
+        if pad > 0:
+            tokens = torch.nn.functional.pad(tokens, (0, 0, 0, pad))
+            mask = torch.nn.functional.pad(mask, (0, pad))
         return TextStates(tokens, mask)
 
     def null(self, batch_size: int) -> TextStates:
