@@ -308,7 +308,7 @@ def compile_check(preset: str, args) -> None:
             loss.backward()
             optimise()
             times.append(time.perf_counter() - t)
-            losses.append(float(loss))
+            losses.append(loss.item())
         results[mode] = (losses, times)
     (le, te), (lc, tc) = results["eager"], results["compiled"]
     diff = max(abs(a - c) for a, c in zip(le, lc))
@@ -330,6 +330,7 @@ def main(argv=None) -> None:
     p.add_argument("--frames", type=int, default=16)
     p.add_argument("--steps", type=int, default=2, help="plain steps timed after a warm-up")
     p.add_argument("--compile", action="store_true", help="also measure torch.compile (inductor)")
+    p.add_argument("--no-profile", action="store_true", help="only the --compile measurement")
     args = p.parse_args(argv)
     from bench_utils import gemm_gflops
 
@@ -338,7 +339,8 @@ def main(argv=None) -> None:
     peak = gemm_gflops()
     print(f"GEMM peak (fp32 2048^3 matmul, this thread count): {peak:.1f} GFLOP/s")
     for preset in args.preset:
-        report(preset, args, peak)
+        if not args.no_profile:
+            report(preset, args, peak)
         if args.compile:
             compile_check(preset, args)
     print(f"\nload after: {up()}")

@@ -16,7 +16,7 @@ held-out meshes, paraphrased prompts), so rows differ only by the solver. Column
   amd rho lre sir   generation metrics (modules/generation_metrics.py), means over samples
   s          seconds of sampling for the row
 A solver setting "matches Euler 64" here when its d_e64 is under --match (default 0.1) of the
-seed-to-seed distance and its metrics are within 10 % of Euler 64's.
+seed-to-seed distance and its metrics are within --metric-tol (default 5 %) of Euler 64's.
 """
 
 from __future__ import annotations
@@ -78,6 +78,7 @@ def main(argv=None) -> None:
     p.add_argument("--solvers", nargs="+", default=["euler", "midpoint", "heun"])
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--match", type=float, default=0.1, help="d_e64 / seed-to-seed distance that counts as a match")
+    p.add_argument("--metric-tol", type=float, default=0.05, help="relative metric difference that counts as a match")
     args = p.parse_args(argv)
     from amm_lightning.benchmark import MOTIONS, held_out_meshes
     from amm_lightning.modules.sgtt_bundle import load_sgtt_bundle
@@ -105,10 +106,10 @@ def main(argv=None) -> None:
     seed_d, base = rows[1][3]["d_e64"], rows[0][3]
     ok = [(nfe, s, st) for s, st, nfe, r, _ in rows[2:]
           if r["d_e64"] <= args.match * seed_d
-          and all(abs(r[k] - base[k]) <= 0.1 * abs(base[k]) + 1e-12 for k in ("amd", "rho_abn2", "lre", "sir"))]
+          and all(abs(r[k] - base[k]) <= args.metric_tol * abs(base[k]) + 1e-12 for k in ("amd", "rho_abn2", "lre", "sir"))]
     best = min(ok) if ok else None
     print(f"cheapest setting matching Euler 64 (d_e64 <= {args.match:g} x seed-to-seed {seed_d:.4g}, metrics "
-          f"within 10%): " + (f"{best[1]} {best[2]} steps ({best[0]} NFE)" if best else "none"))
+          f"within {args.metric_tol:.0%}): " + (f"{best[1]} {best[2]} steps ({best[0]} NFE)" if best else "none"))
     print(f"load after: {subprocess.run(['uptime'], capture_output=True, text=True).stdout.strip()}")
 
 

@@ -203,7 +203,8 @@ def scale_of(v: np.ndarray) -> float:
 
 @pytest.mark.slow
 def test_generated_motion_follows_its_word(tmp_path):
-    rows, info = run_learning_check(tmp_path)
+    # 150 SGTT steps (a quarter of the suite's time at 300): smallest margin 0.29 (0.40 at 300)
+    rows, info = run_learning_check(tmp_path, sgtt_steps=150)
     assert info["rec"] < 0.5 * info["static"], "the VAE did not learn to reconstruct the motions"
     margins = [r[4] for r in rows]
     assert all(m > 0 for m in margins), f"a prompt generated motion nearer the other word: {rows}"
@@ -212,7 +213,8 @@ def test_generated_motion_follows_its_word(tmp_path):
 @pytest.mark.slow
 def test_multi_chunk_motion_follows_its_word_across_chunk_boundaries(tmp_path):
     # 24 fps: the ground-truth jump is not back on the ground at the chunk boundaries either
-    rows, info = run_learning_check(tmp_path, lengths=(16, 32), gen_frames=48, fps=24.0)
+    # 200 SGTT steps: the margins of 300 (smallest 0.040); at 150 two prompts fail, so this still can
+    rows, info = run_learning_check(tmp_path, sgtt_steps=200, lengths=(16, 32), gen_frames=48, fps=24.0)
     assert info["rec"] < 0.5 * info["static"], "the VAE did not learn to reconstruct the motions"
     assert all(r[4] > 0 for r in rows), f"a prompt generated motion nearer the other word: {rows}"
     spins = [r for r in rows if "spin" in r[1]]
