@@ -9,8 +9,13 @@ of the demo vocabulary (data_prep.synthetic.MOTIONS) the prompt is a paraphrase 
 one of the training captions. Each generated motion is classified by its nearest ground-truth
 motion of that mesh over all words (the procedural motion applied to the mesh; mean per-vertex
 L2 between relative trajectories in the rest pose's unit-cube coordinates): accuracy (chance
-1 / #words) and the confusion matrix, also "up to a global rotation" (Kabsch-aligned; a
-diagnostic for data whose clips are turned in 3-D, ``data_prep --synthetic-orientation any``).
+1 / #words) and the confusion matrix. A word's ground truth is its motion family
+(``motion_family``): the amplitudes, frequencies and starting phases a training window of that
+word may have, each relative to its first frame, so a jump at another tempo or starting
+mid-hop is still a jump. Also printed: the strict reading, one instance per word (amplitude 0.8,
+frequency 1, phase 0; a motion out of phase with it is nearer the smallest motion, "wave"), and
+that "up to a global rotation" (Kabsch-aligned; a diagnostic for data whose clips are turned in
+3-D, ``data_prep --synthetic-orientation any``).
 Printed next to the ground-truth and static rows: AMD, rho_abn^2, LRE, SIR
 (modules/generation_metrics.py), the chunk-boundary continuity (how close to the rest pose
 the motion comes at frames 16, 32, ...) and, per word, the centre lift and the turn about the
@@ -30,6 +35,9 @@ import numpy as np
 from data_prep.synthetic import CAPTIONS, MOTIONS, OBJECT_NAMES, animate as synth_motion, make_shape
 
 FPS, AMP, FREQ = 30.0, 0.8, 1.0  # the middle of data_prep.synthetic's amplitude / frequency draws
+# a word's motion family: the amplitudes and frequencies data_prep.synthetic draws (0.6-1.0,
+# 0.6-1.4) and where in its cycle a training window may start (a quarter period apart)
+FAMILY_AMPS, FAMILY_FREQS, FAMILY_PHASES = (0.6, 0.8, 1.0), (0.6, 1.0, 1.4), (0.0, 0.25, 0.5, 0.75)
 CHUNK = 16
 # resolutions data_prep.synthetic.clip_spec never draws (it picks from 3, 4, 6, 8, 12, 16, 24, 32)
 HELD_OUT_SHAPES = (("sphere", 10), ("box", 5), ("cylinder", 10), ("torus", 7), ("figure", 5), ("limb", 5),
@@ -104,6 +112,26 @@ def held_out_meshes(static_dir: Path | None, names: list[str] | None = None, max
 def ground_truth(mesh: dict, word: str, frames: int) -> np.ndarray:
     t = np.arange(frames) / FPS
     return synth_motion(word, mesh["vertices"], mesh["labels"], t, AMP, FREQ, mesh["kind"])
+
+
+def motion_family(mesh: dict, word: str, frames: int) -> np.ndarray:
+    """Every instance of ``word`` the clip generator could give this mesh, as a training window
+    sees it: amplitude x frequency x starting phase (FAMILY_*), each relative to its own first
+    frame, in the rest pose's unit-cube coordinates -> (K, T, N, 3)."""
+    rest = mesh["vertices"]
+    out = []
+    for amp in FAMILY_AMPS:
+        for freq in FAMILY_FREQS:
+            for ph in FAMILY_PHASES:
+                t = ph / freq + np.arange(frames) / FPS
+                x = _normalised(synth_motion(word, rest, mesh["labels"], t, amp, freq, mesh["kind"]), rest)
+                out.append(x - x[:1])
+    return np.stack(out)
+
+
+def family_distance(rel: np.ndarray, family: np.ndarray) -> float:
+    """distance to the nearest instance of a motion family (K, T, N, 3)."""
+    return float(np.linalg.norm(family - rel[None], axis=-1).mean(axis=(1, 2)).min())
 
 
 # ----------------------------------------------------------------------------- measures
@@ -237,15 +265,15 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
     stats = bundle.latent_stats
     words = list(MOTIONS)
     W = len(words)
-    confusion = np.zeros((W, W), int)
-    confusion_rot = np.zeros((W, W), int)
-    confusion_vae = np.zeros((W, W), int)
+    confusion, confusion_rot, confusion_vae, confusion_fam, confusion_fam_vae = (np.zeros((W, W), int)
+                                                                                for _ in range(5))
     rows, t0 = [], time.time()
     torch.manual_seed(seed)
     for mesh in held_out_meshes(static_dir, meshes, max_vertices, log):
         rest = mesh["vertices"]
         gts = {w: ground_truth(mesh, w, frames) for w in words}
         rel_gt = {w: relative(g, rest) for w, g in gts.items()}
+        families = {w: motion_family(mesh, w, frames) for w in words}
         prompts = [prompt_for(w, mesh["obj"], training_captions) for w in words]
         gen = animate(bundle.vae.net, bundle.sgtt, encoder, rest.astype(np.float32), mesh["faces"], prompts,
                       frames, latent_stats=stats, steps=steps, guidance=guidance, seed=seed,
@@ -254,7 +282,10 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
             rec = vae_reconstruction(bundle.vae.net, gts[w], mesh["faces"], device)
             rel_rec = relative(rec, rest)
             confusion_vae[i, int(np.argmin([distance(rel_rec, rel_gt[v]) for v in words]))] += 1
+            confusion_fam_vae[i, int(np.argmin([family_distance(rel_rec, families[v]) for v in words]))] += 1
             rel = relative(gen[i], rest)
+            pred_fam = int(np.argmin([family_distance(rel, families[v]) for v in words]))
+            confusion_fam[i, pred_fam] += 1
             d = [distance(rel, rel_gt[v]) for v in words]
             d_rot = [aligned_distance(rel, rel_gt[v]) for v in words]
             pred, pred_rot = int(np.argmin(d)), int(np.argmin(d_rot))
@@ -263,7 +294,7 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
             lift, turn = lift_and_turn(gen[i], rest)
             gt_lift, gt_turn = lift_and_turn(gts[w], rest)
             rows.append({"mesh": mesh["name"], "mesh_obj": mesh["obj"], "word": w, "prompt": prompts[i],
-                         "pred": words[pred],
+                         "pred": words[pred], "pred_family": words[pred_fam],
                          "pred_rot": words[pred_rot], "d_own": d[i], "d_nearest": min(d),
                          "generated": motion_metrics(gen[i], mesh["faces"], rest),
                          "ground_truth": motion_metrics(gts[w], mesh["faces"], rest),
@@ -275,13 +306,15 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
                 write_sheet(Path(out_dir) / "sheets" / f"{mesh['name']}_{w}.png", gts[w], gen[i], mesh["faces"],
                             prompts[i])
         log(f"[benchmark] {mesh['name']}: {len(rest)} vertices, {W} words "
-            f"({sum(r['pred'] == r['word'] for r in rows if r['mesh'] == mesh['name'])}/{W} right, "
+            f"({sum(r['pred_family'] == r['word'] for r in rows if r['mesh'] == mesh['name'])}/{W} right, "
             f"{time.time() - t0:.0f}s)")
     text_acc = text_retrieval_accuracy(encoder, sorted({r["mesh_obj"] for r in rows}))
     report = {"bundle": str(bundle_dir), "words": words, "text_retrieval_accuracy": text_acc, "frames": frames,
               "steps": steps, "guidance": guidance,
               "seed": seed, "training_captions": training_captions, "rows": rows, "confusion": confusion.tolist(), "confusion_rot": confusion_rot.tolist(),
-              "confusion_vae": confusion_vae.tolist(),
+              "confusion_vae": confusion_vae.tolist(), "confusion_family": confusion_fam.tolist(),
+              "accuracy_family": float(np.trace(confusion_fam) / max(confusion_fam.sum(), 1)),
+              "accuracy_family_vae": float(np.trace(confusion_fam_vae) / max(confusion_fam_vae.sum(), 1)),
               "accuracy_vae": float(np.trace(confusion_vae) / max(confusion_vae.sum(), 1)),
               "accuracy": float(np.trace(confusion) / max(confusion.sum(), 1)),
               "accuracy_rot": float(np.trace(confusion_rot) / max(confusion_rot.sum(), 1)),
@@ -328,14 +361,17 @@ def format_report(report: dict) -> str:
     which = "TRAINING captions (diagnostic, not held out)" if report.get("training_captions") else "paraphrased prompts"
     lines = [f"text alignment on {len({r['mesh'] for r in rows})} held-out meshes x {W} words, {which}, "
              f"{report['frames']} frames, {report['steps']} steps, CFG {report['guidance']}",
-             f"accuracy {report['accuracy']:.3f} ({int(round(report['accuracy'] * n))}/{n}; chance {report['chance']:.3f})"
-             f"; up to a global rotation {report['accuracy_rot']:.3f}; VAE reconstruction of the ground truth "
-             f"(the ceiling) {report['accuracy_vae']:.3f}; prompt's nearest training caption of the same word "
-             f"{report['text_retrieval_accuracy']:.3f}",
-             "confusion (rows: prompted word, columns: nearest ground-truth motion):",
+             f"accuracy {report['accuracy_family']:.3f} ({int(round(report['accuracy_family'] * n))}/{n}; chance "
+             f"{report['chance']:.3f}): nearest word's motion family ({len(FAMILY_AMPS)} amplitudes x "
+             f"{len(FAMILY_FREQS)} frequencies x {len(FAMILY_PHASES)} starting phases); VAE reconstruction of the "
+             f"ground truth (the ceiling) {report['accuracy_family_vae']:.3f}",
+             f"  one instance per word (amplitude {AMP}, frequency {FREQ}, phase 0): {report['accuracy']:.3f}, up to "
+             f"a global rotation {report['accuracy_rot']:.3f}, VAE ceiling {report['accuracy_vae']:.3f}; prompt's "
+             f"nearest training caption of the same word {report['text_retrieval_accuracy']:.3f}",
+             "confusion (rows: prompted word, columns: nearest motion family):",
              " " * 7 + "".join(f"{w[:5]:>6}" for w in words)]
     for i, w in enumerate(words):
-        lines.append(f"{w:<7}" + "".join(f"{c:>6}" for c in report["confusion"][i]))
+        lines.append(f"{w:<7}" + "".join(f"{c:>6}" for c in report["confusion_family"][i]))
     lines.append(f"{'metric':<13}{'generated':>10}{'ground truth':>13}{'VAE rec.':>10}{'static':>7}{'paper':>9}")
     for key in METRIC_KEYS:
         # paper values only where ours is computed the same way (sir_faces is ours only)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from amm_lightning import benchmark as bm
-from data_prep.synthetic import CAPTIONS, MOTIONS, clip_spec
+from data_prep.synthetic import CAPTIONS, MOTIONS, animate as synth_motion, clip_spec
 
 
 def test_prompts_are_paraphrases_not_in_the_training_captions():
@@ -73,3 +73,22 @@ def test_cli_end_to_end_on_a_tiny_bundle(tiny_vae_bundle, tmp_path, capsys):
     assert len(list((tmp_path / "b" / "sheets").glob("sphere10_*.png"))) == 9
     assert bm.main(["--bundle", str(bundle), "--static-dir", str(tmp_path / "nope")]) == 2
     assert "benchmark: error:" in capsys.readouterr().err
+
+
+def test_motion_family_recognises_a_word_at_another_tempo_and_phase():
+    # a jump at another amplitude / frequency, starting mid-hop, is nearest the jump family; the
+    # single instance (amp 0.8, freq 1, phase 0) need not say so
+    frames = 32
+    for name in ("sphere10", "box5"):
+        mesh = bm.held_out_meshes(None, [name])[0]
+        rest = mesh["vertices"]
+        fam = {w: bm.motion_family(mesh, w, frames) for w in MOTIONS}
+        assert fam["jump"].shape == (len(bm.FAMILY_AMPS) * len(bm.FAMILY_FREQS) * len(bm.FAMILY_PHASES),
+                                     frames, len(rest), 3)
+        assert all(np.abs(f[:, 0]).max() == 0 for f in fam.values())  # each relative to its first frame
+        for w in MOTIONS:
+            t = 0.5 / 1.4 + np.arange(frames) / bm.FPS  # frequency 1.4, half a period in
+            x = bm._normalised(synth_motion(w, rest, mesh["labels"], t, 0.6, 1.4, mesh["kind"]), rest)
+            rel = x - x[:1]
+            d = [bm.family_distance(rel, fam[v]) for v in MOTIONS]
+            assert int(np.argmin(d)) == MOTIONS.index(w) and d[MOTIONS.index(w)] < 1e-9, (name, w)
