@@ -46,7 +46,7 @@ VAE_BUNDLE  ?= exports/vae_tiny
 SGTT_BUNDLE ?= exports/sgtt_tiny
 LATENTS     ?= data/latents/demo
 SAMPLES     ?= exports/samples
-SGTT_STEPS  ?= 300
+SGTT_STEPS  ?= 1000
 SAMPLE_STEPS ?= 32
 DEMO_PROMPTS ?= --prompt "it jumps up and down" --prompt "it spins around"
 # the icosphere written when the bundled static mesh is absent
@@ -78,7 +78,7 @@ $(LATENTS)/.done: $(VAE_BUNDLE)/.done
 
 $(SGTT_BUNDLE)/.done: $(LATENTS)/.done
 	$(call say,5/7,"train the tiny SGTT on the cached latents ($(SGTT_STEPS) steps) and export $(SGTT_BUNDLE)")
-	$(BIN)/python -m amm_lightning.train +experiment=sgtt_tiny data=latents_demo trainer.max_steps=$(SGTT_STEPS) export=true export_overwrite=true \
+	$(BIN)/python -m amm_lightning.train +experiment=sgtt_demo data=latents_demo trainer.max_steps=$(SGTT_STEPS) export=true export_overwrite=true \
 	  data.data_dir=$(LATENTS) model.vae_bundle=$(VAE_BUNDLE) $(call bundle_args,$(SGTT_BUNDLE)) $(SGTT_ARGS)
 	touch $@
 

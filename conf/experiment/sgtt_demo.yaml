@@ -1,0 +1,23 @@
+# @package _global_
+# The SGTT that `make demo` trains (issue 18): sgtt_tiny plus what made it follow the words
+# within the demo's CPU budget. Each line is one override away from the paper's recipe
+# (sgtt_tiny keeps it). Measured on the demo's latents (python -m amm_lightning.benchmark
+# --latents ...: flow loss of held-out latents with the own caption vs another word's):
+#   model.net.text_pooled .. the pooled text in every AdaLN modulation (SD3's MMDiT does this;
+#                            the paper conditions through the joint attention only). 300 steps,
+#                            batch 4, paper form: own 1.047 vs another word's 1.051 (the text
+#                            is not used); pooled, batch 16: +26% at 300 steps, +80% at 1000
+#   data.batch_size ......... 16 (sgtt_tiny: 4)
+#   trainer.max_steps ....... 1000
+defaults:
+  - sgtt_tiny
+  - _self_
+
+task_name: sgtt_demo
+data:
+  batch_size: 16
+model:
+  net:
+    text_pooled: true
+trainer:
+  max_steps: 1000
