@@ -320,9 +320,9 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
               "accuracy_rot": float(np.trace(confusion_rot) / max(confusion_rot.sum(), 1)),
               "chance": 1.0 / W, "seconds": time.time() - t0}
     if latents:
-        from amm_lightning.evaluation.text_use import text_use
+        from amm_lightning.evaluation.text_use import text_use_or_skip
 
-        report["text_use"] = text_use(bundle, latents, device=device)
+        report["text_use"] = text_use_or_skip(bundle, latents, device=device)
     if out_dir is not None:
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         (Path(out_dir) / "benchmark.json").write_text(json.dumps(report, indent=1))

@@ -61,9 +61,9 @@ def text_use(bundle, folder: str, max_samples: int = 64, timesteps=TIMESTEPS, se
 
     words = caption_words()
     samples = [s for s in read_latent_samples(folder, 4 * max_samples) if s.caption.lower() in words][:max_samples]
-    if len(samples) < 2:
-        raise ValueError(f"{folder}: fewer than 2 procedural samples with cached text (need captions of "
-                         "data_prep.synthetic clips)")
+    if len({words[s.caption.lower()] for s in samples}) < 2:
+        raise ValueError(f"{folder}: needs procedural samples of at least 2 motion words with cached text "
+                         f"(found {len(samples)} sample(s) of {len({words[s.caption.lower()] for s in samples})})")
     net, stats = bundle.sgtt.eval(), bundle.latent_stats
     enc = bundle.text_encoder(device)
     null = enc.null(1)
@@ -103,7 +103,18 @@ def text_use(bundle, folder: str, max_samples: int = 64, timesteps=TIMESTEPS, se
     return {"folder": str(folder), "samples": len(samples), "loss": table, "mean": mean}
 
 
+def text_use_or_skip(bundle, folder: str, **kw) -> dict:
+    """``text_use``, or {"skipped": why} where the folder cannot say (a diagnostic: the benchmark
+    stands without it)."""
+    try:
+        return text_use(bundle, folder, **kw)
+    except (ValueError, FileNotFoundError) as e:
+        return {"skipped": " ".join(str(e).split())}
+
+
 def format_text_use(r: dict) -> str:
+    if "skipped" in r:
+        return f"text use: not measured ({r['skipped']})"
     m = r["mean"]
     gap = (m["other_word"] - m["own"]) / max(m["own"], 1e-12)
     return (f"text use (flow loss on {r['samples']} held-out latents, t = "

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from amm_lightning.data.latent_shards import META_FIELDS, encode_latent_sample
-from amm_lightning.evaluation.text_use import caption_words, format_text_use, text_use
+from amm_lightning.evaluation.text_use import caption_words, format_text_use, text_use, text_use_or_skip
 from amm_lightning.models.sgtt import SGTT
 
 D_TEXT, N_TOK = 16, 6
@@ -74,3 +74,7 @@ def test_a_network_that_reads_text_gives_different_losses(tmp_path):
     assert abs(r["mean"]["own"] - r["mean"]["other_word"]) > 1e-3
     with pytest.raises(FileNotFoundError, match="no latent shards"):
         text_use(_bundle(net), str(tmp_path / "missing"))
+    one_word = _write_latents(tmp_path / "one", ["a ball jumps up and down"] * 3)
+    with pytest.raises(ValueError, match="at least 2 motion words"):
+        text_use(_bundle(net), str(one_word))
+    assert "not measured" in format_text_use(text_use_or_skip(_bundle(net), str(one_word)))
