@@ -151,15 +151,23 @@ class WordPieceTokenizer:
         if self.pad_id is None:
             raise FileNotFoundError(f"{folder}/tokenizer.json: no [PAD] token")
 
-    def __call__(self, prompts: list[str], padding: str = "longest", truncation: bool = True,
-                 max_length: int = 512, return_tensors: str = "pt") -> dict[str, torch.Tensor]:
-        encs = [self.tok.encode(p) for p in prompts]
+    def __call__(self, prompts: str | list[str], padding: str = "longest", truncation: bool = True,
+                 max_length: int = 512, return_tensors: str | None = None, **_) -> dict:
+        """Like a transformers fast tokenizer: one string -> lists of ids / mask, a list -> one per
+        prompt (padded to the longest with return_tensors="pt"). Other keywords (verbose) are ignored."""
+        single = isinstance(prompts, str)
         ids = []
-        for e in encs:
+        for e in self.tok.encode_batch([prompts] if single else list(prompts)):
             x = list(e.ids)
             if truncation and len(x) > max_length:  # keep [SEP] last, as transformers does
                 x = x[:max_length - 1] + [x[-1]]
             ids.append(x)
+        if return_tensors is None:
+            masks = [[1] * len(x) for x in ids]
+            return {"input_ids": ids[0], "attention_mask": masks[0]} if single else \
+                {"input_ids": ids, "attention_mask": masks}
+        if return_tensors != "pt":
+            raise ValueError(f"WordPieceTokenizer: return_tensors must be 'pt' or None, got {return_tensors!r}")
         L = max(len(x) for x in ids)
         input_ids = torch.full((len(ids), L), self.pad_id, dtype=torch.long)
         mask = torch.zeros((len(ids), L), dtype=torch.long)

@@ -29,7 +29,9 @@ def test_same_ids_states_and_hash_as_transformers(reference):
     enc = MiniLMTextEncoder()
     assert enc.weights_hash() == state_dict_hash(model)
     ref = tok(PROMPTS, padding="longest", truncation=True, max_length=77, return_tensors="pt")
-    ours = enc.tokenizer(PROMPTS, max_length=77)
+    ours = enc.tokenizer(PROMPTS, max_length=77, return_tensors="pt")
+    for p in PROMPTS:  # one string, untruncated, as lists (animator.truncated_prompts counts tokens so)
+        assert enc.tokenizer(p, truncation=False, verbose=False)["input_ids"] == tok(p, truncation=False)["input_ids"]
     assert torch.equal(ours["input_ids"], ref["input_ids"]) and torch.equal(ours["attention_mask"], ref["attention_mask"])
     with torch.no_grad():
         want = model(input_ids=ref["input_ids"], attention_mask=ref["attention_mask"]).last_hidden_state
