@@ -60,6 +60,23 @@ def overrides_for(fixes_on: list[str]) -> list[str]:
     return ov
 
 
+def chosen_rows(parser, only: list[str] | None, table: dict) -> list[str]:
+    """--only's rows (all by default); an unknown name is a usage error."""
+    chosen = only or list(table)
+    unknown = [r for r in chosen if r not in table]
+    if unknown:
+        parser.error(f"unknown rows {unknown}; choose from {list(table)}")
+    return chosen
+
+
+def bench_env(threads: int | None) -> dict:
+    """The environment of the row subprocesses (OMP_NUM_THREADS when --threads is given)."""
+    env = dict(os.environ)
+    if threads:
+        env["OMP_NUM_THREADS"] = str(threads)
+    return env
+
+
 def run(cmd: list[str], log: Path, env: dict) -> float:
     """Run cmd with output to log; raise with the log's tail on failure. Returns seconds."""
     t0 = time.perf_counter()
@@ -132,13 +149,7 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 2
     table = rows()
-    chosen = args.only or list(table)
-    unknown = [r for r in chosen if r not in table]
-    if unknown:
-        p.error(f"unknown rows {unknown}; choose from {list(table)}")
-    env = dict(os.environ)
-    if args.threads:
-        env["OMP_NUM_THREADS"] = str(args.threads)
+    chosen, env = chosen_rows(p, args.only, table), bench_env(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
     results = []
     for name in chosen:

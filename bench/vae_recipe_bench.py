@@ -18,14 +18,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "bench"))
-from vae_learning_bench import run  # noqa: E402  (one subprocess runner for the VAE benches)
+from vae_learning_bench import bench_env, chosen_rows, run  # noqa: E402  (the VAE benches share these)
 
 ROWS: dict[str, list[str]] = {
     "base": [],
@@ -125,13 +124,7 @@ def main(argv: list[str] | None = None) -> int:
         name, _, ov = spec.partition("=")
         rows[name] = ov.split()
     args.data_dir_of = {k: Path(v) for k, _, v in (s.partition("=") for s in args.data_dir_of)}
-    chosen = args.only or list(rows)
-    unknown = [r for r in chosen if r not in rows]
-    if unknown:
-        p.error(f"unknown rows {unknown}; choose from {list(rows)}")
-    env = dict(os.environ)
-    if args.threads:
-        env["OMP_NUM_THREADS"] = str(args.threads)
+    chosen, env = chosen_rows(p, args.only, rows), bench_env(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
     results = []
     for name in chosen:

@@ -12,29 +12,12 @@ import pygltflib
 import pytest
 import torch
 import trimesh
-from omegaconf import OmegaConf
 from PIL import Image
-from safetensors.torch import save_file
 
 from amm_lightning import sample
-from amm_lightning.bundles import bundle_hash, write_bundle_config
+from amm_lightning.bundles import bundle_hash
+from sampling_bundle import tiny_vae_kwargs, write_net  # tests/: one tiny bundle writer
 
-REPO = Path(__file__).resolve().parents[1]
-
-
-def _tiny_vae_kwargs() -> dict:
-    base = OmegaConf.load(REPO / "conf/model/vae.yaml").net
-    tiny = OmegaConf.load(REPO / "conf/model/vae_tiny.yaml").net
-    kwargs = OmegaConf.to_container(OmegaConf.merge(base, tiny), resolve=True)
-    kwargs.pop("_target_")
-    return kwargs
-
-
-def _write_net(out: Path, name: str, net: torch.nn.Module, kwargs: dict, **meta) -> Path:
-    out.mkdir(parents=True, exist_ok=True)
-    save_file({k: v.contiguous() for k, v in net.state_dict().items()}, str(out / "model.safetensors"))
-    write_bundle_config(out, name, kwargs, ema=False, global_step=0, source_checkpoint="", **meta)
-    return out
 
 
 @pytest.fixture(scope="module")
@@ -46,17 +29,17 @@ def bundles(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("sample_bundles")
     torch.manual_seed(0)
-    kwargs = _tiny_vae_kwargs()
+    kwargs = tiny_vae_kwargs()
     vae = DyMeshVAEFlex(**kwargs)
     with torch.no_grad():  # zero-initialised head: give the decoder some motion
         vae.head.weight.normal_(0.0, 0.02)
     stats = {k: {"mean": [0.0] * 32, "std": [1.0] * 32} for k in ("vertex", "traj")}
-    vae_src = _write_net(root / "vae_src", "DyMeshVAEFlex", vae, kwargs)
+    vae_src = write_net(root / "vae_src", "DyMeshVAEFlex", vae, kwargs)
     (vae_src / "latent_stats.json").write_text(json.dumps(stats))
-    other = _write_net(root / "other_vae", "DyMeshVAEFlex", DyMeshVAEFlex(**kwargs), kwargs)
+    other = write_net(root / "other_vae", "DyMeshVAEFlex", DyMeshVAEFlex(**kwargs), kwargs)
     (other / "latent_stats.json").write_text(json.dumps(stats))
     sgtt_kwargs = dict(SGTT_PRESETS["tiny"])
-    sgtt_dir = _write_net(root / "sgtt", "SGTT", SGTT(**sgtt_kwargs), sgtt_kwargs)
+    sgtt_dir = write_net(root / "sgtt", "SGTT", SGTT(**sgtt_kwargs), sgtt_kwargs)
     # the packaged MiniLM (no download), cached per configuration for the CLI runs below
     encoder = build_text_encoder_from_config("minilm")
     complete_sgtt_bundle(sgtt_dir, {"vae_bundle": str(vae_src), "vae_bundle_hash": bundle_hash(vae_src),

@@ -8,17 +8,8 @@ from pathlib import Path
 
 import pytest
 import torch
-from omegaconf import OmegaConf
 
-REPO = Path(__file__).resolve().parents[2]
-
-
-def tiny_vae_kwargs() -> dict:
-    base = OmegaConf.load(REPO / "conf/model/vae.yaml").net
-    tiny = OmegaConf.load(REPO / "conf/model/vae_tiny.yaml").net
-    kwargs = OmegaConf.to_container(OmegaConf.merge(base, tiny), resolve=True)
-    kwargs.pop("_target_")
-    return kwargs
+from sampling_bundle import tiny_vae_kwargs  # tests/sampling_bundle.py (test_learning_check imports it from here)
 
 
 def mesh_batches(data_dir: Path, subset: str, batch_size: int = 4, frames: int = 64, normalise: str = "rest"):

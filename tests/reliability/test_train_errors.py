@@ -4,12 +4,10 @@ constructor that refuses a config value; debug_traceback=true shows the tracebac
 
 from __future__ import annotations
 
-import logging
-import sys
-
 import pytest
 
-import amm_lightning.train as train_mod  # imported here: lightning's log handlers bind stderr at import
+import amm_lightning.train  # noqa: F401  imported here: lightning's log handlers bind stderr at import
+from inprocess_train import run_main  # tests/ (on sys.path through tests/conftest.py)
 from reliability_helpers import run_train
 
 
@@ -31,26 +29,8 @@ def test_all_filtered_stream_is_one_line_exit_2(repo_root, tiny_data_root, tmp_p
 def _main_in_process(monkeypatch, tmp_path, *overrides: str) -> int:
     """amm-train's main() in this process (composition and instantiation errors come before
     any training, so no subprocess is needed); returns the exit status."""
-    from hydra.core.global_hydra import GlobalHydra
-
-    monkeypatch.setenv("HYDRA_FULL_ERROR", "")
-    monkeypatch.setenv(train_mod._USER_FULL_ERROR, "")
-    monkeypatch.setattr(train_mod, "_traceback_requested", False)
-    monkeypatch.setattr(sys, "argv", ["amm-train", "+experiment=vae_tiny", f"hydra.run.dir={tmp_path / 'run'}",
-                                      f"paths.data_dir={tmp_path / 'no-data'}", *overrides])
-    GlobalHydra.instance().clear()
-    handlers, level = list(logging.root.handlers), logging.root.level
-    try:
-        train_mod.main()
-    except SystemExit as e:
-        return int(e.code or 0)
-    finally:
-        GlobalHydra.instance().clear()
-        for h in [h for h in logging.root.handlers if h not in handlers]:  # Hydra's job logging
-            logging.root.removeHandler(h)
-            h.close()
-        logging.root.setLevel(level)
-    return 0
+    return run_main(monkeypatch, "+experiment=vae_tiny", f"hydra.run.dir={tmp_path / 'run'}",
+                    f"paths.data_dir={tmp_path / 'no-data'}", *overrides)
 
 
 @pytest.mark.parametrize("override,words", [("model.no_such_key=1", "model.no_such_key"),
