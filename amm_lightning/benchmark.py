@@ -114,24 +114,28 @@ def ground_truth(mesh: dict, word: str, frames: int) -> np.ndarray:
     return synth_motion(word, mesh["vertices"], mesh["labels"], t, AMP, FREQ, mesh["kind"])
 
 
-def motion_family(mesh: dict, word: str, frames: int) -> np.ndarray:
+def motion_family(mesh: dict, word: str, frames: int):
     """Every instance of ``word`` the clip generator could give this mesh, as a training window
     sees it: amplitude x frequency x starting phase (FAMILY_*), each relative to its own first
-    frame, in the rest pose's unit-cube coordinates -> (K, T, N, 3)."""
+    frame, in the rest pose's unit-cube coordinates: yields (T, N, 3), one at a time (the whole
+    family of a large mesh would not fit in memory)."""
     rest = mesh["vertices"]
-    out = []
     for amp in FAMILY_AMPS:
         for freq in FAMILY_FREQS:
             for ph in FAMILY_PHASES:
                 t = ph / freq + np.arange(frames) / FPS
                 x = _normalised(synth_motion(word, rest, mesh["labels"], t, amp, freq, mesh["kind"]), rest)
-                out.append(x - x[:1])
-    return np.stack(out)
+                yield x - x[:1]
 
 
-def family_distance(rel: np.ndarray, family: np.ndarray) -> float:
-    """distance to the nearest instance of a motion family (K, T, N, 3)."""
-    return float(np.linalg.norm(family - rel[None], axis=-1).mean(axis=(1, 2)).min())
+def family_distances(mesh: dict, rels: np.ndarray, words: list[str], frames: int) -> np.ndarray:
+    """(Q, T, N, 3) relative motions -> (Q, len(words)): distance of each to the nearest
+    instance of each word's motion family (each instance made once, for all Q)."""
+    out = np.full((len(rels), len(words)), np.inf)
+    for j, w in enumerate(words):
+        for inst in motion_family(mesh, w, frames):
+            out[:, j] = np.minimum(out[:, j], np.linalg.norm(rels - inst[None], axis=-1).mean(axis=(1, 2)))
+    return out
 
 
 # ----------------------------------------------------------------------------- measures
@@ -273,18 +277,18 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
         rest = mesh["vertices"]
         gts = {w: ground_truth(mesh, w, frames) for w in words}
         rel_gt = {w: relative(g, rest) for w, g in gts.items()}
-        families = {w: motion_family(mesh, w, frames) for w in words}
         prompts = [prompt_for(w, mesh["obj"], training_captions) for w in words]
         gen = animate(bundle.vae.net, bundle.sgtt, encoder, rest.astype(np.float32), mesh["faces"], prompts,
                       frames, latent_stats=stats, steps=steps, guidance=guidance, seed=seed,
                       device=device).numpy().astype(np.float64)
+        recs = [vae_reconstruction(bundle.vae.net, gts[w], mesh["faces"], device) for w in words]
+        rels = [relative(x, rest) for x in list(gen) + recs]  # generated, then the VAE's reconstructions
+        fam = family_distances(mesh, np.stack(rels), words, frames)  # (2W, W)
         for i, w in enumerate(words):
-            rec = vae_reconstruction(bundle.vae.net, gts[w], mesh["faces"], device)
-            rel_rec = relative(rec, rest)
+            rec, rel_rec, rel = recs[i], rels[W + i], rels[i]
             confusion_vae[i, int(np.argmin([distance(rel_rec, rel_gt[v]) for v in words]))] += 1
-            confusion_fam_vae[i, int(np.argmin([family_distance(rel_rec, families[v]) for v in words]))] += 1
-            rel = relative(gen[i], rest)
-            pred_fam = int(np.argmin([family_distance(rel, families[v]) for v in words]))
+            confusion_fam_vae[i, int(np.argmin(fam[W + i]))] += 1
+            pred_fam = int(np.argmin(fam[i]))
             confusion_fam[i, pred_fam] += 1
             d = [distance(rel, rel_gt[v]) for v in words]
             d_rot = [aligned_distance(rel, rel_gt[v]) for v in words]

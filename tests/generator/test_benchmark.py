@@ -82,13 +82,15 @@ def test_motion_family_recognises_a_word_at_another_tempo_and_phase():
     for name in ("sphere10", "box5"):
         mesh = bm.held_out_meshes(None, [name])[0]
         rest = mesh["vertices"]
-        fam = {w: bm.motion_family(mesh, w, frames) for w in MOTIONS}
-        assert fam["jump"].shape == (len(bm.FAMILY_AMPS) * len(bm.FAMILY_FREQS) * len(bm.FAMILY_PHASES),
-                                     frames, len(rest), 3)
-        assert all(np.abs(f[:, 0]).max() == 0 for f in fam.values())  # each relative to its first frame
-        for w in MOTIONS:
+        words = list(MOTIONS)
+        jump = list(bm.motion_family(mesh, "jump", frames))
+        assert len(jump) == len(bm.FAMILY_AMPS) * len(bm.FAMILY_FREQS) * len(bm.FAMILY_PHASES)
+        assert all(f.shape == (frames, len(rest), 3) and np.abs(f[0]).max() == 0 for f in jump)  # from frame 0
+        rels = []
+        for w in words:
             t = 0.5 / 1.4 + np.arange(frames) / bm.FPS  # frequency 1.4, half a period in
             x = bm._normalised(synth_motion(w, rest, mesh["labels"], t, 0.6, 1.4, mesh["kind"]), rest)
-            rel = x - x[:1]
-            d = [bm.family_distance(rel, fam[v]) for v in MOTIONS]
-            assert int(np.argmin(d)) == MOTIONS.index(w) and d[MOTIONS.index(w)] < 1e-9, (name, w)
+            rels.append(x - x[:1])
+        d = bm.family_distances(mesh, np.stack(rels), words, frames)  # (9, 9)
+        assert (d.argmin(axis=1) == np.arange(len(words))).all() and np.diag(d).max() < 1e-9, (name, d)
+        assert (d > 1e-6).sum() == len(words) * (len(words) - 1)  # no other word's family holds it
