@@ -20,7 +20,7 @@ from data_prep.helpfmt import DefaultsHelpFormatter
 from data_prep.lock import OutputBusy
 from data_prep.pipeline import prepare
 from data_prep.process import DISPLACEMENT_MODES, PrepConfig
-from data_prep.synthetic import mesh_synthetic_sources, synthetic_sources
+from data_prep.synthetic import ORIENTATIONS, mesh_synthetic_sources, synthetic_sources
 
 
 def _log(line: str) -> None:
@@ -80,7 +80,7 @@ def _add_synthetic_args(p: argparse.ArgumentParser) -> None:
                         "random rotation and scale as every synthetic clip): more shapes for the VAE")
     p.add_argument("--synthetic-mesh-clips", type=int, default=8, metavar="K",
                    help="clips per --synthetic-meshes file")
-    p.add_argument("--synthetic-orientation", choices=("upright", "any"), default="upright",
+    p.add_argument("--synthetic-orientation", choices=ORIENTATIONS, default=PrepConfig.synthetic_orientation,
                    help="random rotation of procedural clips: about +y only (up stays up, as in "
                         "captioned data) or any 3-D rotation")
     p.add_argument("--synthetic-seed", type=int, default=0, metavar="S",

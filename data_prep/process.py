@@ -14,6 +14,7 @@ from typing import Iterator
 import numpy as np
 
 from data_prep.schema import SUBSET_MAX_VERTICES, WINDOW_FRAMES
+from data_prep.synthetic import ORIENTATIONS
 from data_prep.types import AnimatedMesh
 
 
@@ -65,8 +66,8 @@ class PrepConfig:
     shuffle_seed: int | None = 0
 
     def __post_init__(self):
-        if self.synthetic_orientation not in ("upright", "any"):
-            raise ValueError(f"synthetic_orientation must be 'upright' or 'any', got {self.synthetic_orientation!r}")
+        if self.synthetic_orientation not in ORIENTATIONS:
+            raise ValueError(f"synthetic_orientation must be one of {ORIENTATIONS}, got {self.synthetic_orientation!r}")
         if self.displacement_mode not in DISPLACEMENT_MODES:
             raise ValueError(f"displacement_mode must be one of {DISPLACEMENT_MODES}, "
                              f"got {self.displacement_mode!r}")
