@@ -142,6 +142,7 @@ class DyMeshVAEConfig:
     fps_count: int | None = None
     min_tokens: int = 512
     global_affine: bool = False
+    logvar_init: float = 0.0
     grad_checkpoint: bool | str = False
     zero_init: str = "head"
     attn_max_elems: int = 1 << 26
@@ -284,6 +285,9 @@ class DyMeshVAEFlex(nn.Module):
                 nn.init.ones_(m.weight)
                 nn.init.zeros_(m.bias)
         nn.init.zeros_(self.to_moments.bias)
+        # logvar_init < 0: the posterior starts narrow (std exp(logvar_init / 2)) instead of
+        # unit noise on latents of unit scale, which hides the signal until the KL head learns it
+        nn.init.constant_(self.to_moments.bias[self.latent_dim:], float(self.cfg.logvar_init))
         for lin in self.zero_init_layers():
             nn.init.zeros_(lin.weight)
             nn.init.zeros_(lin.bias)
