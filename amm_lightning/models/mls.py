@@ -1,0 +1,79 @@
+"""Moving-least-squares interpolation from FPS tokens to all vertices (the decoder's ``mls_head``).
+
+Why: the paper's decoder gives each vertex a soft attention blend of token features. Blending
+the tokens' *offsets* shrinks a turn wherever the blend's centroid is not the vertex (inside a
+curved surface: a spinning sphere decodes as a crumpled cylinder). MLS with a linear basis
+reproduces every affine field exactly, whatever the weights: if the token offsets are
+b_j = A p_j + c, the interpolated offset at x is A x + c. Per vertex v, over its k nearest
+tokens j (weights w_vj = (1 - d^2 / h^2)^2, h the (k+1)-th nearest token's distance,
+normalised to sum 1):
+
+    xbar = sum_j w_vj p_j,   Cov = sum_j w_vj (p_j - xbar)(p_j - xbar)^T + ridge
+    phi_vj = w_vj (1 + (p_j - xbar)^T Cov^-1 (x_v - xbar)),   offset_v = sum_j phi_vj b_j
+
+phi depends on the rest pose only (computed once per decode, no gradient); applying it is a
+gather and a weighted sum, O(N k S) for S offset channels.
+"""
+
+from __future__ import annotations
+
+import torch
+
+# ridge on the neighbourhood covariance, relative to its trace: a flat neighbourhood (all
+# tokens in one plane) gets no linear term along its normal instead of an exploding one
+RIDGE = 1e-4
+ROW_BLOCK = 4096  # vertices per block of the N x n distance matrix
+
+
+@torch.no_grad()
+def mls_weights(rest: torch.Tensor, token_pos: torch.Tensor, token_mask: torch.Tensor, k: int = 12,
+                ridge: float = RIDGE) -> tuple[torch.Tensor, torch.Tensor]:
+    """rest (B, N, 3), token_pos (B, n, 3), token_mask (B, n) -> idx (B, N, k') token indices
+    and phi (B, N, k') MLS coefficients (fp32), k' = min(k, n). Padded tokens get weight 0;
+    a sample needs one real token."""
+    rest, token_pos = rest.float(), token_pos.float()
+    B, N, _ = rest.shape
+    kk = min(k + 1, token_pos.shape[1])  # the (k+1)-th nearest sets the support radius
+    idx_blocks, d2_blocks = [], []
+    for s in range(0, N, ROW_BLOCK):
+        # exact differences (not the |a|^2 + |b|^2 - 2ab GEMM form): a padded batch and a
+        # single sample then pick the same neighbours
+        d2 = torch.cdist(rest[:, s:s + ROW_BLOCK], token_pos, compute_mode="donot_use_mm_for_euclid_dist").square()
+        d2 = d2.masked_fill(~token_mask[:, None, :], float("inf"))
+        d2k, ik = d2.topk(kk, dim=-1, largest=False)  # (B, rows, k + 1), nearest first
+        idx_blocks.append(ik)
+        d2_blocks.append(d2k)
+    idx, d2 = torch.cat(idx_blocks, 1), torch.cat(d2_blocks, 1)  # (B, N, k + 1)
+    real = torch.isfinite(d2)
+    # compact support: w = (1 - d^2 / h^2)^2 with h the first neighbour left out, so a
+    # neighbour's weight reaches 0 before it leaves the set (near ties at the k-th neighbour
+    # change nothing); with no neighbour left out (n <= k real tokens), h = 1.5 x the farthest
+    far = d2.masked_fill(~real, 0.0).amax(-1, keepdim=True)
+    cut = d2[..., -1:]
+    h2 = torch.where(torch.isfinite(cut) & (d2.shape[-1] > k), cut, 2.25 * far).clamp(min=1e-12)
+    if d2.shape[-1] > k:
+        idx, d2, real = idx[..., :k], d2[..., :k], real[..., :k]
+    w = (1.0 - torch.where(real, d2, h2) / h2).clamp(min=0.0).square()  # (B, N, k)
+    w = w / w.sum(-1, keepdim=True).clamp(min=1e-12)
+    p = _take(token_pos, idx)  # (B, N, k, 3)
+    xbar = (w[..., None] * p).sum(2)  # (B, N, 3)
+    dp = p - xbar[:, :, None]  # (B, N, k, 3)
+    cov = torch.einsum("bnk,bnki,bnkj->bnij", w, dp, dp)  # (B, N, 3, 3)
+    tr = cov.diagonal(dim1=-2, dim2=-1).sum(-1)[..., None, None]
+    cov = cov + (ridge * tr + 1e-12) * torch.eye(3, device=cov.device, dtype=cov.dtype)
+    g = torch.linalg.solve(cov, (rest - xbar)[..., None])[..., 0]  # (B, N, 3) Cov^-1 (x - xbar)
+    phi = w * (1.0 + (dp * g[:, :, None]).sum(-1))  # (B, N, k)
+    return idx, phi
+
+
+def _take(values: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """values (B, n, S), idx (B, N, k) -> (B, N, k, S) by flat row indexing (its backward is
+    an index_add into (B n, S), not a dense (B, N, n, S) gradient as gather on an expansion)."""
+    B, n, S = values.shape
+    flat = (idx + n * torch.arange(B, device=idx.device)[:, None, None]).reshape(-1)
+    return values.reshape(B * n, S).index_select(0, flat).view(*idx.shape, S)
+
+
+def mls_apply(values: torch.Tensor, idx: torch.Tensor, phi: torch.Tensor) -> torch.Tensor:
+    """values (B, n, S) per token, idx / phi (B, N, k) from mls_weights -> (B, N, S)."""
+    return torch.einsum("bnk,bnks->bns", phi.to(values.dtype), _take(values, idx))
