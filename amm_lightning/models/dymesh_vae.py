@@ -30,10 +30,6 @@ what learned best, the additions on):
                           shares (translation, rigid turn, uniform stretch) is then 12 numbers
                           per frame instead of N x 3 offsets that must all agree (a spin
                           otherwise crumples; bench/vae_ladder.py measures it)
-    affine_head ......... off (paper): the output head also predicts, per vertex and frame, an
-                          affine map of the vertex's rest position from its attended token
-                          features (no own residual): tokens that agree then move every vertex
-                          by one exact affine map (a turn stays rigid under soft attention)
     mls_head ............ off (paper): the decoder also predicts each token's offsets and moves
                           them to the vertices by moving least squares over the mls_neighbours
                           nearest tokens (models/mls.py), exact for any affine motion
@@ -57,8 +53,8 @@ from .chunking import (CHUNK_SIZE, CHUNK_STRIDE, blend_holistic, num_chunks_for,
                        tdgw_blend)
 from .embedding import PointEmbed, VertexEmbed
 from .fps import farthest_point_sampling
-from .mls import mls_apply, mls_weights
 from .hop_bands import HopBands, hop_bands
+from .mls import mls_apply, mls_matrix, mls_weights
 from .plta import PLTABlock
 from .sync_attention import SyncCrossAttention, SyncDecodeCross, SyncSelfBlock
 from .topology import DENSE_MAX_ELEMS, TopologyPlan, build_plan, plan_topology
@@ -151,7 +147,6 @@ class DyMeshVAEConfig:
     fps_count: int | None = None
     min_tokens: int = 512
     global_affine: bool = False
-    affine_head: bool = False
     mls_head: bool = False
     mls_neighbours: int = 12
     logvar_init: float = 0.0
@@ -271,10 +266,6 @@ class DyMeshVAEFlex(nn.Module):
         if cfg.mls_head:  # chunk tokens -> 24 x 3 offsets per token, moved to the vertices by MLS
             self.mls_norm = _norm_or_id(C, cfg.out_head_norm)
             self.mls_head = nn.Linear(C, self.L_C * 3)
-        self.use_vertex_affine = cfg.affine_head
-        if cfg.affine_head:  # attended features per vertex -> 24 frames x (3 x 3 linear part, 3 shift)
-            self.vertex_affine_norm = _norm_or_id(C, cfg.out_head_norm)
-            self.vertex_affine = nn.Linear(C, self.L_C * 12)
 
     def zero_init_layers(self) -> list[nn.Linear]:
         """Layers initialised to zero. "head" (default): the output head, so the untrained
@@ -285,7 +276,6 @@ class DyMeshVAEFlex(nn.Module):
         if self.zero_init == "none":
             return []
         layers = ([self.head] + ([self.affine_head] if self.global_affine else [])
-                  + ([self.vertex_affine] if self.use_vertex_affine else [])
                   + ([self.mls_head] if self.use_mls else []))
         if self.zero_init == "head":
             return layers
@@ -427,14 +417,9 @@ class DyMeshVAEFlex(nn.Module):
         t = self.from_z(z)  # (B, K, n, C)
         for blk in self.dec:
             x, t = self._ckpt(blk, x, t, shape.token_mask, part="dec")
-        if self.use_vertex_affine:
-            o, attended = self._ckpt(self.dec_cross, shape.v0_feat, x, t, shape.token_mask, True)  # 2 x (B, K, N, C)
-        else:
-            o = self._ckpt(self.dec_cross, shape.v0_feat, x, t, shape.token_mask)  # (B, K, N, C)
+        o = self._ckpt(self.dec_cross, shape.v0_feat, x, t, shape.token_mask)  # (B, K, N, C)
         h = self.head(o) if isinstance(self.head_norm, nn.Identity) else norm_linear(self.head_norm, self.head, o)
         out = h.view(B, K, N, self.L_C, 3).permute(0, 1, 3, 2, 4)  # (B, K, L_C, N, 3)
-        if self.use_vertex_affine:
-            out = out + self._vertex_affine_offsets(shape, attended)
         if self.use_mls:
             out = out + self._mls_offsets(shape, t)
         if self.global_affine:
@@ -469,23 +454,9 @@ class DyMeshVAEFlex(nn.Module):
         idx, phi = mls_weights(shape.rest, shape.rest[ar, shape.token_idx], shape.token_mask, self.mls_neighbours)
         b = (self.mls_head(t) if isinstance(self.mls_norm, nn.Identity)
              else norm_linear(self.mls_norm, self.mls_head, t))  # (B, K, n, L_C * 3)
-        v = mls_apply(b.permute(0, 2, 1, 3).reshape(B, n, -1), idx, phi)  # (B, N, K * L_C * 3)
+        b = b.masked_fill(~shape.token_mask[:, None, :, None], 0.0)  # padded tokens: weight 0, and no NaN
+        v = mls_apply(b.permute(0, 2, 1, 3).reshape(B, n, -1), mls_matrix(idx, phi, n), N)  # (B, N, K * L_C * 3)
         return v.view(B, N, K, self.L_C, 3).permute(0, 2, 3, 1, 4)  # (B, K, L_C, N, 3)
-
-    def _vertex_affine_offsets(self, shape: ShapeEncoding, attended: torch.Tensor) -> torch.Tensor:
-        """A_v,f V0_v + b_v,f per vertex v and chunk frame f, (A, b) from the vertex's attended
-        token features (B, K, N, C) -> (B, K, L_C, N, 3). The features carry no residual of
-        the vertex's own, so tokens that agree give every vertex the same map: a rigid motion
-        (or any affine one) is then exact however soft the attention, where offsets
-        interpolated between tokens shrink a turn. Zero-init head: starts at no motion."""
-        if shape.rest is None:
-            raise ValueError("affine_head needs the rest pose in the shape encoding (ShapeEncoding.rest)")
-        B, K, N, _ = attended.shape
-        p = (self.vertex_affine(attended) if isinstance(self.vertex_affine_norm, nn.Identity)
-             else norm_linear(self.vertex_affine_norm, self.vertex_affine, attended)).view(B, K, N, self.L_C, 3, 4)
-        rest = shape.rest.to(p.dtype)  # (B, N, 3)
-        off = torch.einsum("bknfij,bnj->bknfi", p[..., :3], rest) + p[..., 3]  # (B, K, N, L_C, 3)
-        return off.permute(0, 1, 3, 2, 4)  # (B, K, L_C, N, 3)
 
     # ---------------------------------------------------------------- full pass
     def forward(self, vertices, vertex_mask, edge_index, normals=None, frame_mask=None,

@@ -11,8 +11,8 @@ normalised to sum 1):
     xbar = sum_j w_vj p_j,   Cov = sum_j w_vj (p_j - xbar)(p_j - xbar)^T + ridge
     phi_vj = w_vj (1 + (p_j - xbar)^T Cov^-1 (x_v - xbar)),   offset_v = sum_j phi_vj b_j
 
-phi depends on the rest pose only (computed once per decode, no gradient); applying it is a
-gather and a weighted sum, O(N k S) for S offset channels.
+phi depends on the rest pose only (computed once per decode, no gradient); applying it is one
+sparse (N x n, k entries per row) matmul, O(N k S) for S offset channels.
 """
 
 from __future__ import annotations
@@ -54,26 +54,41 @@ def mls_weights(rest: torch.Tensor, token_pos: torch.Tensor, token_mask: torch.T
     if d2.shape[-1] > k:
         idx, d2, real = idx[..., :k], d2[..., :k], real[..., :k]
     w = (1.0 - torch.where(real, d2, h2) / h2).clamp(min=0.0).square()  # (B, N, k)
+    # all k tied with the first one left out (e.g. tokens on one point): equal weights
+    w = torch.where(w.sum(-1, keepdim=True) > 1e-12, w, real.to(w.dtype))
     w = w / w.sum(-1, keepdim=True).clamp(min=1e-12)
     p = _take(token_pos, idx)  # (B, N, k, 3)
     xbar = (w[..., None] * p).sum(2)  # (B, N, 3)
     dp = p - xbar[:, :, None]  # (B, N, k, 3)
     cov = torch.einsum("bnk,bnki,bnkj->bnij", w, dp, dp)  # (B, N, 3, 3)
     tr = cov.diagonal(dim1=-2, dim2=-1).sum(-1)[..., None, None]
-    cov = cov + (ridge * tr + 1e-12) * torch.eye(3, device=cov.device, dtype=cov.dtype)
+    # + 1e-6 x the support radius^2: finite even where every neighbour sits on one point
+    cov = cov + (ridge * tr + 1e-6 * h2[..., None] + 1e-12) * torch.eye(3, device=cov.device, dtype=cov.dtype)
     g = torch.linalg.solve(cov, (rest - xbar)[..., None])[..., 0]  # (B, N, 3) Cov^-1 (x - xbar)
     phi = w * (1.0 + (dp * g[:, :, None]).sum(-1))  # (B, N, k)
     return idx, phi
 
 
 def _take(values: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """values (B, n, S), idx (B, N, k) -> (B, N, k, S) by flat row indexing (its backward is
-    an index_add into (B n, S), not a dense (B, N, n, S) gradient as gather on an expansion)."""
+    """values (B, n, S), idx (B, N, k) -> (B, N, k, S) by flat row indexing."""
     B, n, S = values.shape
     flat = (idx + n * torch.arange(B, device=idx.device)[:, None, None]).reshape(-1)
     return values.reshape(B * n, S).index_select(0, flat).view(*idx.shape, S)
 
 
-def mls_apply(values: torch.Tensor, idx: torch.Tensor, phi: torch.Tensor) -> torch.Tensor:
-    """values (B, n, S) per token, idx / phi (B, N, k) from mls_weights -> (B, N, S)."""
-    return torch.einsum("bnk,bnks->bns", phi.to(values.dtype), _take(values, idx))
+def mls_matrix(idx: torch.Tensor, phi: torch.Tensor, num_tokens: int) -> torch.Tensor:
+    """idx / phi (B, N, k) -> the sparse (B N, B n) interpolation matrix (fp32, COO): one
+    sparse matmul applies it, ~5x faster on CPU than gathering (B, N, k, S) values and far
+    leaner in backward (its gradient is the transposed product, not a scatter)."""
+    B, N, k = idx.shape
+    rows = torch.arange(B * N, device=idx.device).repeat_interleave(k)
+    cols = (idx + num_tokens * torch.arange(B, device=idx.device)[:, None, None]).reshape(-1)
+    return torch.sparse_coo_tensor(torch.stack([rows, cols]), phi.reshape(-1).float(),
+                                   (B * N, B * num_tokens), check_invariants=False).coalesce()
+
+
+def mls_apply(values: torch.Tensor, matrix: torch.Tensor, num_vertices: int) -> torch.Tensor:
+    """values (B, n, S) per token, ``mls_matrix`` -> (B, N, S) in the values' dtype."""
+    B, n, S = values.shape
+    out = torch.sparse.mm(matrix, values.reshape(B * n, S).float())  # (B N, S)
+    return out.view(B, num_vertices, S).to(values.dtype)

@@ -105,12 +105,9 @@ class SyncDecodeCross(nn.Module):
         self.q, self.k, self.v_t = nn.Linear(width, width), nn.Linear(width, width), nn.Linear(width, width)
         self.proj_t = nn.Linear(width, width)
 
-    def forward(self, vert, x, t, token_mask, return_attended: bool = False):
+    def forward(self, vert, x, t, token_mask):
         # vert (B, N, C) queries, x (B, n, C) keys, t (B, K, n, C) values -> (B, K, N, C)
         _, o_t = _sync_sdpa(norm_linear(self.norm_q, self.q, vert), norm_linear(self.norm_k, self.k, x), None,
                             norm_linear(self.norm_t, self.v_t, t), self.heads, token_mask, self.max_elems)
         o = self.proj_t(o_t)  # (B, K, N, C)
-        out = vert.unsqueeze(1) + o if self.residual else o
-        # the attended part alone: a blend of token features, equal for every vertex when the
-        # tokens agree (what DyMeshVAEFlex's affine head needs to keep a rigid motion exact)
-        return (out, o) if return_attended else out
+        return vert.unsqueeze(1) + o if self.residual else o

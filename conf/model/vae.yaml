@@ -25,7 +25,6 @@ net:
   fps_ratio: 0.125
   min_tokens: 512          # token floor: n = min(N, max(min_tokens, round(fps_ratio * N)))
   global_affine: false     # paper: off; true adds one affine map per frame (models/dymesh_vae.py)
-  affine_head: false       # paper: off; true adds a per-vertex affine map of the rest pose (models/dymesh_vae.py)
   mls_head: false          # paper: off; true adds token offsets moved to the vertices by moving least squares
   mls_neighbours: 12
   logvar_init: 0.0         # bias of the posterior's log-variance at init (0: unit noise, as PyTorch inits)

@@ -4,7 +4,11 @@ import pytest
 import torch
 
 from amm_lightning.models.dymesh_vae import DyMeshVAEFlex
-from amm_lightning.models.mls import mls_apply, mls_weights
+from amm_lightning.models.mls import mls_apply, mls_matrix, mls_weights
+
+
+def interp(values, idx, phi):
+    return mls_apply(values, mls_matrix(idx, phi, values.shape[1]), idx.shape[1])
 
 from model_helpers import make_batch, randomize_zero_init
 
@@ -25,11 +29,11 @@ def test_affine_fields_are_reproduced_exactly_on_a_curved_surface():
     A = torch.tensor([[ang, 0.2, 0.0], [-0.4, 0.1, 0.3], [0.0, 0.5, -0.2]])
     c = torch.tensor([0.1, -0.2, 0.3])
     idx, phi = mls_weights(rest, tok, mask, k=12)
-    out = mls_apply(tok @ A.T + c, idx, phi)  # (1, N, 3)
+    out = interp(tok @ A.T + c, idx, phi)  # (1, N, 3)
     want = rest @ A.T + c
     assert (out - want).abs().max() < 5e-3 * A.abs().max()
     w = phi.new_ones(phi.shape) / phi.shape[-1]  # a plain blend of the same neighbours
-    blend = mls_apply(tok @ A.T + c, idx, w)
+    blend = interp(tok @ A.T + c, idx, w)
     assert (blend - want).abs().max() > 10 * (out - want).abs().max()
     assert torch.allclose(phi.sum(-1), torch.ones(1, 600), atol=1e-4)  # partition of unity
 
@@ -44,8 +48,13 @@ def test_padded_tokens_get_no_weight_and_flat_neighbourhoods_stay_finite():
     assert not (idx >= 40).any() or phi[idx >= 40].abs().max() == 0
     vals = torch.cat([tok[:, :40, :2] * 2.0, torch.full((1, 10, 2), float("nan"))], 1)
     vals = torch.where(mask[..., None], vals, torch.zeros(()))  # padding zeroed as the decoder's
-    out = mls_apply(vals, idx, phi)
+    out = interp(vals, idx, phi)
     assert (out - plane[..., :2] * 2.0).abs().max() < 1e-3  # the ridge: ~1e-4 of the spread
+    # every token on one point (duplicated vertices): finite, and the point's offset everywhere
+    same = torch.zeros(1, 20, 3)
+    idx, phi = mls_weights(plane, same, torch.ones(1, 20, dtype=torch.bool), k=8)
+    assert torch.isfinite(phi).all()
+    assert torch.allclose(interp(torch.ones(1, 20, 2), idx, phi), torch.ones(1, 200, 2), atol=1e-4)
     # fewer real tokens than neighbours: still a partition of unity over the real ones
     idx, phi = mls_weights(plane, tok[:, :3], mask[:, :3], k=8)
     assert idx.shape[-1] == 3 and torch.allclose(phi.sum(-1), torch.ones(1, 200), atol=1e-4)

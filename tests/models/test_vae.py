@@ -29,12 +29,10 @@ def mixed_batch(real_meshes):
     return make_batch([real_meshes["RiggedFigure"], real_meshes["greenman"]], T=32, seed=0)
 
 
-@pytest.mark.parametrize("impl,affine,vertex_affine", [("dense", False, False), ("sparse", False, False),
-                                                       ("dense", True, False), ("dense", False, True)])
-def test_padded_batch_matches_single(mixed_batch, impl, affine, vertex_affine):
+@pytest.mark.parametrize("impl,affine", [("dense", False), ("sparse", False), ("dense", True)])
+def test_padded_batch_matches_single(mixed_batch, impl, affine):
     torch.manual_seed(0)
-    net = randomize_zero_init(DyMeshVAEFlex("tiny", plta_impl=impl, plta_block=64, global_affine=affine,
-                                            affine_head=vertex_affine)).eval()
+    net = randomize_zero_init(DyMeshVAEFlex("tiny", plta_impl=impl, plta_block=64, global_affine=affine)).eval()
     with torch.no_grad():
         out = run(net, mixed_batch, sample_posterior=False)
         assert torch.isfinite(out.traj_rec).all() and torch.isfinite(out.mu).all()
@@ -421,35 +419,3 @@ def test_global_affine_head_decodes_the_rigid_motion_it_encodes(mixed_batch):
     flat = out.vertices_rec.permute(1, 0, 2, 3).reshape(16, -1, 3)  # (T, B*N, 3)
     lengths = (flat[:, e[0]] - flat[:, e[1]]).norm(dim=-1)  # (T, E)
     torch.testing.assert_close(lengths, lengths[:1].expand_as(lengths), atol=1e-5, rtol=1e-5)
-
-
-def test_affine_head_moves_every_vertex_by_one_affine_map_when_the_tokens_agree(mixed_batch):
-    """affine_head: with random weights and the per-vertex offset head at zero, a latent that
-    is the same for every token decodes to ONE affine map per frame for all vertices of a
-    sample (fit residual ~0), whatever the attention weights; the per-vertex head alone
-    (affine_head off) gives a non-affine motion from the same latent."""
-    torch.manual_seed(0)
-    vb = mixed_batch
-    net = randomize_zero_init(DyMeshVAEFlex("tiny", affine_head=True)).eval()
-    assert net.vertex_affine in net.zero_init_layers()
-    with torch.no_grad():
-        net.head.weight.zero_(), net.head.bias.zero_()
-        enc = net.encode(vb["vertices"], vb["vertex_mask"], vb["edge_index"], vb["normals"])
-        z = torch.randn(enc.mu.shape[0], enc.mu.shape[1], 1, enc.mu.shape[-1]).expand_as(enc.mu)  # same per token
-        traj = net.decode(enc, z, vb["vertices"].shape[1])  # (B, T, N, 3)
-        assert traj.abs().max() > 1e-3  # it moves
-        for b, n in enumerate(vb["vertex_mask"].sum(1).tolist()):
-            v0 = vb["vertices"][b, 0, :n].double()
-            X = torch.cat([v0, torch.ones(n, 1, dtype=v0.dtype)], dim=1)  # (n, 4)
-            Y = (v0[None] + traj[b, :, :n].double())  # (T, n, 3)
-            fit = torch.linalg.lstsq(X.expand(len(Y), -1, -1), Y).solution  # (T, 4, 3)
-            assert (X @ fit - Y).abs().max() < 1e-4
-        net.use_vertex_affine = False  # the same latent through the per-vertex head alone
-        net.head.weight.normal_(0, 0.1)
-        traj = net.decode(enc, z, vb["vertices"].shape[1])
-        n = int(vb["vertex_mask"][0].sum())
-        v0 = vb["vertices"][0, 0, :n].double()
-        X = torch.cat([v0, torch.ones(n, 1, dtype=v0.dtype)], dim=1)
-        Y = v0[None] + traj[0, :, :n].double()
-        fit = torch.linalg.lstsq(X.expand(len(Y), -1, -1), Y).solution
-        assert (X @ fit - Y).abs().max() > 1e-3
