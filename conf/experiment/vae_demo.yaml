@@ -8,6 +8,12 @@
 #                              bands are hash-like for small motions: a tiny model on little data
 #                              fits them instead of the motion; 800-step ladder 0.29-0.42 x static
 #                              at 2 bands over two seeds, 0.43 at 4, 0.51 at 10, 0.45 at 0)
+#   model.net.mls_head ....... token offsets moved to the vertices by moving least squares
+#                              (models/mls.py: exact for any affine motion; the paper's soft
+#                              attention blend of offsets shrinks a turn): 800 steps, seed 42,
+#                              test 0.30 -> 0.21 x static, ladder 0.29 -> 0.18, rho_abn^2 0.0067 -> 0.0022
+#   model.net.logvar_init .... -6: the posterior starts narrow (std 0.05) instead of unit noise
+#                              on unit-scale latents: with mls_head, test 0.21 -> 0.17, ladder 0.18 -> 0.15
 defaults:
   - vae_tiny
   - override /data: demo_mix
@@ -19,3 +25,5 @@ data:
 model:
   net:
     traj_bands: 2
+    mls_head: true
+    logvar_init: -6.0
