@@ -33,6 +33,12 @@ what learned best, the additions on):
     mls_head ............ off (paper): the decoder also predicts each token's offsets and moves
                           them to the vertices by moving least squares over the mls_neighbours
                           nearest tokens (models/mls.py), exact for any affine motion
+    chunk_role .......... off (paper): the decoder is told which chunk is the first (a learned
+                          first / later embedding on its chunk tokens) and frame 0 is pinned to
+                          the rest pose. Why: the first chunk's frame at local index L_O is
+                          frame 0, always zero, and most training chunks are first chunks, so
+                          without it the decoder returns every chunk to the rest pose there
+                          (frames 16, 32, 48 of a long clip)
     logvar_init ......... bias of the posterior's log-variance at init (0: unit noise)
 
 Every switch is a field of ``DyMeshVAEConfig`` (sizes from PRESETS, checks, the bundle's JSON);
@@ -148,6 +154,7 @@ class DyMeshVAEConfig:
     min_tokens: int = 512
     global_affine: bool = False
     mls_head: bool = False
+    chunk_role: bool = False
     mls_neighbours: int = 12
     logvar_init: float = 0.0
     grad_checkpoint: bool | str = False
@@ -262,6 +269,9 @@ class DyMeshVAEFlex(nn.Module):
         if cfg.global_affine:  # pooled chunk features -> 24 frames x (3 x 3 linear part - I, 3 shift)
             self.affine_norm = nn.LayerNorm(C)
             self.affine_head = nn.Linear(C, self.L_C * 12)
+        self.chunk_role = cfg.chunk_role
+        if cfg.chunk_role:  # first chunk / every later chunk, added to the decoder's chunk tokens
+            self.chunk_role_embed = nn.Parameter(torch.zeros(2, C))
         self.use_mls, self.mls_neighbours = cfg.mls_head, cfg.mls_neighbours
         if cfg.mls_head:  # chunk tokens -> 24 x 3 offsets per token, moved to the vertices by MLS
             self.mls_norm = _norm_or_id(C, cfg.out_head_norm)
@@ -297,6 +307,8 @@ class DyMeshVAEFlex(nn.Module):
                 nn.init.ones_(m.weight)
                 nn.init.zeros_(m.bias)
         nn.init.zeros_(self.to_moments.bias)
+        if self.chunk_role:  # starts as the paper's decoder
+            nn.init.zeros_(self.chunk_role_embed)
         # logvar_init < 0: the posterior starts narrow (std exp(logvar_init / 2)) instead of
         # unit noise on latents of unit scale, which hides the signal until the KL head learns it
         nn.init.constant_(self.to_moments.bias[self.latent_dim:], float(self.cfg.logvar_init))
@@ -415,6 +427,9 @@ class DyMeshVAEFlex(nn.Module):
             num_frames = self.holistic_frames if self.chunking == "holistic" else K * self.L_S
         x = self.from_v0_latent(shape.v0_latent)  # (B, n, C)
         t = self.from_z(z)  # (B, K, n, C)
+        if self.chunk_role:
+            role = (torch.arange(K, device=t.device) > 0).long()  # 0: the first chunk, 1: later ones
+            t = t + self.chunk_role_embed[role][None, :, None, :].to(t.dtype)
         for blk in self.dec:
             x, t = self._ckpt(blk, x, t, shape.token_mask, part="dec")
         o = self._ckpt(self.dec_cross, shape.v0_feat, x, t, shape.token_mask)  # (B, K, N, C)
@@ -428,6 +443,8 @@ class DyMeshVAEFlex(nn.Module):
             traj = blend_holistic(out, num_frames)
         else:
             traj = tdgw_blend(out, num_frames, tdgw=self.tdgw, L_S=self.L_S)
+        if self.chunk_role:  # frame 0 is the rest pose by definition (the trajectory is V - V0)
+            traj = torch.cat([torch.zeros_like(traj[:, :1]), traj[:, 1:]], dim=1)
         return traj * shape.vertex_mask[:, None, :, None].to(traj.dtype)  # (B, T, N, 3)
 
     def _affine_offsets(self, shape: ShapeEncoding, t: torch.Tensor) -> torch.Tensor:

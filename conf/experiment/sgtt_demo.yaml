@@ -9,6 +9,9 @@
 #                            is not used); pooled, batch 16: +26% at 300 steps, +80% at 1000
 #   data.batch_size ......... 16 (sgtt_tiny: 4)
 #   trainer.max_steps ....... 1000
+#   trainer.check_val_every_n_epoch 5: a validation (10 batches of flow losses + one sampled
+#                            animation) every 250 steps instead of 50: 20 of them took ~160 s
+#                            of the demo's 15 minutes (the last one still runs: FinalValidation)
 defaults:
   - sgtt_tiny
   - _self_
@@ -21,3 +24,4 @@ model:
     text_pooled: true
 trainer:
   max_steps: 1000
+  check_val_every_n_epoch: 5

@@ -14,12 +14,17 @@
 #                              test 0.30 -> 0.21 x static, ladder 0.29 -> 0.18, rho_abn^2 0.0067 -> 0.0022
 #   model.net.logvar_init .... -6: the posterior starts narrow (std 0.05) instead of unit noise
 #                              on unit-scale latents: with mls_head, test 0.21 -> 0.17, ladder 0.18 -> 0.15
+#   model.net.chunk_role ..... the decoder knows the first chunk from later ones and frame 0 is the
+#                              rest pose: without it a long clip returned to the rest pose at every
+#                              chunk start (frames 16, 32, ...); 32-frame ladder 0.20 -> 0.18
 defaults:
   - vae_tiny
   - override /data: demo_mix
   - _self_
 
 task_name: vae_demo
+trainer:
+  check_val_every_n_epoch: 4  # 4 validations in 800 steps, not 16: the demo's minutes go to training
 data:
   motion_augment: 0.5
 model:
@@ -27,3 +32,4 @@ model:
     traj_bands: 2
     mls_head: true
     logvar_init: -6.0
+    chunk_role: true

@@ -27,6 +27,7 @@ net:
   global_affine: false     # paper: off; true adds one affine map per frame (models/dymesh_vae.py)
   mls_head: false          # paper: off; true adds token offsets moved to the vertices by moving least squares
   mls_neighbours: 12
+  chunk_role: false        # paper: off; true tells the decoder the first chunk from later ones, frame 0 = rest
   logvar_init: 0.0         # bias of the posterior's log-variance at init (0: unit noise, as PyTorch inits)
   # additions to the paper's equations, each a switch (false = the paper's form; docs/DESIGN-CHOICES.md lists them)
   plta_mlp: true           # MLP after each PLTA attention (paper: attention + residual only)

@@ -419,3 +419,24 @@ def test_global_affine_head_decodes_the_rigid_motion_it_encodes(mixed_batch):
     flat = out.vertices_rec.permute(1, 0, 2, 3).reshape(16, -1, 3)  # (T, B*N, 3)
     lengths = (flat[:, e[0]] - flat[:, e[1]]).norm(dim=-1)  # (T, E)
     torch.testing.assert_close(lengths, lengths[:1].expand_as(lengths), atol=1e-5, rtol=1e-5)
+
+
+def test_chunk_role_pins_frame_0_and_tells_the_first_chunk_from_later_ones(mixed_batch):
+    """chunk_role: frame 0 of the reconstruction is the rest pose exactly; the later-chunk
+    embedding changes only the frames that later chunks decode (frames >= L_S - L_O), the
+    first chunk's own frames stay as they were; off, frame 0 is whatever the decoder says."""
+    torch.manual_seed(0)
+    vb = mixed_batch  # 32 frames: two chunks
+    kw = dict(vertices=vb["vertices"], vertex_mask=vb["vertex_mask"], edge_index=vb["edge_index"],
+              normals=vb["normals"], sample_posterior=False)
+    net = randomize_zero_init(DyMeshVAEFlex("tiny", chunk_role=True)).eval()
+    off = randomize_zero_init(DyMeshVAEFlex("tiny", chunk_role=False)).eval()
+    with torch.no_grad():
+        assert off(**kw).traj_rec[:, 0].abs().max() > 0
+        before = net(**kw).traj_rec
+        assert before[:, 0].abs().max() == 0
+        net.chunk_role_embed[1].normal_()
+        after = net(**kw).traj_rec
+    first_only = net.L_S - (net.L_C - net.L_S)  # frames 0..7: the first chunk alone
+    torch.testing.assert_close(after[:, :first_only], before[:, :first_only])
+    assert (after[:, first_only:] - before[:, first_only:]).abs().max() > 1e-4
