@@ -95,7 +95,7 @@ def test_readme_own_data_recipe_runs_as_written(tmp_path):
     # the keys put everything where the README says, nothing under the repo
     assert (tmp_path / "exports" / "my_vae" / "model.safetensors").is_file()
     assert (tmp_path / "exports" / "my_sgtt" / "config.json").is_file()
-    # a 3-step run (an epoch is 50 steps) still validated, after its last step
+    # a 3-step run (an epoch is 50 steps; vae_demo validates every 4th epoch) still validated, after its last step
     rows = _val_rows(tmp_path / "runs" / "my_vae")
     assert rows and rows[-1]["val/ave"], rows
     assert _val_rows(tmp_path / "runs" / "my_sgtt")

@@ -88,8 +88,9 @@ class FinalValidation(pl.Callback):
 
     Lightning's training loop validates in the step where ``trainer.should_stop`` is set
     (the early-stopping path), so setting it at the last step is enough; when that step is
-    a validation step anyway, it still validates once. fast_dev_run and runs without
-    validation (limit_val_batches=0) are left alone."""
+    a validation step anyway, it still validates once. ``check_val_every_n_epoch`` > 1 (the
+    demo validates every few epochs) would veto that step's validation, so it is set to 1 at
+    the last step. fast_dev_run and runs without validation (limit_val_batches=0) are left alone."""
 
     def on_train_batch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule, outputs, batch,
                            batch_idx: int) -> None:
@@ -98,6 +99,7 @@ class FinalValidation(pl.Callback):
             return
         if trainer.fast_dev_run or trainer.sanity_checking or not trainer.enable_validation:
             return
+        trainer.check_val_every_n_epoch = 1  # the run ends here: nothing else reads it
         trainer.should_stop = True
 
 
