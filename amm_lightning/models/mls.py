@@ -31,7 +31,8 @@ def mls_weights(rest: torch.Tensor, token_pos: torch.Tensor, token_mask: torch.T
     """rest (B, N, 3), token_pos (B, n, 3), token_mask (B, n) -> idx (B, N, k') token indices
     and phi (B, N, k') MLS coefficients (fp32), k' = min(k, n). Padded tokens get weight 0;
     a sample needs one real token."""
-    rest, token_pos = rest.float(), token_pos.float()
+    # padded rows may hold anything: they must not turn the sparse matrix NaN (0 x NaN = NaN)
+    rest, token_pos = rest.float().nan_to_num(0.0, 0.0, 0.0), token_pos.float().nan_to_num(0.0, 0.0, 0.0)
     B, N, _ = rest.shape
     kk = min(k + 1, token_pos.shape[1])  # the (k+1)-th nearest sets the support radius
     idx_blocks, d2_blocks = [], []
@@ -66,7 +67,7 @@ def mls_weights(rest: torch.Tensor, token_pos: torch.Tensor, token_mask: torch.T
     cov = cov + (ridge * tr + 1e-6 * h2[..., None] + 1e-12) * torch.eye(3, device=cov.device, dtype=cov.dtype)
     g = torch.linalg.solve(cov, (rest - xbar)[..., None])[..., 0]  # (B, N, 3) Cov^-1 (x - xbar)
     phi = w * (1.0 + (dp * g[:, :, None]).sum(-1))  # (B, N, k)
-    return idx, phi
+    return idx, phi.nan_to_num(0.0, 0.0, 0.0)
 
 
 def _take(values: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:

@@ -50,6 +50,10 @@ def test_padded_tokens_get_no_weight_and_flat_neighbourhoods_stay_finite():
     vals = torch.where(mask[..., None], vals, torch.zeros(()))  # padding zeroed as the decoder's
     out = interp(vals, idx, phi)
     assert (out - plane[..., :2] * 2.0).abs().max() < 1e-3  # the ridge: ~1e-4 of the spread
+    # NaN in padded vertex rows stays there: the real rows are unchanged and nothing is NaN
+    dirty = torch.cat([plane, torch.full((1, 5, 3), float("nan"))], 1)
+    idx2, phi2 = mls_weights(dirty, tok, mask, k=8)
+    assert torch.isfinite(phi2).all() and torch.equal(phi2[:, :200], mls_weights(plane, tok, mask, k=8)[1])
     # every token on one point (duplicated vertices): finite, and the point's offset everywhere
     same = torch.zeros(1, 20, 3)
     idx, phi = mls_weights(plane, same, torch.ones(1, 20, dtype=torch.bool), k=8)
