@@ -31,6 +31,7 @@ import torch
 
 # module level on purpose: pytest's sys.modules['conftest'] is this folder's only while collecting it
 from conftest import export_vae_bundle, tiny_vae_kwargs
+from sampling_bundle import REPO
 from data_prep.synthetic import CAPTIONS, OBJECT_NAMES, animate as synth_motion, make_shape
 
 WORDS = ("jump", "spin")
@@ -82,14 +83,14 @@ def _training_batches(rng: np.random.Generator, copies: int = 4, lengths=(FRAMES
     return batches
 
 
-def _train_vae(batches, steps: int):
+def _train_vae(batches, steps: int, **net_overrides):
     from amm_lightning.models.dymesh_vae import DyMeshVAEFlex
     from amm_lightning.modules.losses import gaussian_kl, reconstruction_loss
 
     masked_mse = functools.partial(reconstruction_loss, kind="mse")
 
     torch.manual_seed(0)
-    kwargs = tiny_vae_kwargs()
+    kwargs = {**tiny_vae_kwargs(), **net_overrides}
     net = DyMeshVAEFlex(**kwargs)
     opt = torch.optim.AdamW(net.parameters(), lr=3e-3)
     static = float(np.mean([masked_mse(b["vertices"][:, :1].expand_as(b["vertices"]), b["vertices"],
@@ -223,14 +224,24 @@ def test_multi_chunk_motion_follows_its_word_across_chunk_boundaries(tmp_path):
     assert all(r[5] > r[6] - 0.15 for r in spins), f"the SGTT loses continuity the VAE keeps: {spins}"
 
 
+def _demo_net_overrides() -> dict:
+    """The network switches of +experiment=vae_demo (mls_head, chunk_role, ...), from the config."""
+    from omegaconf import OmegaConf
+
+    return OmegaConf.to_container(OmegaConf.load(REPO / "conf/experiment/vae_demo.yaml").model.net, resolve=True)
+
+
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="VAE (issue 17): the tiny VAE decodes every 16-frame chunk from about the "
-                                       "rest pose, so a 48-frame spin returns to rest at t = 16, 32")
-def test_tiny_vae_reconstruction_carries_on_across_chunk_boundaries():
+@pytest.mark.parametrize("recipe", [
+    pytest.param("paper", marks=pytest.mark.xfail(strict=True, reason=(
+        "the paper's decoder cannot tell the first chunk (whose local frame 8 is frame 0, always zero) from "
+        "later ones, so a 48-frame spin returns to rest at t = 16, 32; chunk_role (vae_demo) fixes it"))),
+    "vae_demo"])
+def test_tiny_vae_reconstruction_carries_on_across_chunk_boundaries(recipe):
     from amm_lightning.benchmark import boundary_continuity, vae_reconstruction
 
     batches = _training_batches(np.random.default_rng(0), lengths=(16, 32), fps=24.0)
-    vae, _, rec, static = _train_vae(batches, VAE_STEPS)
+    vae, _, rec, static = _train_vae(batches, VAE_STEPS, **(_demo_net_overrides() if recipe == "vae_demo" else {}))
     v, f, labels = make_shape("cylinder", 5)
     gt = synth_motion("spin", v, labels, np.arange(48) / 24.0, 0.85, 1.0, "cylinder").astype(np.float32)
     ret = boundary_continuity(_relative(vae_reconstruction(vae, gt, f.astype(np.int64))))["return"]
