@@ -191,6 +191,9 @@ class DyMeshVAEConfig:
         if int(self.min_tokens) < 0 or not self.fps_ratio > 0:
             raise ValueError(f"need fps_ratio > 0 and min_tokens >= 0, got fps_ratio={self.fps_ratio!r}, "
                              f"min_tokens={self.min_tokens!r}")
+        if isinstance(self.mls_neighbours, bool) or not isinstance(self.mls_neighbours, int) or self.mls_neighbours < 1:
+            raise ValueError(f"mls_neighbours must be an integer >= 1 (tokens per vertex in the MLS fit), "
+                             f"got {self.mls_neighbours!r}")
         if self.zero_init not in ("head", "residual", "none"):
             raise ValueError(f"zero_init must be 'head', 'residual' or 'none', got {self.zero_init!r}")
 

@@ -49,11 +49,12 @@ def mls_weights(rest: torch.Tensor, token_pos: torch.Tensor, token_mask: torch.T
     # compact support: w = (1 - d^2 / h^2)^2 with h the first neighbour left out, so a
     # neighbour's weight reaches 0 before it leaves the set (near ties at the k-th neighbour
     # change nothing); with no neighbour left out (n <= k real tokens), h = 1.5 x the farthest
-    far = d2.masked_fill(~real, 0.0).amax(-1, keepdim=True)
-    cut = d2[..., -1:]
-    h2 = torch.where(torch.isfinite(cut) & (d2.shape[-1] > k), cut, 2.25 * far).clamp(min=1e-12)
-    if d2.shape[-1] > k:
+    h2 = 2.25 * d2.masked_fill(~real, 0.0).amax(-1, keepdim=True)
+    if d2.shape[-1] > k:  # a (k+1)-th token exists: it is the radius where it is a real one
+        cut = d2[..., k:]
+        h2 = torch.where(torch.isfinite(cut), cut, h2)
         idx, d2, real = idx[..., :k], d2[..., :k], real[..., :k]
+    h2 = h2.clamp(min=1e-12)
     w = (1.0 - torch.where(real, d2, h2) / h2).clamp(min=0.0).square()  # (B, N, k)
     # all k tied with the first one left out (e.g. tokens on one point): equal weights
     w = torch.where(w.sum(-1, keepdim=True) > 1e-12, w, real.to(w.dtype))
@@ -70,11 +71,15 @@ def mls_weights(rest: torch.Tensor, token_pos: torch.Tensor, token_mask: torch.T
     return idx, phi.nan_to_num(0.0, 0.0, 0.0)
 
 
+def _flat_index(idx: torch.Tensor, num_tokens: int) -> torch.Tensor:
+    """Per-sample token indices (B, N, k) -> rows of the (B n)-row flattened batch, (B N k,)."""
+    return (idx + num_tokens * torch.arange(idx.shape[0], device=idx.device)[:, None, None]).reshape(-1)
+
+
 def _take(values: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """values (B, n, S), idx (B, N, k) -> (B, N, k, S) by flat row indexing."""
+    """values (B, n, S), idx (B, N, k) -> (B, N, k, S)."""
     B, n, S = values.shape
-    flat = (idx + n * torch.arange(B, device=idx.device)[:, None, None]).reshape(-1)
-    return values.reshape(B * n, S).index_select(0, flat).view(*idx.shape, S)
+    return values.reshape(B * n, S).index_select(0, _flat_index(idx, n)).view(*idx.shape, S)
 
 
 def mls_matrix(idx: torch.Tensor, phi: torch.Tensor, num_tokens: int) -> torch.Tensor:
@@ -83,8 +88,7 @@ def mls_matrix(idx: torch.Tensor, phi: torch.Tensor, num_tokens: int) -> torch.T
     leaner in backward (its gradient is the transposed product, not a scatter)."""
     B, N, k = idx.shape
     rows = torch.arange(B * N, device=idx.device).repeat_interleave(k)
-    cols = (idx + num_tokens * torch.arange(B, device=idx.device)[:, None, None]).reshape(-1)
-    return torch.sparse_coo_tensor(torch.stack([rows, cols]), phi.reshape(-1).float(),
+    return torch.sparse_coo_tensor(torch.stack([rows, _flat_index(idx, num_tokens)]), phi.reshape(-1).float(),
                                    (B * N, B * num_tokens), check_invariants=False).coalesce()
 
 

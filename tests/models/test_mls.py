@@ -104,6 +104,8 @@ def test_vae_mls_head_padded_batch_matches_single(batch):
                       batch["normals"][b:b + 1, :n], sample_posterior=False).traj_rec
             assert (out[b, :, :n] - one[0]).abs().max() < 1e-5
             assert (out[b, :, n:] == 0).all()
+    with pytest.raises(ValueError, match="mls_neighbours must be an integer >= 1"):
+        DyMeshVAEFlex("tiny", mls_head=True, mls_neighbours=0)
     # gradients reach the MLS head in training
     net.train()
     o = net(batch["vertices"], batch["vertex_mask"], batch["edge_index"], batch["normals"])
