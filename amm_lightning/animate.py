@@ -105,8 +105,8 @@ def _check_request(prompts, num_frames, num_samples) -> tuple[list[str], int, in
 
 @torch.no_grad()
 def animate(vae, sgtt, text_encoder, vertices, faces, prompts: str | Sequence[str], num_frames: int, *,
-            latent_stats: dict, steps: int = 64, guidance: float = 3.0, sampler: str = "euler", seed: int = 0,
-            num_samples: int = 1, device: Any = "cpu", anchor_first_frame: bool = True,
+            latent_stats: dict, steps: int = 64, guidance: float = 3.0, guidance_max_t: float = 1.0,
+            sampler: str = "euler", seed: int = 0, num_samples: int = 1, device: Any = "cpu", anchor_first_frame: bool = True,
             generator: torch.Generator | None = None, callback: Callable | None = None,
             decode_callback: Callable | None = None, check_finite: bool = False) -> torch.Tensor:
     """Animate one mesh with each prompt ``num_samples`` times.
@@ -118,7 +118,8 @@ def animate(vae, sgtt, text_encoder, vertices, faces, prompts: str | Sequence[st
     after each ODE step (x: the latents, normalised); ``decode_callback(i, total)`` after
     each decoded sample. ``check_finite``: NonFiniteError when the networks produce NaN/Inf
     (checked after the shape encoding, after the first ODE step, and after each decode; off
-    for the training runs' periodic sampling, whose metrics then show NaN)."""
+    for the training runs' periodic sampling, whose metrics then show NaN). ``guidance_max_t``:
+    classifier-free guidance only where t <= it (flow/cfg.py; 1 = every step, the paper)."""
     prompts, num_frames, S = _check_request(prompts, num_frames, num_samples)
     P = len(prompts)
     device = torch.device(device)
@@ -147,7 +148,8 @@ def animate(vae, sgtt, text_encoder, vertices, faces, prompts: str | Sequence[st
 
     def velocity(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         return guided_velocity(sgtt, x, t, text, text_mask, null.tokens.float().to(device), null.mask.to(device),
-                               scale=guidance, shape_latent=shape_lat, token_mask=token_mask, chunk_mask=chunk_mask)
+                               scale=guidance, max_t=guidance_max_t, shape_latent=shape_lat, token_mask=token_mask,
+                               chunk_mask=chunk_mask)
 
     def on_step(i: int, t: float, x: torch.Tensor) -> None:
         if check_finite and i == 0 and not torch.isfinite(x).all():  # once: a broken network fails in one step

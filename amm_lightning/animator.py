@@ -25,7 +25,7 @@ import torch
 from amm_lightning.sampling import (DEFAULT_MEMORY_LIMIT_GIB, DEFAULT_STEPS, MAX_PREVIEW_SIZE, MIN_PREVIEW_SIZE,
                                     PromptTruncatedWarning, SampleError, animation_bytes, as_static_mesh,
                                     check_cost, check_number, check_request, output_paths, preview_bytes,
-                                    resolve_device)
+                                    resolve_device, sampling_defaults)
 
 
 def _one_line(e: BaseException) -> str:
@@ -132,8 +132,11 @@ class Animator:
     ``Animator.from_bundle(path, device=...)``; call it with a mesh and prompt(s)."""
 
     def __init__(self, sgtt, vae, text_encoder, latent_stats: dict, device="cpu",
-                 memory_limit_gib: float = DEFAULT_MEMORY_LIMIT_GIB, name: str = "bundle"):
+                 memory_limit_gib: float = DEFAULT_MEMORY_LIMIT_GIB, name: str = "bundle",
+                 sampling: dict | None = None):
         self.sgtt, self.vae, self.text_encoder, self.latent_stats = sgtt, vae, text_encoder, latent_stats
+        # default guidance ({"guidance", "guidance_max_t"}): the bundle's record, else the paper's
+        self.sampling = sampling_defaults(sampling, name)
         self.device, self.name = torch.device(device), name
         self.memory_limit_gib = float(memory_limit_gib)
 
@@ -146,7 +149,7 @@ class Animator:
         dev = resolve_device(str(device), flag="device")
         b = load_sampling_bundle(path, vae_bundle, device=dev)
         return cls(b["sgtt"], b["vae"].net, b["text_encoder"], b["latent_stats"], dev,
-                   memory_limit_gib, str(path))
+                   memory_limit_gib, str(path), b["sampling"])
 
     # ------------------------------------------------------------------ checks
     def dims(self, num_vertices: int) -> dict:
@@ -180,19 +183,24 @@ class Animator:
 
     # ------------------------------------------------------------------ sampling
     def __call__(self, mesh, prompts: str | Sequence[str], num_frames: int = 64, num_steps: int = DEFAULT_STEPS,
-                 guidance: float = 3.0, seed: int = 0, generator: torch.Generator | None = None,
+                 guidance: float | None = None, seed: int = 0, generator: torch.Generator | None = None,
+                 guidance_max_t: float | None = None,
                  num_samples: int = 1, sampler: str = "euler", callback: Callable | None = None,
                  progress: bool = False, decode_callback: Callable | None = None) -> Animation:
         """Animate ``mesh`` (a file path, trimesh.Trimesh, or (vertices, faces)) with each
         prompt ``num_samples`` times. ``callback(step, num_steps, t, latents)`` after each ODE
-        step; ``progress=True`` shows a progress bar. Deterministic for a seed / generator."""
+        step; ``progress=True`` shows a progress bar. Deterministic for a seed / generator.
+        ``guidance`` (CFG scale) and ``guidance_max_t`` (guidance only for t <= it; t = 1: noise;
+        1.0 = every step, the paper): None takes the bundle's defaults (``self.sampling``)."""
         from amm_lightning.animate import NonFiniteError, animate
 
         prompts = [prompts] if isinstance(prompts, str) else list(prompts)
         if not prompts or any(not isinstance(p, str) or not p.strip() for p in prompts):
             raise SampleError("every prompt must be a non-empty string")
         prompts = [p.strip() for p in prompts]
-        check_request(num_frames, num_steps, guidance, num_samples, seed)
+        guidance = self.sampling["guidance"] if guidance is None else guidance
+        guidance_max_t = self.sampling["guidance_max_t"] if guidance_max_t is None else guidance_max_t
+        check_request(num_frames, num_steps, guidance, num_samples, seed, guidance_max_t=guidance_max_t)
         mesh = as_static_mesh(mesh)
         check_cost(self.estimate(mesh, int(num_frames), len(prompts) * int(num_samples)), self.memory_limit_gib,
                    f"animating {len(mesh.vertices)} vertices x {int(num_frames)} frames x "
@@ -207,7 +215,7 @@ class Animator:
         try:
             out = animate(self.vae, self.sgtt, self.text_encoder, mesh.vertices, mesh.faces, prompts,
                           int(num_frames), latent_stats=self.latent_stats, steps=int(num_steps),
-                          guidance=float(guidance), sampler=sampler, seed=int(seed), generator=generator,
+                          guidance=float(guidance), guidance_max_t=float(guidance_max_t), sampler=sampler, seed=int(seed), generator=generator,
                           num_samples=int(num_samples), device=self.device,
                           callback=bar if bar is not None else callback, decode_callback=on_decode,
                           check_finite=True)

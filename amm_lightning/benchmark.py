@@ -254,11 +254,13 @@ def motion_metrics(frames: np.ndarray, faces: np.ndarray, rest: np.ndarray) -> d
 # ------------------------------------------------------------------------------ running
 
 def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames: int = 32, steps: int = 32,
-                  guidance: float = 3.0, seed: int = 0, out_dir: Path | None = None, meshes: list[str] | None = None,
+                  guidance: float | None = None, seed: int = 0, out_dir: Path | None = None, meshes: list[str] | None = None,
                   device: str = "cpu", sheets: bool = True, log=print, max_vertices: int | None = None,
-                  training_captions: bool = False, latents: str | None = None) -> dict:
+                  training_captions: bool = False, latents: str | None = None,
+                  guidance_max_t: float | None = None) -> dict:
     """Generate every (mesh, word) once and measure; returns the JSON-able report. ``latents``
-    (a latent subset folder): also the text-use check (evaluation/text_use.py)."""
+    (a latent subset folder): also the text-use check (evaluation/text_use.py). ``guidance`` /
+    ``guidance_max_t`` None: the bundle's default sampling."""
     import torch
 
     from amm_lightning.animate import animate
@@ -267,6 +269,8 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
     bundle = load_sgtt_bundle(bundle_dir, device)
     encoder = bundle.text_encoder(device)
     stats = bundle.latent_stats
+    guidance = bundle.sampling["guidance"] if guidance is None else float(guidance)
+    guidance_max_t = bundle.sampling["guidance_max_t"] if guidance_max_t is None else float(guidance_max_t)
     words = list(MOTIONS)
     W = len(words)
     confusion, confusion_rot, confusion_vae, confusion_fam, confusion_fam_vae = (np.zeros((W, W), int)
@@ -279,8 +283,8 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
         rel_gt = {w: relative(g, rest) for w, g in gts.items()}
         prompts = [prompt_for(w, mesh["obj"], training_captions) for w in words]
         gen = animate(bundle.vae.net, bundle.sgtt, encoder, rest.astype(np.float32), mesh["faces"], prompts,
-                      frames, latent_stats=stats, steps=steps, guidance=guidance, seed=seed,
-                      device=device).numpy().astype(np.float64)
+                      frames, latent_stats=stats, steps=steps, guidance=guidance, guidance_max_t=guidance_max_t,
+                      seed=seed, device=device).numpy().astype(np.float64)
         recs = [vae_reconstruction(bundle.vae.net, gts[w], mesh["faces"], device) for w in words]
         rels = [relative(x, rest) for x in list(gen) + recs]  # generated, then the VAE's reconstructions
         fam = family_distances(mesh, np.stack(rels), words, frames)  # (2W, W)
@@ -314,7 +318,7 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
             f"{time.time() - t0:.0f}s)")
     text_acc = text_retrieval_accuracy(encoder, sorted({r["mesh_obj"] for r in rows}))
     report = {"bundle": str(bundle_dir), "words": words, "text_retrieval_accuracy": text_acc, "frames": frames,
-              "steps": steps, "guidance": guidance,
+              "steps": steps, "guidance": guidance, "guidance_max_t": guidance_max_t,
               "seed": seed, "training_captions": training_captions, "rows": rows, "confusion": confusion.tolist(), "confusion_rot": confusion_rot.tolist(),
               "confusion_vae": confusion_vae.tolist(), "confusion_family": confusion_fam.tolist(),
               "accuracy_family": float(np.trace(confusion_fam) / max(confusion_fam.sum(), 1)),
@@ -364,7 +368,8 @@ def format_report(report: dict) -> str:
     n = sum(map(sum, report["confusion"]))
     which = "TRAINING captions (diagnostic, not held out)" if report.get("training_captions") else "paraphrased prompts"
     lines = [f"text alignment on {len({r['mesh'] for r in rows})} held-out meshes x {W} words, {which}, "
-             f"{report['frames']} frames, {report['steps']} steps, CFG {report['guidance']}",
+             f"{report['frames']} frames, {report['steps']} steps, CFG {report['guidance']}"
+             f" (t <= {report.get('guidance_max_t', 1.0):g})",
              f"accuracy {report['accuracy_family']:.3f} ({int(round(report['accuracy_family'] * n))}/{n}; chance "
              f"{report['chance']:.3f}): nearest word's motion family ({len(FAMILY_AMPS)} amplitudes x "
              f"{len(FAMILY_FREQS)} frequencies x {len(FAMILY_PHASES)} starting phases); VAE reconstruction of the "
@@ -413,7 +418,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="skip held-out meshes with more vertices (the demo: 4096, its subset's bound)")
     p.add_argument("--frames", type=int, default=32)
     p.add_argument("--steps", type=int, default=32)
-    p.add_argument("--guidance", type=float, default=3.0)
+    p.add_argument("--guidance", type=float, default=None, help="CFG scale (default: the bundle's)")
+    p.add_argument("--guidance-max-t", type=float, default=None,
+                   help="guidance only for t <= this (1: every step, the paper; default: the bundle's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
     p.add_argument("--out", default=None,
@@ -430,6 +437,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.frames < 1 or args.steps < 1:
             raise BenchmarkError(f"--frames and --steps must be >= 1, got {args.frames}, {args.steps}")
+        if args.guidance_max_t is not None and not 0.0 <= args.guidance_max_t <= 1.0:
+            raise BenchmarkError(f"--guidance-max-t must be in [0, 1] (t = 1: noise), got {args.guidance_max_t}")
         static = None
         if not args.no_static:
             static = Path(args.static_dir or "../shared/data/real/static")
@@ -440,7 +449,8 @@ def main(argv: list[str] | None = None) -> int:
         report = run_benchmark(args.bundle, static, args.frames, args.steps, args.guidance, args.seed, out,
                                args.meshes, args.device, sheets=not args.no_sheets,
                                log=lambda s: print(s, file=sys.stderr), max_vertices=args.max_vertices,
-                               training_captions=args.training_captions, latents=args.latents)
+                               training_captions=args.training_captions, latents=args.latents,
+                               guidance_max_t=args.guidance_max_t)
     except (BenchmarkError, BundleError, FileNotFoundError) as e:
         print(f"benchmark: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2

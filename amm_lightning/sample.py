@@ -51,8 +51,8 @@ from typing import Any
 
 import numpy as np
 
-from amm_lightning.sampling import (DEFAULT_MEMORY_LIMIT_GIB, DEFAULT_STEPS, MAX_FPS, MAX_GUIDANCE, MAX_PREVIEW_SIZE,
-                                    MAX_SEED, MAX_STEPS, MIN_PREVIEW_SIZE, PromptTruncatedWarning,
+from amm_lightning.sampling import (DEFAULT_GUIDANCE, DEFAULT_MEMORY_LIMIT_GIB, DEFAULT_STEPS, MAX_FPS,
+                                    MAX_GUIDANCE, MAX_PREVIEW_SIZE, MAX_SEED, MAX_STEPS, MIN_PREVIEW_SIZE, PromptTruncatedWarning,
                                     SampleError, check_cost, check_number, preview_bytes, resolve_device)
 
 PROG = "amm-sample"
@@ -90,8 +90,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--format", choices=FORMATS, default=None,
                    help="output format (default: from --out's suffix)")
     p.add_argument("--seed", type=int, default=0, help="noise seed (the same seed gives the same result)")
-    p.add_argument("--guidance", type=float, default=3.0,
-                   help=f"classifier-free guidance scale (0 to {MAX_GUIDANCE:g})")
+    p.add_argument("--guidance", type=float, default=None,
+                   help=f"classifier-free guidance scale (0 to {MAX_GUIDANCE:g}; default: the bundle's, recorded "
+                        f"at export from its training config; {DEFAULT_GUIDANCE:g}, the paper's, without the record)")
+    p.add_argument("--guidance-max-t", type=float, default=None,
+                   help="guidance only for flow times t <= this (t = 1: noise, 0: the result; 1 = every step, as "
+                        "the paper; default: the bundle's, else 1): no guidance on the noisiest steps keeps "
+                        "meshes whole")
     p.add_argument("--steps", type=int, default=DEFAULT_STEPS,
                    help=f"ODE steps (paper: 64; {DEFAULT_STEPS} Euler steps match its quality at a quarter "
                         f"of the time, bench/solver_table.py; at most {MAX_STEPS})")
@@ -175,7 +180,10 @@ def check_args(args: argparse.Namespace) -> dict[str, Any]:
         raise SampleError(f"{len(prompts)} prompt(s) x --num-samples {args.num_samples} = "
                           f"{len(prompts) * args.num_samples} results; at most {MAX_RESULTS} per run")
     check_number("--steps", args.steps, 1, MAX_STEPS, integer=True)
-    check_number("--guidance", args.guidance, 0.0, MAX_GUIDANCE)
+    if args.guidance is not None:
+        check_number("--guidance", args.guidance, 0.0, MAX_GUIDANCE)
+    if args.guidance_max_t is not None:
+        check_number("--guidance-max-t", args.guidance_max_t, 0.0, 1.0)
     check_number("--seed", args.seed, 0, MAX_SEED, integer=True)
     check_number("--fps", args.fps, 1e-3, MAX_FPS)
     check_number("--memory-limit", args.memory_limit, 1e-3, 1e6)
@@ -389,6 +397,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         _say(args, f"frames: {num_frames} is not a multiple of {CHUNK_FRAMES}: sampling {chunks} chunks "
                    f"({sampled} frames) and keeping the first {num_frames}")
     mesh, animator = _load(args, checked, timings)
+    # the bundle's default guidance where the flags are not given (recorded in the summary)
+    args.guidance = animator.sampling["guidance"] if args.guidance is None else args.guidance
+    args.guidance_max_t = animator.sampling["guidance_max_t"] if args.guidance_max_t is None else args.guidance_max_t
 
     stages = StageTimer()
     stages.wrap(animator.vae, "encode_shape", "encode")
@@ -400,7 +411,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", PromptTruncatedWarning)  # said above, as a warning line
         anim = animator(mesh, prompts, num_frames=num_frames, num_steps=args.steps, guidance=args.guidance,
-                        seed=args.seed, num_samples=args.num_samples, sampler=args.sampler, progress=progress)
+                        guidance_max_t=args.guidance_max_t, seed=args.seed, num_samples=args.num_samples,
+                        sampler=args.sampler, progress=progress)
     timings["animate"] = time.perf_counter() - t
     timings.update({f"animate.{k}": v for k, v in stages.seconds.items()})
     _say(args, f"animated: {len(prompts)} prompt(s) x {args.num_samples} sample(s), {num_frames} frames, "
@@ -425,7 +437,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
 def _summary(args, fmt: str, results: list[dict], timings: dict, written) -> dict[str, Any]:
     summary = {"mesh": str(args.mesh), "bundle": str(args.bundle), "format": fmt,
-               "steps": args.steps, "guidance": args.guidance, "sampler": args.sampler,
+               "steps": args.steps, "guidance": args.guidance, "guidance_max_t": args.guidance_max_t,
+               "sampler": args.sampler,
                "fps": args.fps, "results": results, "timings_s": timings}
     if not args.no_metrics:
         from amm_lightning.modules.generation_metrics import (PAPER_REFERENCE, format_table,

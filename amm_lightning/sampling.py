@@ -24,6 +24,12 @@ MAX_STEPS = 10_000
 # motion (seed-to-seed: 130%) with the generation metrics within 2.5% (bench/solver_table.py on
 # the demo bundle; the paper samples 64, --steps 64 gives that)
 DEFAULT_STEPS = 16
+# classifier-free guidance: scale and the largest flow time t it is applied at (t = 1: noise;
+# flow/cfg.py). The paper's: 3.0 at every step. A bundle records its own defaults (the training
+# config's model.sample_guidance / sample_guidance_max_t: `sampling_defaults`), these are for
+# bundles without the record
+DEFAULT_GUIDANCE = 3.0
+DEFAULT_GUIDANCE_MAX_T = 1.0
 MAX_FPS = 1000.0
 MAX_SEED = 2 ** 63 - 1
 MIN_PREVIEW_SIZE = 16  # room for the panel labels
@@ -65,13 +71,32 @@ def check_number(name: str, value: Any, lo: float, hi: float, integer: bool = Fa
     return int(value) if integer else float(value)
 
 
-def check_request(num_frames, num_steps, guidance, num_samples, seed, fps=30.0, names=None) -> None:
+def sampling_defaults(record: Any, where: str = "bundle") -> dict[str, float]:
+    """A bundle's recorded sampling defaults ({"guidance", "guidance_max_t"}, either may be
+    absent) merged over the global ones; a record that is not numbers in range is refused
+    (SampleError naming ``where``): a bundle is untrusted input."""
+    out = {"guidance": DEFAULT_GUIDANCE, "guidance_max_t": DEFAULT_GUIDANCE_MAX_T}
+    if record is None:
+        return out
+    if not isinstance(record, dict) or set(record) - set(out):
+        raise SampleError(f"{where}: 'sampling' must be an object with 'guidance' and/or 'guidance_max_t', "
+                          f"got {str(record)[:80]!r}")
+    for key, hi in (("guidance", MAX_GUIDANCE), ("guidance_max_t", 1.0)):
+        if key in record:
+            out[key] = check_number(f"{where}: sampling.{key}", record[key], 0.0, hi)
+    return out
+
+
+def check_request(num_frames, num_steps, guidance, num_samples, seed, fps=30.0, names=None,
+                  guidance_max_t=DEFAULT_GUIDANCE_MAX_T) -> None:
     """The numeric sampling arguments; ``names`` maps them to CLI flags for the messages."""
     n = {"num_frames": "num_frames", "num_steps": "num_steps", "guidance": "guidance",
-         "num_samples": "num_samples", "seed": "seed", "fps": "fps", **(names or {})}
+         "num_samples": "num_samples", "seed": "seed", "fps": "fps", "guidance_max_t": "guidance_max_t",
+         **(names or {})}
     check_number(n["num_frames"], num_frames, 1, 10 ** 12, integer=True)
     check_number(n["num_steps"], num_steps, 1, MAX_STEPS, integer=True)
     check_number(n["guidance"], guidance, 0.0, MAX_GUIDANCE)
+    check_number(n["guidance_max_t"], guidance_max_t, 0.0, 1.0)
     check_number(n["num_samples"], num_samples, 1, 10 ** 9, integer=True)
     check_number(n["seed"], seed, 0, MAX_SEED, integer=True)
     check_number(n["fps"], fps, 1e-3, MAX_FPS)

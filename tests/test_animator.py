@@ -90,6 +90,8 @@ def test_saves_and_progress_bar(animator, ball, tmp_path, capsys):
         animator(ball, "a ball", num_frames=16, num_steps=1).save_npz(ball.with_suffix(".obj"))
     with pytest.raises(sample.SampleError, match="guidance nan"):
         animator(ball, "a ball", guidance=float("nan"))
+    with pytest.raises(sample.SampleError, match="guidance_max_t -0.1: must be between 0 and 1"):
+        animator(ball, "a ball", guidance_max_t=-0.1)
     with pytest.raises(sample.SampleError, match="over the 0.001 GiB limit"):
         Animator(animator.sgtt, animator.vae, animator.text_encoder, animator.latent_stats,
                  memory_limit_gib=0.001)(ball, "a ball", num_frames=64)
@@ -168,3 +170,44 @@ def test_oversized_request_is_refused_under_the_limit(tiny_sampling_bundle, ball
     assert peak_gib < limit_gib, (peak_gib, lines[0])
     assert seconds < 60
     assert not (tmp_path / "o.glb").exists()
+
+
+def test_bundle_records_its_default_guidance(tiny_sampling_bundle, ball, tmp_path, monkeypatch):
+    """Export records the training config's guidance (conditioning["sampling"]) in config.json;
+    the Animator samples with it when no guidance is passed; a bundle without the record gets the
+    paper's (3.0 at every step); a broken record is refused naming the file."""
+    import json
+    import shutil
+
+    from amm_lightning.bundles import bundle_hash, build_text_encoder_from_config, complete_sgtt_bundle, text_encoder_id
+
+    assert Animator.from_bundle(tiny_sampling_bundle).sampling == {"guidance": 3.0, "guidance_max_t": 1.0}
+    root = tmp_path / "copy"
+    shutil.copytree(tiny_sampling_bundle.parent, root)
+    sg, vae_src = root / "sgtt", root / "vae_src"
+    complete_sgtt_bundle(sg, {"vae_bundle": str(vae_src), "vae_bundle_hash": bundle_hash(vae_src),
+                              "text_encoder": text_encoder_id(build_text_encoder_from_config("minilm")),
+                              "sampling": {"guidance": 5.0, "guidance_max_t": 0.8}})
+    cfg = json.loads((sg / "config.json").read_text())
+    assert cfg["sampling"] == {"guidance": 5.0, "guidance_max_t": 0.8}
+    anim = Animator.from_bundle(sg)
+    assert anim.sampling == {"guidance": 5.0, "guidance_max_t": 0.8}
+    import amm_lightning.animate as animate_mod
+
+    seen = []
+    real = animate_mod.guided_velocity
+
+    def spy(*a, scale, max_t, **kw):
+        seen.append((scale, max_t))
+        return real(*a, scale=scale, max_t=max_t, **kw)
+
+    monkeypatch.setattr(animate_mod, "guided_velocity", spy)
+    anim(ball, "a ball", num_frames=16, num_steps=2)
+    anim(ball, "a ball", num_frames=16, num_steps=2, guidance=2.0, guidance_max_t=1.0)
+    assert seen == [(5.0, 0.8)] * 2 + [(2.0, 1.0)] * 2
+    for bad, msg in (({"guidance": "loud"}, "sampling.guidance 'loud' is not a number"),
+                     ({"guidance_max_t": 2}, "sampling.guidance_max_t 2: must be between 0 and 1"),
+                     ({"cfg": 1.0}, "'sampling' must be an object")):
+        (sg / "config.json").write_text(json.dumps({**cfg, "sampling": bad}))
+        with pytest.raises(sample.SampleError, match=re.escape(msg)):
+            Animator.from_bundle(sg)

@@ -31,8 +31,9 @@ def check_sampling_stats(stats: dict, latent_dim: int | None, where: str) -> Non
 def load_sampling_bundle(bundle_dir: str | Path, vae_bundle: str | None = None, device="cpu",
                          text_encoder: bool = True) -> dict[str, Any]:
     """SGTT bundle -> {"sgtt", "vae" (FrozenVAE), "text_encoder", "config", "vae_dir",
-    "latent_stats" (what this SGTT was trained on)}. ``vae_bundle`` replaces the recorded VAE
-    folder (its hash is still checked). Refusals: SampleError / BundleError."""
+    "latent_stats" (what this SGTT was trained on), "sampling" (its default guidance)}.
+    ``vae_bundle`` replaces the recorded VAE folder (its hash is still checked). Refusals:
+    SampleError / BundleError."""
     bundle = Path(bundle_dir)
     if not bundle.is_dir():
         raise SampleError(f"{bundle}: bundle folder not found")
@@ -51,9 +52,10 @@ def load_sampling_bundle(bundle_dir: str | Path, vae_bundle: str | None = None, 
     except KeyError as e:
         raise SampleError(f"{loaded.latent_stats_file}: no {e} statistics") from None
     check_sampling_stats(stats, getattr(vae.net, "latent_dim", None), str(loaded.latent_stats_file))
+    sampling = loaded.sampling  # refused here, before the text encoder is built, when broken
     encoder = _text_encoder(loaded, bundle, sgtt, device) if text_encoder else None
     return {"sgtt": sgtt, "vae": vae, "text_encoder": encoder, "config": loaded.config, "vae_dir": loaded.vae_dir,
-            "latent_stats": stats}
+            "latent_stats": stats, "sampling": sampling}
 
 
 def _text_encoder(loaded: SGTTBundle, bundle: Path, sgtt, device):

@@ -70,13 +70,14 @@ def complete_sgtt_bundle(bundle_dir: str | Path, conditioning: dict | None, copy
     if name != "SGTT":
         raise BundleError(f"{out}: holds a {name}, not an SGTT")
     rest = {k: v for k, v in meta.items()
-            if k not in ("format_version", "net", "vae_bundle", "text_encoder", "latent_sample")}
+            if k not in ("format_version", "net", "vae_bundle", "text_encoder", "latent_sample", "sampling")}
     if stats_file.is_file():  # config.json records the statistics' digest: loading checks it
         rest["latent_stats_sha256"] = file_sha256(stats_file)
     write_bundle_config(out, name, kwargs, **rest,
                         vae_bundle={"path": ref, "hash": bundle_hash(src)},  # a legacy record is upgraded
                         text_encoder=conditioning.get("text_encoder"),
-                        latent_sample=conditioning.get("latent_sample", "posterior"))
+                        latent_sample=conditioning.get("latent_sample", "posterior"),
+                        **({"sampling": conditioning["sampling"]} if conditioning.get("sampling") else {}))
     return out
 
 
@@ -134,6 +135,14 @@ class SGTTBundle:
                 stats = self.vae.latent_stats
             self._stats = select_modelled(stats, self.config.get("latent_sample"))
         return self._stats
+
+    @property
+    def sampling(self) -> dict[str, float]:
+        """Default guidance of this SGTT ({"guidance", "guidance_max_t"}): the training config's,
+        recorded at export; the paper's (3.0 at every step) for bundles without the record."""
+        from amm_lightning.sampling import sampling_defaults
+
+        return sampling_defaults(self.config.get("sampling"), f"{Path(self.path) / 'config.json'}")
 
     def text_encoder(self, device: str | torch.device = "cpu"):
         if not self.text_id:

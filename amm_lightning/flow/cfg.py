@@ -5,6 +5,13 @@ probability p (per sample, seedable).
 Sampling: ``guided_velocity`` evaluates the conditional and the null branch in ONE batched
 network call (batch 2B) and returns v = v_u + zeta (v_c - v_u).
 
+Guidance interval (``max_t``; 1 = the paper, guidance at every step): for t > max_t (the first,
+noisiest steps; t = 1 is noise) the velocity is the conditional one alone, one network call
+of batch B. Why: guidance at high noise pushes each token's latent along its own direction
+before the shape has formed (Kynkaanniemi et al. 2024 find guidance harmful there too); on the
+demo's bundle, guidance only for t <= 0.8 halved the generated rho_abn^2 (0.024 -> 0.012:
+torn meshes) at the same text accuracy within seed noise (docs/BENCHMARKS.md, issue 18).
+
 Text conditions are (tokens (B, L, D), mask (B, L) bool, True = real). The null condition comes
 from the text encoder (``enc.null(B)``); it may have another length L, so both are padded to a
 common length with masked zeros (``pad_text``).
@@ -66,8 +73,9 @@ def _double(x):
 
 def guided_velocity(model: Callable[..., torch.Tensor], z_t: torch.Tensor, t: torch.Tensor,
                     text: torch.Tensor, text_mask: torch.Tensor, null_text: torch.Tensor,
-                    null_mask: torch.Tensor, scale: float = 3.0, **cond) -> torch.Tensor:
-    """v = v_u + scale (v_c - v_u) from one call of ``model`` on the batch [conditional; null].
+                    null_mask: torch.Tensor, scale: float = 3.0, max_t: float = 1.0, **cond) -> torch.Tensor:
+    """v = v_u + scale (v_c - v_u) from one call of ``model`` on the batch [conditional; null];
+    where t > max_t, v = v_c (every t above it: one call on the conditional batch alone).
 
     model(z_t, t, text=..., text_mask=..., **cond) -> v, e.g. an SGTT (``cond`` = shape_latent,
     token_mask, chunk_mask: batch-first tensors, duplicated here). z_t (B, ...), t (B,) or scalar,
@@ -76,7 +84,13 @@ def guided_velocity(model: Callable[..., torch.Tensor], z_t: torch.Tensor, t: to
     text, text_mask, null_text, null_mask = _match(text, text_mask, null_text, null_mask, B)
     t = torch.as_tensor(t, device=z_t.device, dtype=torch.float32)
     t = t.expand(B) if t.dim() == 0 else t
+    unguided = t > max_t  # (B,)
+    if bool(unguided.all()):
+        return model(z_t, t, text=text, text_mask=text_mask, **cond).to(z_t.dtype)
     v = model(_double(z_t), _double(t), text=torch.cat([text, null_text], 0),
               text_mask=torch.cat([text_mask, null_mask], 0), **{k: _double(x) for k, x in cond.items()})
     v_c, v_u = v[:B].float(), v[B:].float()  # (B, ...) each
-    return (v_u + scale * (v_c - v_u)).to(z_t.dtype)
+    g = v_u + scale * (v_c - v_u)
+    if bool(unguided.any()):
+        g = torch.where(unguided.view(B, *([1] * (g.dim() - 1))), v_c, g)
+    return g.to(z_t.dtype)

@@ -75,7 +75,9 @@ class SGTTLitModule(BaseLitModule):
         latent_sample: "posterior" (Z = mu + sigma eps) or "mean" (Z = mu) in training.
         val_timesteps / val_seed: the fixed validation timesteps and noise seed.
         sample_every_n_val: animate every n-th validation (0: never); sample_num samples per
-            rank, sample_steps ODE steps, sample_guidance CFG scale, sample_sampler.
+            rank, sample_steps ODE steps, sample_guidance CFG scale (only for t <= sample_guidance_max_t),
+            sample_sampler. sample_guidance / sample_guidance_max_t are also recorded in the
+            exported bundle as its default sampling (amm-sample, Animator, the benchmark).
         preview_size: the first animated sample (rank 0) is also logged as a video + contact
             sheet, VAE decoding of its data latents | generation, to TensorBoard / wandb
             (modules/previews.py), at this many pixels per panel; null or 0: no preview.
@@ -99,6 +101,7 @@ class SGTTLitModule(BaseLitModule):
         sample_num: int = 2,
         sample_steps: int = 16,
         sample_guidance: float = 3.0,
+        sample_guidance_max_t: float = 1.0,
         sample_sampler: str = "euler",
         preview_size: int | None = 128,
         stats_max_batches: int | None = 256,
@@ -123,6 +126,9 @@ class SGTTLitModule(BaseLitModule):
         self.sample_num = int(sample_num)
         self.sample_steps = int(sample_steps)
         self.sample_guidance = float(sample_guidance)
+        if not 0.0 <= float(sample_guidance_max_t) <= 1.0:
+            raise ValueError(f"model.sample_guidance_max_t must be in [0, 1] (t = 1: noise), got {sample_guidance_max_t}")
+        self.sample_guidance_max_t = float(sample_guidance_max_t)
         self.sample_sampler = str(sample_sampler)
         self.preview_size = int(preview_size or 0)
         # frozen parts live in a plain dict: not children, so not in state_dict, not under
@@ -151,7 +157,9 @@ class SGTTLitModule(BaseLitModule):
                 text_id["config"] = cfg if isinstance(cfg, str) else dict(cfg)
             self._frozen = {"vae": vae, "text": encoder, "device": torch.device("cpu"),
                             "conditioning": {"vae_bundle": self.vae_bundle, "vae_bundle_hash": vae.hash,
-                                             "text_encoder": text_id, "latent_sample": self.latent_sample}}
+                                             "text_encoder": text_id, "latent_sample": self.latent_sample,
+                                             "sampling": {"guidance": self.sample_guidance,
+                                                          "guidance_max_t": self.sample_guidance_max_t}}}
             self.hparams["conditioning"] = self._frozen["conditioning"]
         if self._frozen["device"] != self.device:
             self._frozen["vae"].net.to(self.device)
@@ -369,7 +377,7 @@ class SGTTLitModule(BaseLitModule):
                 frames = int(batch["frame_mask"][b].sum())
             gen = animate(vae.net, self.net, self.text_encoder, rest, faces, [batch["captions"][b]], frames,
                           latent_stats=self.latent_stats, steps=self.sample_steps, guidance=self.sample_guidance,
-                          sampler=self.sample_sampler, seed=self._batch_seed(batch) + b, device=self.device)
+                          guidance_max_t=self.sample_guidance_max_t, sampler=self.sample_sampler, seed=self._batch_seed(batch) + b, device=self.device)
             # FPS depends on the rest pose only, so its encoding (in the shard's coordinates, as
             # in training) has this sample's tokens
             shape, _ = mesh_latents(vae.net, rest, faces, self.device)

@@ -9,6 +9,12 @@
 #                            is not used); pooled, batch 16: +26% at 300 steps, +80% at 1000
 #   data.batch_size ......... 16 (sgtt_tiny: 4)
 #   trainer.max_steps ....... 1000
+#   model.sample_guidance 5.0, model.sample_guidance_max_t 0.8 (also the bundle's default sampling):
+#                            classifier-free guidance only for t <= 0.8 (none on the noisiest fifth
+#                            of the steps), at scale 5 instead of the paper's 3 at every step. The
+#                            demo bundle of 2026-12-18 on the benchmark, seeds 0 / 1: accuracy 21, 19
+#                            of 72 (paper setting 20, 22), rho_abn^2 0.017, 0.020 (0.024, 0.028:
+#                            fewer torn meshes), alien jump lift 20%, 14% (18%, 10%)
 #   trainer.check_val_every_n_epoch 5: a validation (10 batches of flow losses + one sampled
 #                            animation) every 250 steps instead of 50: 20 of them took ~160 s
 #                            of the demo's 15 minutes (the last one still runs: FinalValidation)
@@ -22,6 +28,8 @@ data:
 model:
   net:
     text_pooled: true
+  sample_guidance: 5.0
+  sample_guidance_max_t: 0.8
 trainer:
   max_steps: 1000
   check_val_every_n_epoch: 5

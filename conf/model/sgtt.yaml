@@ -53,5 +53,7 @@ val_seed: 1234
 sample_every_n_val: 1
 sample_num: 2
 sample_steps: 16
+# also the exported bundle's default sampling (amm-sample, Animator, the benchmark)
 sample_guidance: 3.0
+sample_guidance_max_t: 1.0  # guidance only for t <= this (t = 1: noise; 1 = every step, the paper; flow/cfg.py)
 sample_sampler: euler

@@ -49,6 +49,48 @@ def test_guidance_formula():
                                                shape_latent=shape), v_u)
 
 
+class BatchNet(CountingNet):
+    """CountingNet that also records the batch size of every call."""
+
+    def forward(self, z_t, t, **kw):
+        self.batches = getattr(self, "batches", []) + [z_t.shape[0]]
+        return super().forward(z_t, t, **kw)
+
+
+def test_guidance_interval_conditional_alone_above_max_t():
+    """max_t: for t > max_t the velocity is the conditional one, from one call on the B
+    conditional samples only (half the work); at t <= max_t the guided formula; t = max_t is
+    guided; per-sample t on both sides of it mixes the two exactly."""
+    z, shape, text, mask, null, null_mask = _inputs()
+    net = BatchNet()
+    ref = CountingNet()
+
+    def branches(t):
+        v_c = ref(z, t, shape_latent=shape, text=text, text_mask=mask)
+        v_u = ref(z, t, shape_latent=shape, text=null.expand(3, -1, -1), text_mask=null_mask.expand(3, -1))
+        return v_c, v_u
+
+    t_hi = torch.full((3,), 0.9)
+    v = guided_velocity(net, z, t_hi, text, mask, null, null_mask, scale=3.0, max_t=0.8, shape_latent=shape)
+    assert net.batches == [3]  # one call, the conditional batch alone
+    torch.testing.assert_close(v, branches(t_hi)[0])
+    for t in (torch.full((3,), 0.8), torch.full((3,), 0.2)):
+        v = guided_velocity(net, z, t, text, mask, null, null_mask, scale=3.0, max_t=0.8, shape_latent=shape)
+        v_c, v_u = branches(t)
+        torch.testing.assert_close(v, v_u + 3.0 * (v_c - v_u))
+    assert net.batches[1:] == [6, 6]
+    t_mix = torch.tensor([0.95, 0.5, 0.81])
+    v = guided_velocity(net, z, t_mix, text, mask, null, null_mask, scale=3.0, max_t=0.8, shape_latent=shape)
+    v_c, v_u = branches(t_mix)
+    want = torch.stack([v_c[0], (v_u + 3.0 * (v_c - v_u))[1], v_c[2]])
+    torch.testing.assert_close(v, want)
+    # the default (1.0) is the paper's: guided at every t, even t = 1
+    one = torch.ones(3)
+    v_c, v_u = branches(one)
+    torch.testing.assert_close(guided_velocity(net, z, one, text, mask, null, null_mask, scale=3.0,
+                                               shape_latent=shape), v_u + 3.0 * (v_c - v_u))
+
+
 def test_cfg_dropout_rate_and_seed():
     B, L, D = 4000, 3, 2
     text, mask = torch.ones(B, L, D), torch.ones(B, L, dtype=torch.bool)
