@@ -179,7 +179,8 @@ def test_bundle_records_its_default_guidance(tiny_sampling_bundle, ball, tmp_pat
     import json
     import shutil
 
-    from amm_lightning.bundles import bundle_hash, build_text_encoder_from_config, complete_sgtt_bundle, text_encoder_id
+    from amm_lightning.bundles import (BundleError, build_text_encoder_from_config, bundle_hash, complete_sgtt_bundle,
+                                       text_encoder_id)
 
     assert Animator.from_bundle(tiny_sampling_bundle).sampling == {"guidance": 3.0, "guidance_max_t": 1.0}
     root = tmp_path / "copy"
@@ -209,5 +210,5 @@ def test_bundle_records_its_default_guidance(tiny_sampling_bundle, ball, tmp_pat
                      ({"guidance_max_t": 2}, "sampling.guidance_max_t 2: must be between 0 and 1"),
                      ({"cfg": 1.0}, "'sampling' must be an object")):
         (sg / "config.json").write_text(json.dumps({**cfg, "sampling": bad}))
-        with pytest.raises(sample.SampleError, match=re.escape(msg)):
+        with pytest.raises(BundleError, match=re.escape(f"{sg / 'config.json'}: ") + ".*" + re.escape(msg)):
             Animator.from_bundle(sg)

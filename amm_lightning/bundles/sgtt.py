@@ -140,9 +140,12 @@ class SGTTBundle:
     def sampling(self) -> dict[str, float]:
         """Default guidance of this SGTT ({"guidance", "guidance_max_t"}): the training config's,
         recorded at export; the paper's (3.0 at every step) for bundles without the record."""
-        from amm_lightning.sampling import sampling_defaults
+        from amm_lightning.sampling import SampleError, sampling_defaults
 
-        return sampling_defaults(self.config.get("sampling"), f"{Path(self.path) / 'config.json'}")
+        try:
+            return sampling_defaults(self.config.get("sampling"), f"{Path(self.path) / 'config.json'}")
+        except SampleError as e:
+            raise BundleError(str(e)) from None
 
     def text_encoder(self, device: str | torch.device = "cpu"):
         if not self.text_id:
