@@ -106,7 +106,8 @@ def _check_request(prompts, num_frames, num_samples) -> tuple[list[str], int, in
 @torch.no_grad()
 def animate(vae, sgtt, text_encoder, vertices, faces, prompts: str | Sequence[str], num_frames: int, *,
             latent_stats: dict, steps: int = 64, guidance: float = 3.0, guidance_max_t: float = 1.0,
-            sampler: str = "euler", seed: int = 0, num_samples: int = 1, device: Any = "cpu", anchor_first_frame: bool = True,
+            sampler: str = "euler", seed: int = 0, num_samples: int = 1, device: Any = "cpu",
+            anchor_first_frame: bool = True,
             generator: torch.Generator | None = None, callback: Callable | None = None,
             decode_callback: Callable | None = None, check_finite: bool = False) -> torch.Tensor:
     """Animate one mesh with each prompt ``num_samples`` times.

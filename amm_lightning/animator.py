@@ -25,7 +25,7 @@ import torch
 from amm_lightning.sampling import (DEFAULT_MEMORY_LIMIT_GIB, DEFAULT_STEPS, MAX_PREVIEW_SIZE, MIN_PREVIEW_SIZE,
                                     PromptTruncatedWarning, SampleError, animation_bytes, as_static_mesh,
                                     check_cost, check_number, check_request, output_paths, preview_bytes,
-                                    resolve_device, sampling_defaults)
+                                    resolve_device, resolve_guidance, sampling_defaults)
 
 
 def _one_line(e: BaseException) -> str:
@@ -198,8 +198,7 @@ class Animator:
         if not prompts or any(not isinstance(p, str) or not p.strip() for p in prompts):
             raise SampleError("every prompt must be a non-empty string")
         prompts = [p.strip() for p in prompts]
-        guidance = self.sampling["guidance"] if guidance is None else guidance
-        guidance_max_t = self.sampling["guidance_max_t"] if guidance_max_t is None else guidance_max_t
+        guidance, guidance_max_t = resolve_guidance(self.sampling, guidance, guidance_max_t)
         check_request(num_frames, num_steps, guidance, num_samples, seed, guidance_max_t=guidance_max_t)
         mesh = as_static_mesh(mesh)
         check_cost(self.estimate(mesh, int(num_frames), len(prompts) * int(num_samples)), self.memory_limit_gib,
@@ -215,7 +214,8 @@ class Animator:
         try:
             out = animate(self.vae, self.sgtt, self.text_encoder, mesh.vertices, mesh.faces, prompts,
                           int(num_frames), latent_stats=self.latent_stats, steps=int(num_steps),
-                          guidance=float(guidance), guidance_max_t=float(guidance_max_t), sampler=sampler, seed=int(seed), generator=generator,
+                          guidance=float(guidance), guidance_max_t=float(guidance_max_t), sampler=sampler,
+                          seed=int(seed), generator=generator,
                           num_samples=int(num_samples), device=self.device,
                           callback=bar if bar is not None else callback, decode_callback=on_decode,
                           check_finite=True)

@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from amm_lightning.sampling import resolve_guidance
 from data_prep.synthetic import CAPTIONS, MOTIONS, OBJECT_NAMES, animate as synth_motion, make_shape
 
 FPS, AMP, FREQ = 30.0, 0.8, 1.0  # the middle of data_prep.synthetic's amplitude / frequency draws
@@ -254,13 +255,12 @@ def motion_metrics(frames: np.ndarray, faces: np.ndarray, rest: np.ndarray) -> d
 # ------------------------------------------------------------------------------ running
 
 def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames: int = 32, steps: int = 32,
-                  guidance: float | None = None, seed: int = 0, out_dir: Path | None = None, meshes: list[str] | None = None,
+                  guidance: float | None = None, seed: int = 0, out_dir: Path | None = None, meshes: list | None = None,
                   device: str = "cpu", sheets: bool = True, log=print, max_vertices: int | None = None,
                   training_captions: bool = False, latents: str | None = None,
                   guidance_max_t: float | None = None) -> dict:
-    """Generate every (mesh, word) once and measure; returns the JSON-able report. ``latents``
-    (a latent subset folder): also the text-use check (evaluation/text_use.py). ``guidance`` /
-    ``guidance_max_t`` None: the bundle's default sampling."""
+    """Every (mesh, word) generated once and measured -> the JSON-able report. ``latents``: also the text-use
+    check (evaluation/text_use.py). ``guidance`` / ``guidance_max_t`` None: the bundle's."""
     import torch
 
     from amm_lightning.animate import animate
@@ -269,8 +269,7 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
     bundle = load_sgtt_bundle(bundle_dir, device)
     encoder = bundle.text_encoder(device)
     stats = bundle.latent_stats
-    guidance = bundle.sampling["guidance"] if guidance is None else float(guidance)
-    guidance_max_t = bundle.sampling["guidance_max_t"] if guidance_max_t is None else float(guidance_max_t)
+    guidance, guidance_max_t = map(float, resolve_guidance(bundle.sampling, guidance, guidance_max_t))
     words = list(MOTIONS)
     W = len(words)
     confusion, confusion_rot, confusion_vae, confusion_fam, confusion_fam_vae = (np.zeros((W, W), int)
@@ -292,15 +291,12 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
             rec, rel_rec, rel = recs[i], rels[W + i], rels[i]
             confusion_vae[i, int(np.argmin([distance(rel_rec, rel_gt[v]) for v in words]))] += 1
             confusion_fam_vae[i, int(np.argmin(fam[W + i]))] += 1
-            pred_fam = int(np.argmin(fam[i]))
-            confusion_fam[i, pred_fam] += 1
             d = [distance(rel, rel_gt[v]) for v in words]
             d_rot = [aligned_distance(rel, rel_gt[v]) for v in words]
-            pred, pred_rot = int(np.argmin(d)), int(np.argmin(d_rot))
-            confusion[i, pred] += 1
-            confusion_rot[i, pred_rot] += 1
-            lift, turn = lift_and_turn(gen[i], rest)
-            gt_lift, gt_turn = lift_and_turn(gts[w], rest)
+            pred, pred_rot, pred_fam = int(np.argmin(d)), int(np.argmin(d_rot)), int(np.argmin(fam[i]))
+            for conf, j in ((confusion, pred), (confusion_rot, pred_rot), (confusion_fam, pred_fam)):
+                conf[i, j] += 1
+            (lift, turn), (gt_lift, gt_turn) = lift_and_turn(gen[i], rest), lift_and_turn(gts[w], rest)
             rows.append({"mesh": mesh["name"], "mesh_obj": mesh["obj"], "word": w, "prompt": prompts[i],
                          "pred": words[pred], "pred_family": words[pred_fam],
                          "pred_rot": words[pred_rot], "d_own": d[i], "d_nearest": min(d),
@@ -318,9 +314,10 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
             f"{time.time() - t0:.0f}s)")
     text_acc = text_retrieval_accuracy(encoder, sorted({r["mesh_obj"] for r in rows}))
     report = {"bundle": str(bundle_dir), "words": words, "text_retrieval_accuracy": text_acc, "frames": frames,
-              "steps": steps, "guidance": guidance, "guidance_max_t": guidance_max_t,
-              "seed": seed, "training_captions": training_captions, "rows": rows, "confusion": confusion.tolist(), "confusion_rot": confusion_rot.tolist(),
-              "confusion_vae": confusion_vae.tolist(), "confusion_family": confusion_fam.tolist(),
+              "steps": steps, "guidance": guidance, "guidance_max_t": guidance_max_t, "seed": seed,
+              "training_captions": training_captions, "rows": rows, "confusion": confusion.tolist(),
+              "confusion_rot": confusion_rot.tolist(), "confusion_vae": confusion_vae.tolist(),
+              "confusion_family": confusion_fam.tolist(),
               "accuracy_family": float(np.trace(confusion_fam) / max(confusion_fam.sum(), 1)),
               "accuracy_family_vae": float(np.trace(confusion_fam_vae) / max(confusion_fam_vae.sum(), 1)),
               "accuracy_vae": float(np.trace(confusion_vae) / max(confusion_vae.sum(), 1)),

@@ -52,8 +52,9 @@ from typing import Any
 import numpy as np
 
 from amm_lightning.sampling import (DEFAULT_GUIDANCE, DEFAULT_MEMORY_LIMIT_GIB, DEFAULT_STEPS, MAX_FPS,
-                                    MAX_GUIDANCE, MAX_PREVIEW_SIZE, MAX_SEED, MAX_STEPS, MIN_PREVIEW_SIZE, PromptTruncatedWarning,
-                                    SampleError, check_cost, check_number, preview_bytes, resolve_device)
+                                    MAX_GUIDANCE, MAX_PREVIEW_SIZE, MAX_SEED, MAX_STEPS, MIN_PREVIEW_SIZE,
+                                    PromptTruncatedWarning, SampleError, check_cost, check_number, preview_bytes,
+                                    resolve_device, resolve_guidance)
 
 PROG = "amm-sample"
 FORMATS = ("glb", "npz", "obj")
@@ -398,8 +399,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                    f"({sampled} frames) and keeping the first {num_frames}")
     mesh, animator = _load(args, checked, timings)
     # the bundle's default guidance where the flags are not given (recorded in the summary)
-    args.guidance = animator.sampling["guidance"] if args.guidance is None else args.guidance
-    args.guidance_max_t = animator.sampling["guidance_max_t"] if args.guidance_max_t is None else args.guidance_max_t
+    args.guidance, args.guidance_max_t = resolve_guidance(animator.sampling, args.guidance, args.guidance_max_t)
 
     stages = StageTimer()
     stages.wrap(animator.vae, "encode_shape", "encode")

@@ -87,6 +87,12 @@ def sampling_defaults(record: Any, where: str = "bundle") -> dict[str, float]:
     return out
 
 
+def resolve_guidance(defaults: dict, guidance=None, guidance_max_t=None) -> tuple[float, float]:
+    """(guidance, guidance_max_t): the ones given, else ``defaults``' (``sampling_defaults``)."""
+    return (defaults["guidance"] if guidance is None else guidance,
+            defaults["guidance_max_t"] if guidance_max_t is None else guidance_max_t)
+
+
 def check_request(num_frames, num_steps, guidance, num_samples, seed, fps=30.0, names=None,
                   guidance_max_t=DEFAULT_GUIDANCE_MAX_T) -> None:
     """The numeric sampling arguments; ``names`` maps them to CLI flags for the messages."""

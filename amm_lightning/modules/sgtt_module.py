@@ -127,7 +127,8 @@ class SGTTLitModule(BaseLitModule):
         self.sample_steps = int(sample_steps)
         self.sample_guidance = float(sample_guidance)
         if not 0.0 <= float(sample_guidance_max_t) <= 1.0:
-            raise ValueError(f"model.sample_guidance_max_t must be in [0, 1] (t = 1: noise), got {sample_guidance_max_t}")
+            raise ValueError(f"model.sample_guidance_max_t must be in [0, 1] (t = 1: noise), "
+                             f"got {sample_guidance_max_t}")
         self.sample_guidance_max_t = float(sample_guidance_max_t)
         self.sample_sampler = str(sample_sampler)
         self.preview_size = int(preview_size or 0)
@@ -377,7 +378,8 @@ class SGTTLitModule(BaseLitModule):
                 frames = int(batch["frame_mask"][b].sum())
             gen = animate(vae.net, self.net, self.text_encoder, rest, faces, [batch["captions"][b]], frames,
                           latent_stats=self.latent_stats, steps=self.sample_steps, guidance=self.sample_guidance,
-                          guidance_max_t=self.sample_guidance_max_t, sampler=self.sample_sampler, seed=self._batch_seed(batch) + b, device=self.device)
+                          guidance_max_t=self.sample_guidance_max_t, sampler=self.sample_sampler,
+                          seed=self._batch_seed(batch) + b, device=self.device)
             # FPS depends on the rest pose only, so its encoding (in the shard's coordinates, as
             # in training) has this sample's tokens
             shape, _ = mesh_latents(vae.net, rest, faces, self.device)
