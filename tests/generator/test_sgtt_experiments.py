@@ -76,6 +76,7 @@ def test_ddp_two_cpu_processes_then_export(latent_root, tiny_vae_bundle, tmp_pat
     log = _train_cli(run, "+experiment=sgtt_tiny", "data=latents_demo", "trainer=ddp_sim", "trainer.max_steps=2",
                      "data.epoch_steps=2", "trainer.limit_val_batches=1", "callbacks.model_checkpoint.every_n_train_steps=2",
                      f"paths.data_dir={latent_root}", f"model.vae_bundle={tiny_vae_bundle}", "model.sample_steps=2",
+                     "model.sample_guidance=4.5", "model.sample_guidance_max_t=0.7",
                      "export=true", f"paths.export_dir={tmp_path / 'exports'}")
     assert "MEMBER: 2/2" in log
     ckpt = torch.load(run / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
@@ -87,6 +88,7 @@ def test_ddp_two_cpu_processes_then_export(latent_root, tiny_vae_bundle, tmp_pat
     bundle = load_sgtt_bundle(tmp_path / "exports" / "sgtt_tiny")
     assert bundle.vae.hash == bundle_hash(tiny_vae_bundle)
     assert bundle.text_id["name"] == "minilm"
+    assert bundle.sampling == {"guidance": 4.5, "guidance_max_t": 0.7}  # the run's guidance, the bundle's default
 
 
 def test_sgtt_bundle_with_a_foreign_vae_is_refused(tiny_vae_bundle, tmp_path):
