@@ -25,6 +25,7 @@ import torch
 
 from amm_lightning.flow import guided_velocity, sample_noise, sample_ode
 from amm_lightning.geometry import one_ring_edges, rest_pose_frame
+from amm_lightning.sampling import DEFAULT_GUIDANCE, DEFAULT_GUIDANCE_MAX_T
 
 
 class NonFiniteError(ValueError):
@@ -105,7 +106,8 @@ def _check_request(prompts, num_frames, num_samples) -> tuple[list[str], int, in
 
 @torch.no_grad()
 def animate(vae, sgtt, text_encoder, vertices, faces, prompts: str | Sequence[str], num_frames: int, *,
-            latent_stats: dict, steps: int = 64, guidance: float = 3.0, guidance_max_t: float = 1.0,
+            latent_stats: dict, steps: int = 64, guidance: float = DEFAULT_GUIDANCE,
+            guidance_max_t: float = DEFAULT_GUIDANCE_MAX_T,
             sampler: str = "euler", seed: int = 0, num_samples: int = 1, device: Any = "cpu",
             anchor_first_frame: bool = True,
             generator: torch.Generator | None = None, callback: Callable | None = None,

@@ -84,13 +84,15 @@ def guided_velocity(model: Callable[..., torch.Tensor], z_t: torch.Tensor, t: to
     text, text_mask, null_text, null_mask = _match(text, text_mask, null_text, null_mask, B)
     t = torch.as_tensor(t, device=z_t.device, dtype=torch.float32)
     t = t.expand(B) if t.dim() == 0 else t
-    unguided = t > max_t  # (B,)
-    if bool(unguided.all()):
+    # t <= 1 always: max_t >= 1 (the paper) needs no comparison and no host sync in the loop
+    unguided = t > max_t if max_t < 1.0 else None  # (B,)
+    n_unguided = int(unguided.sum()) if unguided is not None else 0
+    if n_unguided == B:
         return model(z_t, t, text=text, text_mask=text_mask, **cond).to(z_t.dtype)
     v = model(_double(z_t), _double(t), text=torch.cat([text, null_text], 0),
               text_mask=torch.cat([text_mask, null_mask], 0), **{k: _double(x) for k, x in cond.items()})
     v_c, v_u = v[:B].float(), v[B:].float()  # (B, ...) each
     g = v_u + scale * (v_c - v_u)
-    if bool(unguided.any()):
+    if n_unguided:
         g = torch.where(unguided.view(B, *([1] * (g.dim() - 1))), v_c, g)
     return g.to(z_t.dtype)

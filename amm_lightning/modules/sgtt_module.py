@@ -44,6 +44,7 @@ from amm_lightning.flow import (cfg_dropout, flow_loss, interpolate, latent_mask
                                 velocity_target)
 from amm_lightning.models.vae_batch import encode_mesh_batch
 from amm_lightning.modules.base import HPARAMS_IGNORE, BaseLitModule
+from amm_lightning.sampling import DEFAULT_GUIDANCE, DEFAULT_GUIDANCE_MAX_T, sampling_defaults
 
 CONDITIONING_CHECKPOINT_KEY = "sgtt_conditioning"
 STATS_CHECKPOINT_KEY = "sgtt_latent_stats"
@@ -100,8 +101,8 @@ class SGTTLitModule(BaseLitModule):
         sample_every_n_val: int = 1,
         sample_num: int = 2,
         sample_steps: int = 16,
-        sample_guidance: float = 3.0,
-        sample_guidance_max_t: float = 1.0,
+        sample_guidance: float = DEFAULT_GUIDANCE,
+        sample_guidance_max_t: float = DEFAULT_GUIDANCE_MAX_T,
         sample_sampler: str = "euler",
         preview_size: int | None = 128,
         stats_max_batches: int | None = 256,
@@ -125,11 +126,10 @@ class SGTTLitModule(BaseLitModule):
         self.sample_every_n_val = int(sample_every_n_val)
         self.sample_num = int(sample_num)
         self.sample_steps = int(sample_steps)
-        self.sample_guidance = float(sample_guidance)
-        if not 0.0 <= float(sample_guidance_max_t) <= 1.0:
-            raise ValueError(f"model.sample_guidance_max_t must be in [0, 1] (t = 1: noise), "
-                             f"got {sample_guidance_max_t}")
-        self.sample_guidance_max_t = float(sample_guidance_max_t)
+        # checked by the function that reads the exported record back (a bundle must load)
+        self.sampling = sampling_defaults({"guidance": sample_guidance, "guidance_max_t": sample_guidance_max_t},
+                                          "model.sample_guidance / sample_guidance_max_t")
+        self.sample_guidance, self.sample_guidance_max_t = self.sampling["guidance"], self.sampling["guidance_max_t"]
         self.sample_sampler = str(sample_sampler)
         self.preview_size = int(preview_size or 0)
         # frozen parts live in a plain dict: not children, so not in state_dict, not under
@@ -159,8 +159,7 @@ class SGTTLitModule(BaseLitModule):
             self._frozen = {"vae": vae, "text": encoder, "device": torch.device("cpu"),
                             "conditioning": {"vae_bundle": self.vae_bundle, "vae_bundle_hash": vae.hash,
                                              "text_encoder": text_id, "latent_sample": self.latent_sample,
-                                             "sampling": {"guidance": self.sample_guidance,
-                                                          "guidance_max_t": self.sample_guidance_max_t}}}
+                                             "sampling": dict(self.sampling)}}
             self.hparams["conditioning"] = self._frozen["conditioning"]
         if self._frozen["device"] != self.device:
             self._frozen["vae"].net.to(self.device)

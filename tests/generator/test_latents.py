@@ -138,3 +138,14 @@ def test_latents_are_of_rest_normalised_clips(latent_root, gen_data_root):
         assert rest.mean(0).abs().max() < 1e-5 and abs(rest.abs().max().item() - 0.5) < 1e-5
         orig = rest * float(s.meta["scale"]) + torch.tensor(s.meta["center"], dtype=torch.float64)
         assert (orig - prep[key]).abs().max() <= 1e-5 * max(1.0, prep[key].abs().max().item())
+
+
+def test_module_refuses_guidance_its_bundle_could_not_load(tiny_vae_bundle):
+    """model.sample_guidance / sample_guidance_max_t are checked by the reader of the exported
+    record (sampling.sampling_defaults), so a run never exports a bundle that cannot be sampled."""
+    assert _module(tiny_vae_bundle, sample_guidance=5.0, sample_guidance_max_t=0.8).sampling == {
+        "guidance": 5.0, "guidance_max_t": 0.8}
+    for bad, msg in (({"sample_guidance_max_t": 1.5}, "sampling.guidance_max_t 1.5: must be between 0 and 1"),
+                     ({"sample_guidance": float("nan")}, "sampling.guidance nan: must be a finite number")):
+        with pytest.raises(ValueError, match=msg):
+            _module(tiny_vae_bundle, **bad)
