@@ -27,6 +27,7 @@ step time and the loss difference to eager over the same steps from the same wei
 from __future__ import annotations
 
 import argparse
+import json
 import subprocess
 import sys
 import time
@@ -39,6 +40,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 PRESETS = {"tiny": dict(preset="tiny", width=48, num_heads=2, dec_blocks=2),  # conf/model/vae_tiny.yaml
+           # the VAE `make demo` trains (conf/experiment/vae_demo.yaml's model.net overrides)
+           "demo": dict(preset="tiny", width=48, num_heads=2, dec_blocks=2, traj_bands=2, mls_head=True,
+                        logvar_init=-6.0, chunk_role=True),
            "paper": dict(preset="paper")}
 GEMM_OPS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "aten::_scaled_dot_product",
             "aten::_flash_attention", "aten::_efficient_attention", "aten::linear_backward")
@@ -54,7 +58,7 @@ def part_of(name: str) -> str:
             "traj_embed": "embeddings"}.get(top, "heads" if top else "other")
 
 
-def build(preset: str, n: int, batch: int, frames: int, seed: int = 0):
+def build(preset: str, n: int, batch: int, frames: int, seed: int = 0, overrides: dict | None = None):
     from vae_bench import grid_mesh, make_batch
 
     from amm_lightning.models.dymesh_vae import DyMeshVAEFlex
@@ -62,7 +66,7 @@ def build(preset: str, n: int, batch: int, frames: int, seed: int = 0):
     torch.manual_seed(seed)
     v, f = grid_mesh(n)
     b = make_batch(v, f, batch, frames)
-    net = DyMeshVAEFlex(**PRESETS[preset])
+    net = DyMeshVAEFlex(**{**PRESETS[preset], **(overrides or {})})
     plan = net.plta_plan(b["vertex_mask"], b["edge_index"])
     return net, b, plan
 
@@ -264,7 +268,7 @@ def count_flops(net, forward) -> dict[str, tuple[float, float]]:
 
 
 def report(preset: str, args, peak: float) -> None:
-    net, b, plan = build(preset, args.n, args.batch, args.frames)
+    net, b, plan = build(preset, args.n, args.batch, args.frames, overrides=args.set)
     forward, optimise = make_step(net, b, plan)
     plain = plain_step_seconds(forward, optimise, args.steps)
     prof = profile_parts(net, forward, optimise)
@@ -297,7 +301,7 @@ def compile_check(preset: str, args) -> None:
     """Eager vs torch.compile (inductor): losses over the same steps, compile and step time."""
     results = {}
     for mode in ("eager", "compiled"):
-        net, b, plan = build(preset, args.n, args.batch, args.frames)
+        net, b, plan = build(preset, args.n, args.batch, args.frames, overrides=args.set)
         if mode == "compiled":
             net.compile()  # in place, as modules/base.py does for model.compile=true
         forward, optimise = make_step(net, b, plan)
@@ -322,6 +326,16 @@ def compile_check(preset: str, args) -> None:
         print("  compiled steps are not faster: no break-even")
 
 
+def _field(kv: str) -> tuple[str, object]:
+    key, sep, value = kv.partition("=")
+    if not sep:
+        raise SystemExit(f"--set {kv!r}: expected FIELD=VALUE")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value  # a bare string (plta_impl=sparse)
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--preset", nargs="+", default=["tiny", "paper"], choices=list(PRESETS))
@@ -331,7 +345,10 @@ def main(argv=None) -> None:
     p.add_argument("--steps", type=int, default=2, help="plain steps timed after a warm-up")
     p.add_argument("--compile", action="store_true", help="also measure torch.compile (inductor)")
     p.add_argument("--no-profile", action="store_true", help="only the --compile measurement")
+    p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
+                   help="DyMeshVAEConfig fields over the preset, e.g. plta_impl=sparse (values parsed as JSON)")
     args = p.parse_args(argv)
+    args.set = dict(_field(kv) for kv in args.set)
     from bench_utils import gemm_gflops
 
     up = lambda: subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()  # noqa: E731

@@ -59,22 +59,33 @@ def train_eval_ladder(name: str, overrides: list[str], args, env: dict) -> dict:
          *map(str, args.ladder_frames), "--json", str(out / "ladder.json"), "--out", str(out / "sheets"),
          "--threads", str(args.threads or 2)], out / "ladder.log", env)
     ev = json.loads((out / "eval.json").read_text())["metrics"]
-    lad = json.loads((out / "ladder.json").read_text())["summary"]
+    lad = json.loads((out / "ladder.json").read_text())
     return {"row": name, "overrides": overrides, "data_dir": str(data_dir), "steps": args.steps,
             "train_seconds": round(train_s, 1), "test_ave": ev["ave"], "test_static": ev["static_ave"],
-            "test_rho2": ev["rho_abn_2"], "ladder": lad}
+            "test_rho2": ev["rho_abn_2"], "ladder": lad["summary"], "half_turns_32f": half_turn_rho2(lad)}
+
+
+HALF_TURNS = ("rotate_x_half", "rotate_z_half", "spin_y")
+
+
+def half_turn_rho2(ladder: dict) -> float | None:
+    """rho_abn^2 against the rest pose of the 32-frame half turns, averaged over the meshes
+    (the hardest rungs: ground truth 0, issue 17's target 0.005); None without 32-frame rungs."""
+    vals = [r["rho2_rest_rec"] for r in ladder.get("rungs", []) if r["motion"] in HALF_TURNS and r["frames"] == 32]
+    return sum(vals) / len(vals) if vals else None
 
 
 def format_table(results: list[dict], motions=("translate_x", "hop", "spin_y", "rotate_x_small", "sway",
                                                "bend", "twist", "stretch")) -> str:
     head = ("| row | test AVE / static | ladder all | worst | rho2 rest (rec) | "
-            + " | ".join(motions) + " | train s |")
+            + " | ".join(motions) + " | half turns 32f rho2 | train s |")
     lines = [head, "|---" * (head.count("|") - 1) + "|"]
     for r in results:
         lad = r["ladder"]
         lines.append(f"| {r['row']} | {r['test_ave']:.4f} / {r['test_static']:.4f} = {r['test_ave'] / r['test_static']:.2f} | "
                      f"{lad['all']['ratio']:.2f} | {lad['all']['worst_ratio']:.2f} | {lad['all']['rho2_rest_rec']:.4f} | "
                      + " | ".join(f"{lad[m]['ratio']:.2f}" if m in lad else "-" for m in motions)
+                     + (f" | {r['half_turns_32f']:.4f}" if r.get("half_turns_32f") is not None else " | -")
                      + f" | {r['train_seconds']:.0f} |")
     return "\n".join(lines)
 
@@ -89,9 +100,10 @@ def report(out: Path, only: list[str] | None) -> int:
             print(f"vae_recipe_bench: {d}: not finished, left out", file=sys.stderr)
             continue
         ev = json.loads((d / "eval.json").read_text())["metrics"]
+        lad = json.loads((d / "ladder.json").read_text())
         results.append({"row": name, "test_ave": ev["ave"], "test_static": ev["static_ave"],
-                        "test_rho2": ev["rho_abn_2"], "train_seconds": 0.0,
-                        "ladder": json.loads((d / "ladder.json").read_text())["summary"]})
+                        "test_rho2": ev["rho_abn_2"], "train_seconds": 0.0, "ladder": lad["summary"],
+                        "half_turns_32f": half_turn_rho2(lad)})
     print(format_table(results))
     return 0 if results else 1
 
