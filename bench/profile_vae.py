@@ -4,6 +4,7 @@ counted FLOPs and the share of this machine's GEMM peak each part reaches.
     OMP_NUM_THREADS=1 python bench/profile_vae.py --preset tiny --n 4096 --batch 2 --frames 16
     OMP_NUM_THREADS=1 python bench/profile_vae.py --preset paper ...
     OMP_NUM_THREADS=1 python bench/profile_vae.py --preset tiny --compile   # + torch.compile
+    python bench/profile_vae.py --preset demo --n 2048 --batch 4 --frames 32 --set min_tokens=256
 
 The step is what training does (bench/official_compare.py's loss: mean L2 per vertex + 1e-6
 x KL mean; AdamW; the topology plan built before, as a loader worker hands it over), on the
