@@ -1,0 +1,12 @@
+# demo_mix with the 32-frame subset listed twice (drawn twice as often): its later chunks were a
+# quarter of all training chunks and the weak part of every 32-frame reconstruction. For the VAE
+# alone it learns better (ladder, 800 steps, seed 42: 32-frame rungs 0.29 -> 0.17 x static,
+# 16-frame ones 0.10 -> 0.11), but the demo's SGTT trained on its latents followed the words less
+# (benchmark 14 / 11 of 72 at seeds 0 / 1 against 23 / 21), so the demo keeps demo_mix
+# (docs/BENCHMARKS.md). Use: +experiment=vae_demo data=demo_mix32
+defaults:
+  - demo_mix
+  - _self_
+stages:
+  - {name: 16-32f, frames: 32, train: [DM_4096v_16f_train, DM_4096v_32f_train, DM_4096v_32f_train],
+     val: DM_4096v_16f_val, test: DM_4096v_16f_test}
