@@ -40,11 +40,9 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-PRESETS = {"tiny": dict(preset="tiny", width=48, num_heads=2, dec_blocks=2),  # conf/model/vae_tiny.yaml
-           # the VAE `make demo` trains (conf/experiment/vae_demo.yaml's model.net overrides)
-           "demo": dict(preset="tiny", width=48, num_heads=2, dec_blocks=2, traj_bands=2, mls_head=True,
-                        logvar_init=-6.0, chunk_role=True),
-           "paper": dict(preset="paper")}
+# preset -> the Hydra experiment whose model.net is profiled (conf/ is the one source of the fields);
+# "paper" is the network at its defaults
+PRESETS = {"tiny": "vae_tiny", "demo": "vae_demo", "paper": None}
 GEMM_OPS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "aten::_scaled_dot_product",
             "aten::_flash_attention", "aten::_efficient_attention", "aten::linear_backward")
 PART_ORDER = ("PLTA", "Sync attention", "FPS", "decoder cross-attention", "embeddings", "heads", "other",
@@ -59,6 +57,20 @@ def part_of(name: str) -> str:
             "traj_embed": "embeddings"}.get(top, "heads" if top else "other")
 
 
+def net_fields(preset: str) -> dict:
+    """DyMeshVAEFlex keyword arguments of a preset: the experiment's composed model.net."""
+    if PRESETS[preset] is None:
+        return {"preset": "paper"}
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    with initialize_config_dir(config_dir=str(Path(__file__).resolve().parents[1] / "conf"), version_base="1.3"):
+        cfg = compose("train", overrides=[f"experiment={PRESETS[preset]}"])
+    fields = OmegaConf.to_container(cfg.model.net, resolve=True)
+    fields.pop("_target_", None)
+    return fields
+
+
 def build(preset: str, n: int, batch: int, frames: int, seed: int = 0, overrides: dict | None = None):
     from vae_bench import grid_mesh, make_batch
 
@@ -67,7 +79,7 @@ def build(preset: str, n: int, batch: int, frames: int, seed: int = 0, overrides
     torch.manual_seed(seed)
     v, f = grid_mesh(n)
     b = make_batch(v, f, batch, frames)
-    net = DyMeshVAEFlex(**{**PRESETS[preset], **(overrides or {})})
+    net = DyMeshVAEFlex(**{**net_fields(preset), **(overrides or {})})
     plan = net.plta_plan(b["vertex_mask"], b["edge_index"])
     return net, b, plan
 

@@ -58,11 +58,16 @@ def train_eval_ladder(name: str, overrides: list[str], args, env: dict) -> dict:
     run([sys.executable, str(REPO / "bench" / "vae_ladder.py"), "--bundle", str(bundle), "--frames",
          *map(str, args.ladder_frames), "--json", str(out / "ladder.json"), "--out", str(out / "sheets"),
          "--threads", str(args.threads or 2)], out / "ladder.log", env)
+    return {**row_scores(name, out), "overrides": overrides, "data_dir": str(data_dir), "steps": args.steps,
+            "train_seconds": round(train_s, 1)}
+
+
+def row_scores(name: str, out: Path) -> dict:
+    """A finished row's figures from its eval.json and ladder.json."""
     ev = json.loads((out / "eval.json").read_text())["metrics"]
     lad = json.loads((out / "ladder.json").read_text())
-    return {"row": name, "overrides": overrides, "data_dir": str(data_dir), "steps": args.steps,
-            "train_seconds": round(train_s, 1), "test_ave": ev["ave"], "test_static": ev["static_ave"],
-            "test_rho2": ev["rho_abn_2"], "ladder": lad["summary"], "half_turns_32f": half_turn_rho2(lad)}
+    return {"row": name, "test_ave": ev["ave"], "test_static": ev["static_ave"], "test_rho2": ev["rho_abn_2"],
+            "train_seconds": 0.0, "ladder": lad["summary"], "half_turns_32f": half_turn_rho2(lad)}
 
 
 HALF_TURNS = ("rotate_x_half", "rotate_z_half", "spin_y")
@@ -99,11 +104,7 @@ def report(out: Path, only: list[str] | None) -> int:
         if not ((d / "eval.json").is_file() and (d / "ladder.json").is_file()):
             print(f"vae_recipe_bench: {d}: not finished, left out", file=sys.stderr)
             continue
-        ev = json.loads((d / "eval.json").read_text())["metrics"]
-        lad = json.loads((d / "ladder.json").read_text())
-        results.append({"row": name, "test_ave": ev["ave"], "test_static": ev["static_ave"],
-                        "test_rho2": ev["rho_abn_2"], "train_seconds": 0.0, "ladder": lad["summary"],
-                        "half_turns_32f": half_turn_rho2(lad)})
+        results.append(row_scores(name, d))
     print(format_table(results))
     return 0 if results else 1
 
