@@ -198,6 +198,9 @@ def _hparams_with_metrics(trainer: pl.Trainer, hparams: dict, metrics: dict) -> 
     for lg in trainer.loggers:
         if final and isinstance(lg, TensorBoardLogger):
             lg.log_hyperparams(hparams, metrics=final, step=trainer.global_step)
+            # fit's end already closed the writer; this record went to a new one that only
+            # flushes on a timer: close it now, or the HParams record can miss the file
+            lg.finalize("success")
 
 
 def _kill_other_ranks(trainer: pl.Trainer | None) -> None:
