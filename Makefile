@@ -15,6 +15,8 @@ DEMO_CLIPS ?= 120
 # frame of each real animated file (never on static/, whose meshes the ladder keeps unseen)
 DEMO_MESHES ?= $(wildcard $(REAL_DATA)/*.glb $(REAL_DATA)/*.gltf $(REAL_DATA)/*/*.gltf)
 DEMO_MESH_CLIPS ?= 12
+# procedural rest poses scaled per axis by up to e^+-this before their motion (0: the plain shapes)
+DEMO_STRETCH ?= 0
 
 .PHONY: venv test demo demo-data clean-demo
 
@@ -33,7 +35,7 @@ test: venv
 # real sample files (when present) + procedural clips, 16/32-frame windows, <= 4096 vertices
 $(DEMO_DATA)/.done: | venv
 	$(call say,1/7,"prepare the bundled data -> $(DEMO_DATA)")
-	$(BIN)/python -m data_prep $(wildcard $(REAL_DATA)) --synthetic $(DEMO_CLIPS) --synthetic-seed 0 \
+	$(BIN)/python -m data_prep $(wildcard $(REAL_DATA)) --synthetic $(DEMO_CLIPS) --synthetic-seed 0 --synthetic-stretch $(DEMO_STRETCH) \
 	  $(if $(DEMO_MESHES),--synthetic-meshes $(DEMO_MESHES) --synthetic-mesh-clips $(DEMO_MESH_CLIPS)) \
 	  --windows 16 32 --subsets 4096 -j 2 --out $(DEMO_DATA)
 	touch $@

@@ -83,6 +83,10 @@ def _add_synthetic_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--synthetic-orientation", choices=ORIENTATIONS, default=PrepConfig.synthetic_orientation,
                    help="random rotation of procedural clips: about +y only (up stays up, as in "
                         "captioned data) or any 3-D rotation")
+    p.add_argument("--synthetic-stretch", type=float, default=PrepConfig.synthetic_stretch, metavar="S",
+                   help="scale each procedural clip's rest pose per axis by a random factor in "
+                        "[e^-S, e^S] before its motion (more shapes than the seven families and "
+                        "the --synthetic-meshes; 0: not)")
     p.add_argument("--synthetic-seed", type=int, default=0, metavar="S",
                    help="seed of the procedural clips (clip i of seed S is always the same)")
 
@@ -188,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         options = dict(
-            fps=args.fps, synthetic_orientation=args.synthetic_orientation,
+            fps=args.fps, synthetic_orientation=args.synthetic_orientation, synthetic_stretch=args.synthetic_stretch,
             min_frames=args.min_frames, max_frames=args.max_frames,
             windows=_flat(args.windows), strides=args.stride, tail_window=args.tail_window,
             reverse=args.reverse, displacement_mode=args.displacement_mode,

@@ -30,6 +30,8 @@ class PrepConfig:
     fps: float = 30.0  # glTF sampling rate
     # procedural clips' random rotation: "upright" (about +y only) or "any" (data_prep.synthetic.clip_rotation)
     synthetic_orientation: str = "upright"
+    # procedural clips' rest pose scaled per axis by up to exp(+-this) (data_prep.synthetic.stretch_rest); 0: not
+    synthetic_stretch: float = 0.0
     min_frames: int = 16  # clips shorter than the smallest window give nothing
     max_frames: int = 200  # longer clips are cut to their first max_frames frames
     windows: tuple[int, ...] = WINDOW_FRAMES
@@ -68,6 +70,9 @@ class PrepConfig:
     def __post_init__(self):
         if self.synthetic_orientation not in ORIENTATIONS:
             raise ValueError(f"synthetic_orientation must be one of {ORIENTATIONS}, got {self.synthetic_orientation!r}")
+        if not 0.0 <= float(self.synthetic_stretch) <= 2.0:
+            raise ValueError(f"synthetic_stretch must be in [0, 2] (a factor of up to e^2 per axis), "
+                             f"got {self.synthetic_stretch!r}")
         if self.displacement_mode not in DISPLACEMENT_MODES:
             raise ValueError(f"displacement_mode must be one of {DISPLACEMENT_MODES}, "
                              f"got {self.displacement_mode!r}")

@@ -123,7 +123,7 @@ def load_source(spec: SourceSpec, cfg: PrepConfig) -> list[AnimatedMesh]:
     if spec.synthetic is not None:
         seed, index, *mesh = spec.synthetic  # (seed, index) or (seed, index, rest-mesh file)
         return [make_clip(seed, index, fps=cfg.fps, mesh=mesh[0] if mesh else None,
-                          orientation=cfg.synthetic_orientation)]
+                          orientation=cfg.synthetic_orientation, stretch=cfg.synthetic_stretch)]
     return read_any(spec.path, fps=cfg.fps, max_frames=cfg.max_frames)
 
 

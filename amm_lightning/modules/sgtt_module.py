@@ -64,6 +64,15 @@ def _trim_text(tokens: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, 
     return tokens[:, :keep], mask[:, :keep]
 
 
+def noisy_text(text: torch.Tensor, mask: torch.Tensor, scale: float,
+               generator: torch.Generator | None = None) -> torch.Tensor:
+    """text (B, L, D) + scale * RMS(token) * N(0, 1) on the real tokens (mask (B, L)); padding
+    stays as it is (its keys are masked anyway)."""
+    rms = text.float().pow(2).mean(-1, keepdim=True).sqrt()  # (B, L, 1)
+    noise = _randn(text.shape, generator, text.device).to(text.dtype)
+    return text + (scale * rms * noise * mask[..., None]).to(text.dtype)
+
+
 class SGTTLitModule(BaseLitModule):
     """Trains an SGTT (models/sgtt.py) on the latents of a frozen DyMeshVAE-Flex bundle.
 
@@ -72,6 +81,10 @@ class SGTTLitModule(BaseLitModule):
             latent_stats.json). Its hash is recorded in hparams and checkpoints.
         text_encoder: name or {name, **kwargs} for models.text_encoder.build_text_encoder.
         cfg_dropout: probability of the null text condition in training (paper 0.1).
+        text_noise: in training only, Gaussian noise of this many times each token state's RMS
+            added to the caption's text states (not the null condition's): conditioning
+            augmentation (StackGAN's idea), so a prompt near but not at a training caption
+            lands where the SGTT was trained. 0: off (the paper).
         timestep_schedule: "logit_tan" (paper) | "uniform" | "logit_normal".
         latent_sample: "posterior" (Z = mu + sigma eps) or "mean" (Z = mu) in training.
         val_timesteps / val_seed: the fixed validation timesteps and noise seed.
@@ -94,6 +107,7 @@ class SGTTLitModule(BaseLitModule):
         vae_bundle: str = "exports/vae_tiny",
         text_encoder: Any = "minilm",
         cfg_dropout: float = 0.1,
+        text_noise: float = 0.0,
         timestep_schedule: str = "logit_tan",
         latent_sample: str = "posterior",
         val_timesteps: Sequence[float] = DEFAULT_VAL_TIMESTEPS,
@@ -119,6 +133,9 @@ class SGTTLitModule(BaseLitModule):
         if not 0.0 <= cfg_dropout < 1.0:
             raise ValueError(f"model.cfg_dropout must be in [0, 1), got {cfg_dropout}")
         self.cfg_dropout_p = float(cfg_dropout)
+        if not 0.0 <= float(text_noise) <= 10.0:
+            raise ValueError(f"model.text_noise must be in [0, 10] (x the token states' RMS), got {text_noise}")
+        self.text_noise = float(text_noise)
         self.timestep_schedule = str(timestep_schedule)
         self.latent_sample = latent_sample
         self.val_timesteps = tuple(float(t) for t in val_timesteps)
@@ -282,7 +299,7 @@ class SGTTLitModule(BaseLitModule):
                     t: torch.Tensor | None = None, dropout: float | None = None,
                     sample: bool | None = None, reduction: str = "mean") -> dict[str, torch.Tensor]:
         """The rectified-flow loss of one batch. Random draws, in this order, from
-        ``generator`` (None: the global RNG): posterior noise, t, eps, CFG dropout."""
+        ``generator`` (None: the global RNG): posterior noise, t, eps, text noise (training, ``text_noise`` > 0), CFG dropout."""
         lat = self.latents_of(batch, generator, sample)
         z = lat["z"]
         B = z.shape[0]
@@ -293,6 +310,8 @@ class SGTTLitModule(BaseLitModule):
         z_t = interpolate(z, eps, t)
         target = velocity_target(z, eps)
         text, text_mask = self.text_of(batch)
+        if self.training and self.text_noise > 0:
+            text = noisy_text(text, text_mask, self.text_noise, generator)
         null, null_mask = self.null_text(1)
         p = self.cfg_dropout_p if dropout is None else float(dropout)
         text, text_mask, dropped = cfg_dropout(text, text_mask, null, null_mask, p, generator)

@@ -286,6 +286,8 @@ def _clip_draws(rng: np.random.Generator) -> dict:
         "object": int(rng.integers(1 << 30)),
         "rotation": rng.normal(size=4).tolist(),
         "scale": float(np.exp(rng.uniform(-1.0, 1.0))),
+        # drawn last, so the draws above stay what they were before it existed
+        "stretch": rng.uniform(-1.0, 1.0, size=3).tolist(),
     }
 
 
@@ -349,11 +351,30 @@ def clip_rotation(draws: list[float], orientation: str = "upright") -> np.ndarra
                      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
 
 
+# shapes whose motions pivot at fixed heights of the rest pose (joints): stretched across only
+_JOINTED = ("limb", "figure")
+
+
+def stretch_rest(v: np.ndarray, draws: list[float], stretch: float, shape: str) -> np.ndarray:
+    """The rest pose scaled per axis by exp(stretch * draw) (draws in [-1, 1]), about its
+    bounding-box centre: a tall sphere, a flat box, a thin alien are new shapes for the same
+    motion, so a model meets more than the seven families' proportions. Applied before the
+    motion, so a rigid motion stays rigid. Jointed shapes keep their height (their joints sit
+    at fixed heights)."""
+    if stretch <= 0:
+        return v
+    f = np.exp(float(stretch) * np.asarray(draws, np.float64))
+    if shape in _JOINTED:
+        f[1] = 1.0
+    c = (v.min(0) + v.max(0)) / 2
+    return (v - c) * f + c
+
+
 def make_clip(seed: int, index: int, fps: float = 30.0, mesh: str | None = None,
-              orientation: str = "upright") -> AnimatedMesh:
+              orientation: str = "upright", stretch: float = 0.0) -> AnimatedMesh:
     """Procedural clip ``index``: one of SHAPES, or with ``mesh`` (a file path) the rest
-    pose of that file, moved by one of MOTIONS, then turned (``clip_rotation``), scaled and
-    shifted at random."""
+    pose of that file, stretched per axis (``stretch_rest``; 0: not), moved by one of
+    MOTIONS, then turned (``clip_rotation``), scaled and shifted at random."""
     if mesh is not None:
         s = mesh_clip_spec(seed, index, mesh)
         v, f = read_rest_mesh(str(mesh))
@@ -366,6 +387,7 @@ def make_clip(seed: int, index: int, fps: float = 30.0, mesh: str | None = None,
         name = source_name(seed, index)
         names = OBJECT_NAMES[s["shape"]]
         obj = names[s["object"] % len(names)]
+    v = stretch_rest(v, s["stretch"], stretch, s["shape"])
     t = np.arange(s["frames"]) / fps
     frames = animate(s["motion"], v, labels, t, s["amp"], s["freq"], s["shape"])
     # a random similarity transform, so normalisation has something to undo

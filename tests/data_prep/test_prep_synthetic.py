@@ -86,3 +86,54 @@ def test_upright_clips_keep_up_and_any_turns_it():
         d = clip.vertices.mean(1) - clip.vertices[0].mean(0)  # (T, 3)
         peak = d[np.abs(d).max(1).argmax()]
         assert abs(peak[1]) > 0.99 * np.abs(peak).max(), (i, peak)
+
+
+def _pairwise(x):
+    return np.linalg.norm(x[:, None] - x[None], axis=-1)
+
+
+def test_stretch_makes_new_proportions_and_keeps_rigid_motions_rigid():
+    """--synthetic-stretch S: the rest pose scaled per axis by exp(S u), u in [-1, 1], before
+    the motion: the same draws otherwise, a spin still rigid, a jointed shape keeps its height."""
+    from data_prep.synthetic import clip_spec, stretch_rest
+
+    spin = next(i for i in range(200) if clip_spec(0, i)["motion"] == "spin"
+                and clip_spec(0, i)["shape"] not in ("limb", "figure"))
+    plain, wide = make_clip(0, spin), make_clip(0, spin, stretch=0.5)
+    assert plain.caption == wide.caption and plain.num_frames == wide.num_frames
+    assert plain.vertices.shape == wide.vertices.shape
+    # rigid: every pairwise distance of every frame equals frame 0's
+    v = wide.vertices.astype(np.float64)
+    d0 = _pairwise(v[0])
+    for t in (5, len(v) - 1):
+        np.testing.assert_allclose(_pairwise(v[t]), d0, atol=1e-4 * d0.max())
+    # not the same shape up to a similarity: the ratio of the two rest poses' distances varies
+    ratio = _pairwise(v[0])[np.triu_indices(len(v[0]), 1)] / np.maximum(
+        _pairwise(plain.vertices[0].astype(np.float64))[np.triu_indices(len(v[0]), 1)], 1e-9)
+    assert ratio.max() / ratio.min() > 1.05
+    assert np.exp(-0.5) - 1e-6 <= ratio.min() and ratio.max() <= np.exp(0.5) + 1e-6
+    # the factors themselves, about the bounding-box centre; a jointed shape's height is kept
+    rest = np.array([[0.0, 0.0, 0.0], [2.0, 1.0, 4.0]])
+    out = stretch_rest(rest, [1.0, -1.0, 0.0], 0.5, "box")
+    np.testing.assert_allclose(out.max(0) - out.min(0), [2 * np.exp(0.5), np.exp(-0.5), 4.0])
+    np.testing.assert_allclose((out.max(0) + out.min(0)) / 2, [1.0, 0.5, 2.0])
+    fig = stretch_rest(rest, [1.0, -1.0, 0.0], 0.5, "figure")
+    assert fig[:, 1].tolist() == rest[:, 1].tolist()
+    np.testing.assert_array_equal(stretch_rest(rest, [1.0, -1.0, 0.0], 0.0, "box"), rest)
+
+
+def test_stretch_is_an_option_of_the_run(tmp_path):
+    import json
+
+    import pytest
+
+    from data_prep.cli import main
+
+    with pytest.raises(ValueError, match="synthetic_stretch"):
+        PrepConfig(synthetic_stretch=-0.1)
+    # part of the resume cache key: a stretched run does not reuse plain clips
+    assert PrepConfig(synthetic_stretch=0.4).processing_json() != PrepConfig().processing_json()
+    out = tmp_path / "shards"
+    assert main(["--synthetic", "3", "--synthetic-stretch", "0.4", "--windows", "16", "--out", str(out), "-q"]) == 0
+    manifest = json.loads(next(out.glob("DM_*_16f_train/manifest.json")).read_text())
+    assert manifest["prep_config"]["synthetic_stretch"] == 0.4  # the shards record it

@@ -149,3 +149,31 @@ def test_module_refuses_guidance_its_bundle_could_not_load(tiny_vae_bundle):
                      ({"sample_guidance": float("nan")}, "sampling.guidance nan: must be a finite number")):
         with pytest.raises(ValueError, match=msg):
             _module(tiny_vae_bundle, **bad)
+
+
+def test_text_noise_is_training_only_and_leaves_padding(gen_data_root, tiny_vae_bundle, latent_root):
+    """model.text_noise: the caption's real token states get noise of the given multiple of
+    their RMS in training; validation (eval mode) and the padding see none; 0 is the paper."""
+    from amm_lightning.modules.sgtt_module import noisy_text
+
+    g = torch.Generator().manual_seed(0)
+    text = torch.randn(2, 5, 384, generator=g) * 3.0
+    mask = torch.tensor([[True] * 5, [True, True, True, False, False]])
+    out = noisy_text(text, mask, 0.5, torch.Generator().manual_seed(1))
+    torch.testing.assert_close(out[1, 3:], text[1, 3:])  # padding untouched
+    rel = ((out - text)[mask].norm(dim=-1) / text[mask].norm(dim=-1))
+    assert 0.45 < float(rel.mean()) < 0.55, rel  # 0.5 x the token's RMS, per channel
+
+    cached = _latent_samples(latent_root / "latents" / "demo" / "DM_4096v_16f_val")
+    batch = collate_latents(list(cached.values())[:4])
+    plain, noisy = _module(tiny_vae_bundle), _module(tiny_vae_bundle, text_noise=1.0)
+
+    def loss(m, train):
+        m.train(train)
+        with torch.no_grad():
+            return m.flow_losses(batch, generator=torch.Generator().manual_seed(3), dropout=0.0)["loss"]
+
+    torch.testing.assert_close(loss(noisy, False), loss(plain, False))  # validation: no noise
+    assert abs(float(loss(noisy, True)) - float(loss(plain, True))) > 1e-5  # training: noise
+    with pytest.raises(ValueError, match="text_noise"):
+        _module(tiny_vae_bundle, text_noise=-1.0)
