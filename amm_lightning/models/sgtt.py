@@ -104,7 +104,11 @@ def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, key_mask: torch.Te
     """SDPA with a key-padding mask. q, k, v (S, H, L, d); key_mask (S, L) bool, True = real.
 
     A sequence with no real key at all attends to all keys (its outputs are padding and get
-    zeroed by the caller): never an all-False softmax row, so never NaN."""
+    zeroed by the caller): never an all-False softmax row, so never NaN. One key (a one-chunk
+    latent's temporal attention): the softmax is exactly 1, so the output is v; q and k keep
+    their (zero) gradients, as through the softmax, so no parameter goes unused under DDP."""
+    if k.shape[-2] == 1:  # SDPA's CPU kernel pays per sequence: 2.7 -> 0.2 ms at 2 x 1,020 tokens
+        return (v + 0.0 * (q * k).sum(-1, keepdim=True)).expand(*q.shape[:-1], v.shape[-1])
     if key_mask is None:
         return F.scaled_dot_product_attention(q, k, v)
     key_mask = key_mask | ~key_mask.any(dim=-1, keepdim=True)  # (S, L)

@@ -1,10 +1,9 @@
-# demo_mix with the 32-frame subset listed twice (drawn twice as often): its later chunks were a
-# quarter of all training chunks and the weak part of every 32-frame reconstruction. For the VAE
-# alone it learns better (ladder, 800 steps, seed 42: 32-frame rungs 0.29 -> 0.17 x static,
-# 16-frame ones 0.10 -> 0.11; seed 7 the same). The demo's SGTT on its latents scored 14 / 11 of 72
-# against 23 / 21, within the SGTT's own seed spread (12 / 72 on the default latents at seed 1); the
-# demo keeps demo_mix until its wall time with this mix is measured (docs/BENCHMARKS.md).
-# Use: +experiment=vae_demo data=demo_mix32
+# demo_mix with the 32-frame subset listed twice (drawn twice as often), the demo VAE's data
+# (+experiment=vae_demo): the later chunks were a quarter of all training chunks and the weak
+# part of every 32-frame reconstruction. Ladder, 800 steps: 32-frame rungs 0.29 -> 0.17 x static
+# (seed 42), 0.27 -> 0.16 (seed 7), 16-frame ones 0.10 -> 0.11. The demo's SGTT on its latents:
+# 14, 13, 11 of 72 over three SGTT seeds against 23, 12, 11 on demo_mix's (its seed spread);
+# docs/BENCHMARKS.md. The plain mix: +experiment=vae_demo data=demo_mix
 defaults:
   - demo_mix
   - _self_

@@ -2,7 +2,10 @@
 # The VAE that `make demo` trains (issue 17, bench/vae_recipe_bench.py): vae_tiny plus what
 # learned best on meshes it never saw within the demo's CPU budget. Each line is one override
 # away from the paper's recipe (vae_tiny keeps it):
-#   data=demo_mix ............ 16- and 32-frame windows in one stage (later chunks are trained too)
+#   data=demo_mix32 .......... 16- and 32-frame windows in one stage (later chunks are trained too),
+#                              the 32-frame ones drawn twice as often (conf/data/demo_mix32.yaml:
+#                              32-frame ladder rungs 0.29 -> 0.17 x static over two seeds;
+#                              data=demo_mix for the plain mix)
 #   data.motion_augment ...... a random rigid motion on half the clips (data/augment.py)
 #   model.net.traj_bands ..... 2 Fourier bands for the chunk trajectories (paper: 10; the high
 #                              bands are hash-like for small motions: a tiny model on little data
@@ -19,7 +22,7 @@
 #                              chunk start (frames 16, 32, ...); 32-frame ladder 0.20 -> 0.18
 defaults:
   - vae_tiny
-  - override /data: demo_mix
+  - override /data: demo_mix32
   - _self_
 
 task_name: vae_demo

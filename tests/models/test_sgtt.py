@@ -195,3 +195,37 @@ def test_presets_and_bad_inputs():
         net(zs, ts, ss[:, :5], xs)
     with pytest.raises(ValueError, match="text"):
         net(zs, ts, ss, xs[..., :10])
+
+
+@pytest.mark.parametrize("keys", [1, 2, 5, 8, 9, 40])
+def test_attend_matches_sdpa_for_every_key_count(keys):
+    """attend() takes a shortcut for one key (the softmax is 1: v itself, q and k zero gradients):
+    the same values and gradients as SDPA with the same padding rule, masked or not, including a
+    sequence with no real key (it attends to all)."""
+    import torch.nn.functional as F
+
+    from amm_lightning.models.sgtt import attend
+
+    g = torch.Generator().manual_seed(keys)
+    q, k, v = (torch.randn(6, 4, keys, 16, generator=g, dtype=torch.float64).requires_grad_() for _ in range(3))
+    mask = torch.rand(6, keys, generator=g) > 0.4
+    mask[0] = False
+    for m in (mask, None, torch.ones(6, keys, dtype=torch.bool)):
+        ref_mask = None if m is None else (m | ~m.any(-1, keepdim=True))[:, None, None, :]
+        ref = F.scaled_dot_product_attention(q, k, v, attn_mask=ref_mask)
+        out = attend(q, k, v, m)
+        torch.testing.assert_close(out, ref)
+        w = torch.randn(out.shape, generator=g, dtype=torch.float64)
+        for a, b in zip(torch.autograd.grad((out * w).sum(), (q, k, v)),
+                        torch.autograd.grad((ref * w).sum(), (q, k, v))):
+            torch.testing.assert_close(a, b)
+
+
+def test_one_chunk_latents_give_every_parameter_a_gradient():
+    # a 16-frame latent is one chunk: the temporal attention's shortcut must still give its q / k
+    # norms a (zero) gradient, as the softmax did, or DDP (find_unused_parameters=False) stops
+    net = _net().train()
+    zs, ts, ss, xs = _sample(1, 6, 4, seed=3)
+    net(zs, ts, ss, xs).square().mean().backward()
+    for name, p in net.named_parameters():
+        assert p.grad is not None and torch.isfinite(p.grad).all(), name
