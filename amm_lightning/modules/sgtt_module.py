@@ -299,7 +299,8 @@ class SGTTLitModule(BaseLitModule):
                     t: torch.Tensor | None = None, dropout: float | None = None,
                     sample: bool | None = None, reduction: str = "mean") -> dict[str, torch.Tensor]:
         """The rectified-flow loss of one batch. Random draws, in this order, from
-        ``generator`` (None: the global RNG): posterior noise, t, eps, text noise (training, ``text_noise`` > 0), CFG dropout."""
+        ``generator`` (None: the global RNG): posterior noise, t, eps, text noise (training with
+        ``text_noise`` > 0 only), CFG dropout."""
         lat = self.latents_of(batch, generator, sample)
         z = lat["z"]
         B = z.shape[0]

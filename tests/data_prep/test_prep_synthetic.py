@@ -1,4 +1,7 @@
+import json
+
 import numpy as np
+import pytest
 
 from data_prep.process import PrepConfig, clean_clip, iter_windows
 from data_prep.synthetic import MOTIONS, SHAPES, animate, make_clip, make_shape
@@ -102,14 +105,14 @@ def test_stretch_makes_new_proportions_and_keeps_rigid_motions_rigid():
     plain, wide = make_clip(0, spin), make_clip(0, spin, stretch=0.5)
     assert plain.caption == wide.caption and plain.num_frames == wide.num_frames
     assert plain.vertices.shape == wide.vertices.shape
-    # rigid: every pairwise distance of every frame equals frame 0's
-    v = wide.vertices.astype(np.float64)
+    # rigid: every pairwise distance of every frame equals frame 0's (200 vertices bound the N^2)
+    v = wide.vertices[:, :200].astype(np.float64)
     d0 = _pairwise(v[0])
     for t in (5, len(v) - 1):
         np.testing.assert_allclose(_pairwise(v[t]), d0, atol=1e-4 * d0.max())
     # not the same shape up to a similarity: the ratio of the two rest poses' distances varies
     ratio = _pairwise(v[0])[np.triu_indices(len(v[0]), 1)] / np.maximum(
-        _pairwise(plain.vertices[0].astype(np.float64))[np.triu_indices(len(v[0]), 1)], 1e-9)
+        _pairwise(plain.vertices[0, :200].astype(np.float64))[np.triu_indices(len(v[0]), 1)], 1e-9)
     assert ratio.max() / ratio.min() > 1.05
     assert np.exp(-0.5) - 1e-6 <= ratio.min() and ratio.max() <= np.exp(0.5) + 1e-6
     # the factors themselves, about the bounding-box centre; a jointed shape's height is kept
@@ -123,10 +126,6 @@ def test_stretch_makes_new_proportions_and_keeps_rigid_motions_rigid():
 
 
 def test_stretch_is_an_option_of_the_run(tmp_path):
-    import json
-
-    import pytest
-
     from data_prep.cli import main
 
     with pytest.raises(ValueError, match="synthetic_stretch"):
