@@ -47,6 +47,7 @@ Every switch is a field of ``DyMeshVAEConfig`` (sizes from PRESETS, checks, the 
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, replace
 
 import torch
@@ -129,6 +130,7 @@ class DyMeshVAEConfig:
     latent_dim: int = 32
     v0_bands: int = 8
     traj_bands: int = 10
+    traj_freq: float = 1.0
     chunking: str = "chunk"
     chunk_size: int = CHUNK_SIZE
     chunk_stride: int = CHUNK_STRIDE
@@ -194,6 +196,10 @@ class DyMeshVAEConfig:
         if isinstance(self.mls_neighbours, bool) or not isinstance(self.mls_neighbours, int) or self.mls_neighbours < 1:
             raise ValueError(f"mls_neighbours must be an integer >= 1 (tokens per vertex in the MLS fit), "
                              f"got {self.mls_neighbours!r}")
+        if not (isinstance(self.traj_freq, (int, float)) and not isinstance(self.traj_freq, bool)
+                and math.isfinite(self.traj_freq) and self.traj_freq > 0):
+            raise ValueError(f"traj_freq must be a finite number > 0 (the trajectory bands' base frequency), "
+                             f"got {self.traj_freq!r}")
         if self.zero_init not in ("head", "residual", "none"):
             raise ValueError(f"zero_init must be 'head', 'residual' or 'none', got {self.zero_init!r}")
 
@@ -249,7 +255,7 @@ class DyMeshVAEFlex(nn.Module):
 
     def _build_encoder(self, cfg: DyMeshVAEConfig, C: int) -> None:
         self.vertex_embed = VertexEmbed(C, cfg.v0_bands, cfg.normal_mode)  # (B, N, 3) -> (B, N, C)
-        self.traj_embed = PointEmbed(self.L_C * 3, cfg.traj_bands, C)  # (B, K, N, L_C*3) -> (B, K, N, C)
+        self.traj_embed = PointEmbed(self.L_C * 3, cfg.traj_bands, C, cfg.traj_freq)  # (B, K, N, L_C*3) -> (B, K, N, C)
         n_plta = cfg.plta_layers if cfg.neighbourhood != "none" else 0
         self.plta = nn.ModuleList([
             PLTABlock(C, cfg.mlp_ratio, num_heads=cfg.plta_heads, l_hop=self.l_hop, gamma=cfg.gamma,

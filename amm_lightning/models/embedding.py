@@ -10,12 +10,13 @@ import torch.nn.functional as F
 
 
 class FourierEmbed(nn.Module):
-    """x (..., D) -> (..., D * (1 + 2 * num_bands)): [x, sin(2^k pi x), cos(2^k pi x)], k < num_bands."""
+    """x (..., D) -> (..., D * (1 + 2 * num_bands)): [x, sin(f 2^k pi x), cos(f 2^k pi x)],
+    k < num_bands, f = ``base`` (1: the paper's bands)."""
 
-    def __init__(self, in_dim: int, num_bands: int):
+    def __init__(self, in_dim: int, num_bands: int, base: float = 1.0):
         super().__init__()
         self.in_dim, self.num_bands = in_dim, num_bands
-        self.register_buffer("freqs", (2.0 ** torch.arange(num_bands)) * math.pi, persistent=False)
+        self.register_buffer("freqs", float(base) * (2.0 ** torch.arange(num_bands)) * math.pi, persistent=False)
         self.out_dim = in_dim * (1 + 2 * num_bands)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -46,9 +47,9 @@ class _FourierLinear(torch.autograd.Function):
 class PointEmbed(nn.Module):
     """Fourier features followed by a linear layer to ``width``."""
 
-    def __init__(self, in_dim: int, num_bands: int, width: int):
+    def __init__(self, in_dim: int, num_bands: int, width: int, base: float = 1.0):
         super().__init__()
-        self.fourier = FourierEmbed(in_dim, num_bands)
+        self.fourier = FourierEmbed(in_dim, num_bands, base)
         self.proj = nn.Linear(self.fourier.out_dim, width)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

@@ -6,6 +6,11 @@ Reconstruction (``rec_loss``):
            paper's "standard MSE reconstruction loss".
     "l2"   mean L2 distance ||pred - gt|| per valid (frame, vertex) pair: the conference
            code (and the AVE metric itself). About 1 / AVE times the pressure of "mse".
+Edge term (``edge_loss``, off unless the LitModule's ``edge_weight`` > 0; not in the paper):
+    mean over the valid (frame, edge) pairs of ||(p_i - p_j) - (g_i - g_j)||, the error of
+    each 1-ring edge vector, in the units of "l2". The vertex loss is minimised by the same
+    reconstruction, but a crumpled surface whose vertices are each a little off costs it
+    little; the edge term sees the local shape (what rho_abn counts) directly.
 KL (``kl_reduction``), KL(q || N(0, I)) over the valid (chunk, token) positions:
     "sum"  summed over the latent channels, averaged over positions (the usual per-vector KL).
     "mean" averaged over the channels too: the conference code; 1 / latent_dim of "sum".
@@ -13,7 +18,7 @@ The conference convention ("l2" + "mean") puts ~1e3-1e4 times less weight on the
 relative to the reconstruction than the paper's literal reading, and learns better on
 held-out data (issue 9: the KL no longer collapses; bench/vae_learning_bench.py).
 
-Shapes: pred / target (B, T, N, 3); vertex_mask (B, N) bool; frame_mask (B, T) bool or
+Shapes: pred / target (B, T, N, 3); edge_index (2, E) over the flattened slots b * N + i; vertex_mask (B, N) bool; frame_mask (B, T) bool or
 None; mu / logvar (B, K, n, C); token_mask (B, n) bool; chunk_mask (B, K) bool or None.
 """
 
@@ -55,6 +60,26 @@ def reconstruction_loss(pred: torch.Tensor, target: torch.Tensor, vertex_mask: t
         return torch.where(valid > 0, sq, 0.0).sum() / (3.0 * valid.sum()).clamp(min=1.0)
     dist = torch.where(valid > 0, sq.clamp(min=L2_EPS).sqrt(), 0.0)  # (B, T, N)
     return dist.sum() / valid.sum().clamp(min=1.0)
+
+
+def edge_loss(pred: torch.Tensor, target: torch.Tensor, edge_index: torch.Tensor, vertex_mask: torch.Tensor,
+              frame_mask: torch.Tensor | None) -> torch.Tensor:
+    """Scalar float32: mean of ||(pred_i - pred_j) - (target_i - target_j)|| over the valid
+    (frame, edge) pairs (both ends real vertices of one sample, the frame valid); 0 without
+    any. Edges are collate's (2, E) slot pairs, which never cross samples."""
+    B, T, N, _ = pred.shape
+    src, dst = edge_index[0].long(), edge_index[1].long()  # (E,)
+    if src.numel() == 0:
+        return pred.float().sum() * 0.0
+    p = pred.float().transpose(0, 1).reshape(T, B * N, 3)  # (T, B*N, 3)
+    g = target.float().transpose(0, 1).reshape(T, B * N, 3)
+    d = (p[:, src] - p[:, dst]) - (g[:, src] - g[:, dst])  # (T, E, 3)
+    vm = vertex_mask.bool().reshape(-1)
+    valid = (vm[src] & vm[dst])[None].expand(T, -1)  # (T, E)
+    if frame_mask is not None:
+        valid = valid & frame_mask.bool().t()[:, src // N]  # the frame mask of the edge's sample
+    dist = torch.where(valid, d.square().sum(-1).clamp(min=L2_EPS).sqrt(), 0.0)  # (T, E)
+    return dist.sum() / valid.sum().clamp(min=1).to(dist.dtype)
 
 
 def gaussian_kl(mu: torch.Tensor, logvar: torch.Tensor, token_mask: torch.Tensor,

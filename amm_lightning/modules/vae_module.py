@@ -16,7 +16,8 @@ from torch import nn
 from amm_lightning.models.vae_batch import run_vae
 from amm_lightning.modules.base import EMA_CHECKPOINT_KEY, HPARAMS_IGNORE, BaseLitModule
 from amm_lightning.modules.latent_stats import RunningStats, all_gather_merge
-from amm_lightning.modules.losses import KL_REDUCTIONS, REC_LOSSES, check_choice, gaussian_kl, reconstruction_loss
+from amm_lightning.modules.losses import (KL_REDUCTIONS, REC_LOSSES, check_choice, edge_loss, gaussian_kl,
+                                          reconstruction_loss)
 from amm_lightning.modules.metrics import metric_names, reconstruction_metrics, rho_name
 from amm_lightning.modules.previews import (DEFAULT_PREVIEW_FRAMES, DEFAULT_PREVIEW_SIZE, log_validation_preview,
                                             preview_due, preview_loggers)
@@ -40,6 +41,8 @@ class VAELitModule(BaseLitModule):
             conference code) or "sum" (summed over channels, averaged over positions).
             Defaults: the conference convention, which learns better on held-out data
             (bench/vae_learning_bench.py).
+        edge_weight: weight of the 1-ring edge-vector error (modules/losses.edge_loss) added
+            to the loss; 0 (default, the paper's loss) skips it.
         rho_taus: thresholds of rho_abn.
         val_frame_counts: frame counts that get their own metric keys (val/ave_16f ...).
             The key set is fixed up front so that every DDP rank reduces the same keys.
@@ -58,6 +61,7 @@ class VAELitModule(BaseLitModule):
         kl_weight: float = 1e-6,
         rec_loss: str = "l2",
         kl_reduction: str = "mean",
+        edge_weight: float = 0.0,
         ema_decay: float | None = 0.999,
         ema_start_step: int = 0,
         ema_eval: bool = True,
@@ -75,6 +79,9 @@ class VAELitModule(BaseLitModule):
         self.kl_weight = float(kl_weight)
         self.rec_loss = check_choice("rec_loss", rec_loss, REC_LOSSES)
         self.kl_reduction = check_choice("kl_reduction", kl_reduction, KL_REDUCTIONS)
+        self.edge_weight = float(edge_weight)
+        if not self.edge_weight >= 0.0:
+            raise ValueError(f"edge_weight must be a number >= 0, got {edge_weight!r}")
         self.rho_taus = tuple(float(t) for t in rho_taus)
         self.val_frame_counts = tuple(int(f) for f in val_frame_counts)
         self.preview_every_n_val = int(preview_every_n_val or 0)
@@ -89,12 +96,17 @@ class VAELitModule(BaseLitModule):
 
     def losses(self, batch: dict, out) -> dict[str, torch.Tensor]:
         """{"rec", "kl", "loss"} scalars under the configured conventions (rec_loss,
-        kl_reduction); the KL is per sample over its valid (chunk, token) positions, then
-        averaged over the batch."""
+        kl_reduction), plus "edge" when edge_weight > 0; the KL is per sample over its valid
+        (chunk, token) positions, then averaged over the batch."""
         rec = reconstruction_loss(out.vertices_rec, batch["vertices"], batch["vertex_mask"], batch["frame_mask"],
                                   self.rec_loss)
         kl = gaussian_kl(out.mu, out.logvar, out.token_mask, out.chunk_mask, self.kl_reduction).mean()
-        return {"rec": rec, "kl": kl, "loss": rec + self.kl_weight * kl}
+        res = {"rec": rec, "kl": kl, "loss": rec + self.kl_weight * kl}
+        if self.edge_weight > 0:
+            res["edge"] = edge_loss(out.vertices_rec, batch["vertices"], batch["edge_index"], batch["vertex_mask"],
+                                    batch["frame_mask"])
+            res["loss"] = res["loss"] + self.edge_weight * res["edge"]
+        return res
 
     # ----------------------------------------------------------------- training
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
@@ -106,6 +118,8 @@ class VAELitModule(BaseLitModule):
             self.log("train/loss", loss, prog_bar=True, batch_size=bs)
             self.log("train/rec", losses["rec"], batch_size=bs)
             self.log("train/kl", losses["kl"], batch_size=bs)
+            if "edge" in losses:
+                self.log("train/edge", losses["edge"], batch_size=bs)
         self.log_nonfinite_steps()
         if "skipped" in batch:  # samples the loader dropped as unreadable since the last batch
             self.log("data/skipped", batch["skipped"].float(), reduce_fx="sum", on_step=False, on_epoch=True,

@@ -14,6 +14,7 @@ net:
   latent_dim: 32
   v0_bands: 8
   traj_bands: 10
+  traj_freq: 1.0           # base frequency of the trajectory bands: sin/cos(traj_freq 2^k pi x) (paper: 1)
   chunking: chunk          # (a) Flex: 24-frame chunks, stride 16
   tdgw: true               # (d)
   normal_mode: enc2        # (c)
@@ -54,6 +55,7 @@ scheduler:
 
 kl_weight: 1.0e-6
 rec_loss: l2               # l2: mean ||pred - gt|| per vertex-frame (conference code) | mse (paper text)
+edge_weight: 0.0           # paper: 0; > 0 adds the 1-ring edge-vector error (modules/losses.edge_loss)
 kl_reduction: mean         # mean: over channels and positions (conference code) | sum: over channels
 ema_decay: 0.999           # null or 0 turns EMA off
 ema_start_step: 1000       # the EMA follows the weights until the warmup is over

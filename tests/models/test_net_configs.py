@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 
 import pytest
 import torch
@@ -52,6 +53,8 @@ def test_vae_config_fills_the_preset_and_keeps_the_summary():
     (dict(chunking="sliding"), "chunking must be"),
     (dict(min_tokens=-1), "min_tokens"),
     (dict(zero_init="xavier"), "zero_init must be"),
+    (dict(traj_freq=0.0), "traj_freq must be a finite number > 0"),
+    (dict(traj_freq=float("nan")), "traj_freq must be a finite number > 0"),
 ])
 def test_vae_config_checks_without_building(kw, msg):
     with pytest.raises(ValueError, match=msg):
@@ -104,3 +107,17 @@ def test_bundle_field_kinds_follow_the_annotations():
         B.check_network_kwargs("DyMeshVAEFlex", {"chunking": 3}, "t")
     with pytest.raises(B.BundleError, match="'depth' must be int"):
         B.check_network_kwargs("SGTT", {"depth": 2.5}, "t")
+
+
+def test_traj_freq_scales_the_trajectory_bands():
+    from amm_lightning.models.embedding import FourierEmbed
+
+    x = torch.tensor([[1.0, -0.5]])
+    f = FourierEmbed(2, 2, base=0.25)(x)  # [x, sin(pi/4 x), sin(pi/2 x), cos(pi/4 x), cos(pi/2 x)] per channel
+    want = torch.tensor([[1.0, -0.5,
+                          math.sin(math.pi / 4), math.sin(math.pi / 2), math.sin(-math.pi / 8), math.sin(-math.pi / 4),
+                          math.cos(math.pi / 4), math.cos(math.pi / 2), math.cos(-math.pi / 8), math.cos(-math.pi / 4)]])
+    torch.testing.assert_close(f, want)
+    torch.testing.assert_close(FourierEmbed(2, 2)(x), FourierEmbed(2, 2, base=1.0)(x))  # the paper's bands
+    net = DyMeshVAEFlex(preset="tiny", traj_bands=2, traj_freq=0.25)
+    torch.testing.assert_close(net.traj_embed.fourier.freqs, torch.tensor([0.25, 0.5]) * math.pi)

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from amm_lightning.models.dymesh_vae import DyMeshVAEFlex
-from amm_lightning.modules.losses import gaussian_kl, reconstruction_loss
+from amm_lightning.modules.losses import edge_loss, gaussian_kl, reconstruction_loss
 from amm_lightning.modules.vae_module import VAELitModule
 from module_test_utils import padded_batch
 
@@ -123,3 +123,61 @@ def test_module_losses_follow_the_switches(rec_loss, kl_reduction):
     torch.testing.assert_close(losses["rec"], rec)
     torch.testing.assert_close(losses["kl"], kl)
     torch.testing.assert_close(losses["loss"], rec + 0.5 * kl)
+
+
+def _edge_case():
+    """B=2, N=3 slots, T=2 (sample 1's frame 1 padded). Sample 0: a path 0-1-2, sample 1:
+    vertices 0-1 real (slot 2 padding) with the edge 0-1, and an edge to the padding slot
+    that must not count. Both directions of every edge, as collate writes them."""
+    target = torch.randn(2, 2, 3, 3)
+    pred = target.clone()
+    pred[:, :, :, 0] += 7.0  # a shared translation: every edge vector exact
+    pred[0, 0, 1] += torch.tensor([0.0, 3.0, 4.0])  # sample 0, frame 0: vertex 1 off by 5
+    pred[1, 0, 0] += torch.tensor([0.0, 0.0, 2.0])  # sample 1, frame 0: vertex 0 off by 2
+    pred[1, 1] += 100.0  # padded frame of sample 1 (the translation keeps edges exact, noise not)
+    pred[1, 1, 0] += 50.0
+    pred[1, :, 2] = -1e3  # padding slot
+    pairs = [(0, 1), (1, 2), (3, 4), (4, 5)]  # (4, 5): sample 1's edge to its padding slot
+    e = torch.tensor([[a for a, b in pairs] + [b for a, b in pairs], [b for a, b in pairs] + [a for a, b in pairs]])
+    vm = torch.tensor([[True, True, True], [True, True, False]])
+    fm = torch.tensor([[True, True], [True, False]])
+    return pred, target, e, vm, fm
+
+
+def test_edge_loss_is_the_mean_edge_vector_error_over_valid_frames_and_edges():
+    pred, target, e, vm, fm = _edge_case()
+    # valid (frame, directed edge) pairs: sample 0: 4 directed edges x 2 frames = 8; sample 1:
+    # 2 directed edges (0-1) x 1 frame = 2. Errors: sample 0 frame 0, the 4 edges touching
+    # vertex 1 are off by 5; sample 1 frame 0, the 2 directed edges 0-1 by 2.
+    want = (4 * 5 + 2 * 2) / 10
+    assert edge_loss(pred, target, e, vm, fm).item() == pytest.approx(want, rel=1e-5)
+
+
+def test_edge_loss_ignores_translations_and_padding_and_has_finite_gradients():
+    pred, target, e, vm, fm = _edge_case()
+    shifted = target + torch.tensor([1.0, -2.0, 0.5])
+    assert edge_loss(shifted, target, e, vm, fm).item() == pytest.approx(0.0, abs=1e-5)
+    p = pred.clone().requires_grad_(True)
+    edge_loss(p, target, e, vm, fm).backward()
+    assert torch.isfinite(p.grad).all()
+    assert p.grad[1, 1].abs().max() == 0 and p.grad[1, :, 2].abs().max() == 0  # padded frame / slot
+    assert edge_loss(pred, target, e[:, :0], vm, fm).item() == 0.0  # no edges: 0, not NaN
+
+
+def test_module_adds_the_edge_term_only_when_weighted():
+    torch.manual_seed(0)
+    net = DyMeshVAEFlex(preset="tiny", width=32, num_heads=2, dec_blocks=2)
+    opt = functools.partial(torch.optim.AdamW, lr=1e-3)
+    b = padded_batch()
+    plain = VAELitModule(net, opt, kl_weight=0.5)
+    weighted = VAELitModule(net, opt, kl_weight=0.5, edge_weight=2.0)
+    with torch.no_grad():
+        out = plain(b, sample_posterior=False)
+        lp, lw = plain.losses(b, out), weighted.losses(b, out)
+    assert "edge" not in lp
+    edge = edge_loss(out.vertices_rec, b["vertices"], b["edge_index"], b["vertex_mask"], b["frame_mask"])
+    assert edge.item() > 0
+    torch.testing.assert_close(lw["edge"], edge)
+    torch.testing.assert_close(lw["loss"], lp["loss"] + 2.0 * edge)
+    with pytest.raises(ValueError, match="edge_weight"):
+        VAELitModule(net, opt, edge_weight=float("nan"))
