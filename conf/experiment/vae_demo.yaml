@@ -20,6 +20,13 @@
 #   model.net.chunk_role ..... the decoder knows the first chunk from later ones and frame 0 is the
 #                              rest pose: without it a long clip returned to the rest pose at every
 #                              chunk start (frames 16, 32, ...); 32-frame ladder 0.20 -> 0.18
+#   model.edge_weight + ...... 16 x the 1-ring edge-vector error added to the loss (modules/losses.py;
+#   model.net.traj_freq        paper: no such term) and the trajectory bands at a quarter of the paper's
+#                              frequency (sin/cos(pi/4 x), sin/cos(pi/2 x): monotonic over the offsets'
+#                              range [-1, 1], where sin(pi x) folds back past |x| = 0.5 and a half turn's
+#                              later frames alias). Together, 800 steps, seed 42: test 0.15 -> 0.10 x static,
+#                              ladder 0.14 -> 0.10, worst rung 0.36 -> 0.27, half turns' rho_abn^2
+#                              0.023 -> 0.0025; each alone does a part (edge 16: 0.0115, freq 0.25: 0.0175)
 defaults:
   - vae_tiny
   - override /data: demo_mix32
@@ -31,7 +38,9 @@ trainer:
 data:
   motion_augment: 0.5
 model:
+  edge_weight: 16.0
   net:
+    traj_freq: 0.25
     traj_bands: 2
     mls_head: true
     logvar_init: -6.0
