@@ -18,8 +18,9 @@ The conference convention ("l2" + "mean") puts ~1e3-1e4 times less weight on the
 relative to the reconstruction than the paper's literal reading, and learns better on
 held-out data (issue 9: the KL no longer collapses; bench/vae_learning_bench.py).
 
-Shapes: pred / target (B, T, N, 3); edge_index (2, E) over the flattened slots b * N + i; vertex_mask (B, N) bool; frame_mask (B, T) bool or
-None; mu / logvar (B, K, n, C); token_mask (B, n) bool; chunk_mask (B, K) bool or None.
+Shapes: pred / target (B, T, N, 3); edge_index (2, E) over the flattened slots b * N + i;
+vertex_mask (B, N) bool; frame_mask (B, T) bool or None; mu / logvar (B, K, n, C); token_mask
+(B, n) bool; chunk_mask (B, K) bool or None.
 """
 
 from __future__ import annotations

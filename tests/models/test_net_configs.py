@@ -114,9 +114,8 @@ def test_traj_freq_scales_the_trajectory_bands():
 
     x = torch.tensor([[1.0, -0.5]])
     f = FourierEmbed(2, 2, base=0.25)(x)  # [x, sin(pi/4 x), sin(pi/2 x), cos(pi/4 x), cos(pi/2 x)] per channel
-    want = torch.tensor([[1.0, -0.5,
-                          math.sin(math.pi / 4), math.sin(math.pi / 2), math.sin(-math.pi / 8), math.sin(-math.pi / 4),
-                          math.cos(math.pi / 4), math.cos(math.pi / 2), math.cos(-math.pi / 8), math.cos(-math.pi / 4)]])
+    angles = [math.pi / 4, math.pi / 2, -math.pi / 8, -math.pi / 4]  # channel-major: x0 at f, 2f; x1 at f, 2f
+    want = torch.tensor([[1.0, -0.5, *map(math.sin, angles), *map(math.cos, angles)]])
     torch.testing.assert_close(f, want)
     torch.testing.assert_close(FourierEmbed(2, 2)(x), FourierEmbed(2, 2, base=1.0)(x))  # the paper's bands
     net = DyMeshVAEFlex(preset="tiny", traj_bands=2, traj_freq=0.25)
