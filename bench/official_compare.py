@@ -4,6 +4,7 @@
     pip install -e ".[compare]"                         # einops: the official model imports it
     python bench/official_compare.py --official-repo /path/to/AnimateAnyMesh
     python bench/official_compare.py --official-repo ... --cases grid4096x2   # one case
+    python bench/official_compare.py --official-repo ... --ours plta_mlp=false  # ours in the paper's form
 
 Both models train on the same mesh and motion, fp32 (``--dtype bf16``: both under CPU
 bf16 autocast), AdamW (lr 2e-4), 16 frames, one
@@ -65,7 +66,22 @@ def _fps_stub() -> types.ModuleType:
     return pkg
 
 
-def worker(model: str, case: str, steps: int, threads: int, official_repo: str | None, dtype: str) -> dict:
+def ours_fields(items: list[str]) -> dict:
+    """--ours FIELD=VALUE ... -> DyMeshVAEConfig keywords (values as JSON: false, 256; else a string)."""
+    out = {}
+    for kv in items:
+        key, sep, value = kv.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"official_compare: --ours {kv!r}: expected FIELD=VALUE")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
+def worker(model: str, case: str, steps: int, threads: int, official_repo: str | None, dtype: str,
+           ours: dict | None = None) -> dict:
     import numpy as np
     import torch
 
@@ -87,14 +103,14 @@ def worker(model: str, case: str, steps: int, threads: int, official_repo: str |
         from amm_lightning.models.dymesh_vae import DyMeshVAEFlex
         from amm_lightning.modules.losses import gaussian_kl
 
-        net = DyMeshVAEFlex("paper")
+        net = DyMeshVAEFlex("paper", **(ours or {}))
         plan = net.plta_plan(vm, batch["edge_index"])  # what a loader worker hands over
 
         def step_loss():
             out = net(verts, vm, batch["edge_index"], normals=batch["normals"], plan=plan)
             kl = gaussian_kl(out.mu, out.logvar, out.token_mask, out.chunk_mask)
             return l2_loss(out.vertices_rec) + 1e-6 * kl.mean()
-        desc = f"PLTA {plan.mode}"
+        desc = f"PLTA {plan.mode}" + "".join(f", {k}={v}" for k, v in (ours or {}).items())
     else:
         if official_repo is None:
             raise SystemExit("official_compare: --official-repo is required for the official model")
@@ -152,15 +168,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--dtype", default="fp32", choices=["fp32", "bf16"],
                    help="bf16: both models under torch.autocast(cpu, bfloat16) (weights and AdamW stay fp32)")
+    p.add_argument("--ours", nargs="*", default=[], metavar="FIELD=VALUE",
+                   help="DyMeshVAEConfig fields for our model on top of the paper preset (e.g. plta_mlp=false)")
     p.add_argument("--worker", nargs=2, metavar=("MODEL", "CASE"), help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     if a.worker:
-        print("RESULT " + json.dumps(worker(a.worker[0], a.worker[1], a.steps, a.threads, a.official_repo, a.dtype)))
+        print("RESULT " + json.dumps(worker(a.worker[0], a.worker[1], a.steps, a.threads, a.official_repo, a.dtype,
+                                            ours_fields(a.ours))))
         return 0
     if not a.official_repo or not (Path(a.official_repo) / "networks" / "dymeshvae.py").is_file():
         print(f"official_compare: error: --official-repo {a.official_repo!r} has no networks/dymeshvae.py "
               f"(clone JarrentWu1031/AnimateAnyMesh)", file=sys.stderr)
         return 2
+    ours_fields(a.ours)  # a malformed --ours fails here, before any model runs
     unknown = [c for c in a.cases if c not in CASES]
     if unknown:
         p.error(f"unknown cases {unknown}; choose from {list(CASES)}")
@@ -169,7 +189,8 @@ def main(argv: list[str] | None = None) -> int:
     for case in a.cases:
         for model in ("ours", "official"):
             cmd = [sys.executable, __file__, "--worker", model, case, "--steps", str(a.steps),
-                   "--threads", str(a.threads), "--dtype", a.dtype, "--official-repo", str(Path(a.official_repo).resolve())]
+                   "--threads", str(a.threads), "--dtype", a.dtype, "--official-repo", str(Path(a.official_repo).resolve()),
+                   *(["--ours", *a.ours] if a.ours else [])]
             proc = subprocess.run(cmd, capture_output=True, text=True)
             lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
             if proc.returncode or not lines:
