@@ -40,9 +40,8 @@ what learned best, the additions on):
                           without it the decoder returns every chunk to the rest pose there
                           (frames 16, 32, 48 of a long clip)
     logvar_init ......... bias of the posterior's log-variance at init (0: unit noise)
-    traj_freq ........... 1 (paper): the trajectory bands are sin/cos(traj_freq 2^k pi x). A chunk's
-                          offsets span [-1, 1] and sin(pi x) folds back past |x| = 0.5, so large
-                          motions (a half turn's later frames) alias; 0.25 keeps the bands monotonic
+    traj_freq ........... 1 (paper): trajectory bands sin/cos(traj_freq 2^k pi x); offsets span [-1, 1],
+                          where sin(pi x) folds back past |x| = 0.5 (large motions alias): 0.25 does not
 
 Every switch is a field of ``DyMeshVAEConfig`` (sizes from PRESETS, checks, the bundle's JSON);
 ``DyMeshVAEFlex(config)`` or, as Hydra and bundles call it, ``DyMeshVAEFlex(preset=..., **fields)``.
@@ -258,8 +257,7 @@ class DyMeshVAEFlex(nn.Module):
 
     def _build_encoder(self, cfg: DyMeshVAEConfig, C: int) -> None:
         self.vertex_embed = VertexEmbed(C, cfg.v0_bands, cfg.normal_mode)  # (B, N, 3) -> (B, N, C)
-        # (B, K, N, L_C*3) -> (B, K, N, C)
-        self.traj_embed = PointEmbed(self.L_C * 3, cfg.traj_bands, C, cfg.traj_freq)
+        self.traj_embed = PointEmbed(self.L_C * 3, cfg.traj_bands, C, cfg.traj_freq)  # (B,K,N,L_C*3) -> (B,K,N,C)
         n_plta = cfg.plta_layers if cfg.neighbourhood != "none" else 0
         self.plta = nn.ModuleList([
             PLTABlock(C, cfg.mlp_ratio, num_heads=cfg.plta_heads, l_hop=self.l_hop, gamma=cfg.gamma,
