@@ -2,10 +2,26 @@
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
 import torch
+
+
+def parse_fields(items: list[str], flag: str) -> dict:
+    """["FIELD=VALUE", ...] -> {FIELD: VALUE}: a JSON value (false, 256, 0.5), else the bare
+    string (plta_impl=sparse). A malformed item exits with a one-line error naming ``flag``."""
+    out = {}
+    for kv in items:
+        key, sep, value = kv.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"{flag} {kv!r}: expected FIELD=VALUE")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
 
 
 def peak_rss_mb() -> float:

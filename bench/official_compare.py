@@ -38,6 +38,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
+from bench_utils import parse_fields  # noqa: E402  (bench/ is on sys.path)
 
 CASES = {  # name -> (mesh, N for the grid, batch)
     "grid4096x2": ("grid", 4096, 2),
@@ -64,20 +65,6 @@ def _fps_stub() -> types.ModuleType:
     pkg = types.ModuleType("pytorch3d")
     pkg.ops = ops
     return pkg
-
-
-def ours_fields(items: list[str]) -> dict:
-    """--ours FIELD=VALUE ... -> DyMeshVAEConfig keywords (values as JSON: false, 256; else a string)."""
-    out = {}
-    for kv in items:
-        key, sep, value = kv.partition("=")
-        if not sep or not key:
-            raise SystemExit(f"official_compare: --ours {kv!r}: expected FIELD=VALUE")
-        try:
-            out[key] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key] = value
-    return out
 
 
 def worker(model: str, case: str, steps: int, threads: int, official_repo: str | None, dtype: str,
@@ -174,13 +161,13 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     if a.worker:
         print("RESULT " + json.dumps(worker(a.worker[0], a.worker[1], a.steps, a.threads, a.official_repo, a.dtype,
-                                            ours_fields(a.ours))))
+                                            parse_fields(a.ours, "official_compare: --ours"))))
         return 0
     if not a.official_repo or not (Path(a.official_repo) / "networks" / "dymeshvae.py").is_file():
         print(f"official_compare: error: --official-repo {a.official_repo!r} has no networks/dymeshvae.py "
               f"(clone JarrentWu1031/AnimateAnyMesh)", file=sys.stderr)
         return 2
-    ours_fields(a.ours)  # a malformed --ours fails here, before any model runs
+    parse_fields(a.ours, "official_compare: --ours")  # a malformed --ours fails here, before any model runs
     unknown = [c for c in a.cases if c not in CASES]
     if unknown:
         p.error(f"unknown cases {unknown}; choose from {list(CASES)}")

@@ -28,7 +28,6 @@ step time and the loss difference to eager over the same steps from the same wei
 from __future__ import annotations
 
 import argparse
-import json
 import subprocess
 import sys
 import time
@@ -339,16 +338,6 @@ def compile_check(preset: str, args) -> None:
         print("  compiled steps are not faster: no break-even")
 
 
-def _field(kv: str) -> tuple[str, object]:
-    key, sep, value = kv.partition("=")
-    if not sep:
-        raise SystemExit(f"--set {kv!r}: expected FIELD=VALUE")
-    try:
-        return key, json.loads(value)
-    except json.JSONDecodeError:
-        return key, value  # a bare string (plta_impl=sparse)
-
-
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--preset", nargs="+", default=["tiny", "paper"], choices=list(PRESETS))
@@ -361,8 +350,9 @@ def main(argv=None) -> None:
     p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
                    help="DyMeshVAEConfig fields over the preset, e.g. plta_impl=sparse (values parsed as JSON)")
     args = p.parse_args(argv)
-    args.set = dict(_field(kv) for kv in args.set)
-    from bench_utils import gemm_gflops
+    from bench_utils import gemm_gflops, parse_fields
+
+    args.set = parse_fields(args.set, "--set")
 
     up = lambda: subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()  # noqa: E731
     print(f"load: {up()}; torch threads {torch.get_num_threads()}")
