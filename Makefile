@@ -73,9 +73,9 @@ $(VAE_BUNDLE)/eval_DM_4096v_16f_test.json: $(VAE_BUNDLE)/.done
 	  --json $@.tmp --write-glb $(VAE_BUNDLE)/glb --num-glb 2 --preview && mv $@.tmp $@
 
 $(LATENTS)/.done: $(VAE_BUNDLE)/.done
-	$(call say,4/7,"encode the 16- and 32-frame demo shards once with the frozen VAE -> $(LATENTS)")
+	$(call say,4/7,"encode the clip-start windows of the 16- and 32-frame demo shards once with the frozen VAE -> $(LATENTS)")
 	$(BIN)/python -m amm_lightning.encode_latents --bundle $(VAE_BUNDLE) --data-dir $(DEMO_DATA) \
-	  --shards $(foreach f,16 32,$(foreach s,train val test,DM_4096v_$(f)f_$(s))) --text-encoder minilm --out $(LATENTS)
+	  --shards $(foreach f,16 32,$(foreach s,train val test,DM_4096v_$(f)f_$(s))) --text-encoder minilm --clip-start-only --out $(LATENTS)
 	touch $@
 
 $(SGTT_BUNDLE)/.done: $(LATENTS)/.done

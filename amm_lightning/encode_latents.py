@@ -165,11 +165,13 @@ def encode_shards(bundle: str | Path, shards: Sequence[str], out_dir: str | Path
                   batch_size: int = 8, device: str = "cpu", text_encoder: str | None = None,
                   max_vertices: int | None = None, num_workers: int = 0, shard_samples: int = 1000,
                   progress: bool = False, normalise: str = "rest", lock_timeout: float | None = None,
-                  force: bool = False, log=None) -> list[dict]:
+                  force: bool = False, log=None, clip_start_only: bool = False) -> list[dict]:
     """Stream ``shards`` (any spec resolve_shards takes) through the frozen VAE once.
     ``normalise``: "rest" (default) re-scales each clip by its rest pose first, as animate()
     normalises a mesh at sampling (pipeline.rest_normalise; the stored rest pose, center and
     scale are the re-scaled ones), "prep" keeps data_prep's coordinates.
+    ``clip_start_only``: encode only the windows that begin at frame 0 of their clip (what a
+    generator trained with data.clip_start_only reads; every latent records its window start).
     The run holds out_dir's lock (data_prep.lock: one writer at a time, data_prep included;
     OutputBusy after ``lock_timeout`` seconds), removes what killed runs left, keeps a
     published folder that is already up to date (unless ``force``) and writes each other
@@ -208,6 +210,8 @@ def encode_shards(bundle: str | Path, shards: Sequence[str], out_dir: str | Path
             settings = {"vae_bundle_hash": vae.hash, "text_encoder": encoder_id, "source_shards": group_urls,
                         "source_stat": _source_stat(group_urls), "normalise": normalise,
                         "max_vertices": max_vertices, "shard_samples": int(shard_samples)}
+            if clip_start_only:  # only when set, so folders encoded before the option stay up to date
+                settings["clip_start_only"] = True
             current = _current_folder(out_root / name, settings)
             if current is not None and not force:
                 log(f"{out_root / name}: up to date (same VAE bundle, sources and options), kept")
@@ -219,7 +223,7 @@ def encode_shards(bundle: str | Path, shards: Sequence[str], out_dir: str | Path
             writer = LatentFolderWriter(out_root, name, shard_samples)
             try:
                 skipped = _encode_folder(vae, encoder, group_urls, writer, batch_size, device, max_vertices,
-                                         num_workers, normalise, progress)
+                                         num_workers, normalise, progress, clip_start_only)
                 manifests.append(writer.close({**info, "skipped": skipped}))
                 writer.publish()
             except BaseException:
@@ -230,7 +234,7 @@ def encode_shards(bundle: str | Path, shards: Sequence[str], out_dir: str | Path
 
 def _encode_folder(vae: FrozenVAE, encoder, urls: list[str], writer: LatentFolderWriter, batch_size: int,
                    device: str, max_vertices: int | None, num_workers: int, normalise: str,
-                   progress: bool) -> int:
+                   progress: bool, clip_start_only: bool = False) -> int:
     """Encode the mesh shards ``urls`` into ``writer``; -> the number of samples skipped."""
     from torch.utils.data import DataLoader
 
@@ -239,7 +243,7 @@ def _encode_folder(vae: FrozenVAE, encoder, urls: list[str], writer: LatentFolde
 
     stream = MeshStream(StreamSpec(urls=urls, frames=1 << 20, vertex_buckets=DEFAULT_VERTEX_BUCKETS,
                                    batch_size=batch_size, train=False, max_vertices=max_vertices,
-                                   compute_normals=True, normalise=normalise))
+                                   compute_normals=True, normalise=normalise, clip_start_only=clip_start_only))
     skipped, t0 = 0, time.time()
     for batch in DataLoader(stream, batch_size=None, num_workers=num_workers):
         skipped += int(batch.get("skipped", 0))
@@ -254,6 +258,7 @@ def _encode_folder(vae: FrozenVAE, encoder, urls: list[str], writer: LatentFolde
             meta = {
                 "key": key, "caption": batch["captions"][b], "num_chunks": c, "num_tokens": k,
                 "num_frames": int(batch["frame_mask"][b].sum()), "num_vertices": nv,
+                "start": int(batch["starts"][b]),
                 "center": [float(x) for x in batch["center"][b]], "scale": float(batch["scale"][b]),
             }
             raw = encode_latent_sample(
@@ -294,6 +299,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--shard-samples", type=int, default=1000, help="samples per output shard")
     p.add_argument("--normalise", default="rest", choices=list(NORMALISE_MODES),
                    help="rest: scale each clip by its rest pose, as sampling does; prep: as data_prep wrote it")
+    p.add_argument("--clip-start-only", action="store_true",
+                   help="only windows that begin at frame 0 of their clip (for data.clip_start_only)")
     p.add_argument("--lock-timeout", type=float, default=None, metavar="SECONDS",
                    help="when another run (encode_latents, data_prep) uses --out, wait at most this long, "
                         "then exit 3 (0: do not wait; None: wait until it is done)")
@@ -312,7 +319,8 @@ def main(argv: list[str] | None = None) -> int:
         manifests = encode_shards(args.bundle, args.shards, args.out, args.data_dir, args.batch_size, args.device,
                                   args.text_encoder, args.max_vertices, args.num_workers, args.shard_samples,
                                   progress=not args.quiet and sys.stderr.isatty(), normalise=args.normalise,
-                                  lock_timeout=args.lock_timeout, force=args.force, log=_log)
+                                  lock_timeout=args.lock_timeout, force=args.force, log=_log,
+                                  clip_start_only=args.clip_start_only)
     except OutputBusy as e:
         print(f"encode_latents: error: {e}", file=sys.stderr)
         return 3

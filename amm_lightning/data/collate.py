@@ -31,6 +31,7 @@ class LoaderSample:
     center: np.ndarray  # (3,) float32
     scale: float
     num_chunks: int
+    start: int = 0  # first frame of the window in its source clip (data_prep's meta start + crop)
 
     @property
     def num_vertices(self) -> int:
@@ -86,6 +87,7 @@ def collate_samples(samples: list[LoaderSample], skipped: int = 0) -> dict:
         "scale": torch.tensor([s.scale for s in samples], dtype=torch.float32),
         "captions": [s.caption for s in samples],
         "keys": [s.key for s in samples],
+        "starts": torch.tensor([s.start for s in samples], dtype=torch.int64),
         "skipped": torch.tensor(int(skipped), dtype=torch.int64),
     }
     if all(s.normals is not None for s in samples):

@@ -101,6 +101,10 @@ class MeshDataModule(pl.LightningDataModule):
             the extent of all its frames) or "rest" (each cropped clip re-scaled by its first
             frame, as a sampler normalises the static mesh it is given; the generator's
             default: otherwise the rest pose's size tells SGTT how far the clip moves).
+        clip_start_only: keep only windows that begin at frame 0 of their source clip
+            (cropped at frame 0): motions that start from the rest pose, as a sampler
+            animates a static mesh. Generator data: a window from mid-clip starts at any
+            phase of its motion, and a tiny flow averages those modes into a torn blur.
         motion_augment: probability that a training clip gets a random rigid motion (turn
             about a random axis, drift, hops) composed on (data.augment; 0 = off, the paper).
         seed: base seed; training streams are seeded by (seed, stage, the global step and
@@ -133,6 +137,7 @@ class MeshDataModule(pl.LightningDataModule):
         plan_topology: str | dict | None = None,
         normalise: str = "prep",
         motion_augment: float = 0.0,
+        clip_start_only: bool = False,
         seed: int = 0,
         rank: int | None = None,
         world_size: int | None = None,
@@ -144,6 +149,7 @@ class MeshDataModule(pl.LightningDataModule):
         if not 0.0 <= float(motion_augment) <= 1.0:
             raise ValueError(f"data.motion_augment is a probability in [0, 1], got {motion_augment!r}")
         self.motion_augment = float(motion_augment)
+        self.clip_start_only = bool(clip_start_only)
         self.data_dir = None if data_dir is None else str(data_dir)
         self.stages: list[Stage] = parse_stages(_plain(stages), batch_size, max_tokens,
                                                   steps_per_stage)
@@ -285,7 +291,7 @@ class MeshDataModule(pl.LightningDataModule):
             rank=r, world_size=w, min_frames=self.min_frames, max_vertices=self.max_vertices,
             compute_normals=self.compute_normals, topology_cache=self.topology_cache,
             expected_samples=self._expected(st.train), topology_plan=self.topology_plan_options(),
-            normalise=self.normalise, motion_augment=self.motion_augment,
+            normalise=self.normalise, motion_augment=self.motion_augment, clip_start_only=self.clip_start_only,
         ))
 
     def eval_stream(self, split: str, stage_index: int | None = None, rank: int | None = None,
@@ -308,6 +314,7 @@ class MeshDataModule(pl.LightningDataModule):
             compute_normals=self.compute_normals, topology_cache=self.topology_cache,
             stage_name=st.name, expected_samples=self._expected(spec),
             topology_plan=self.topology_plan_options(), normalise=self.normalise,
+            clip_start_only=self.clip_start_only,
         ))
 
     def loader(self, stream: MeshStream, num_workers: int, persistent: bool = False) -> DataLoader:

@@ -111,6 +111,13 @@ class LatentStream(MeshStream):
                              f"the stage's {s.frames} frames allow (encode that stage's own subset)",
                              "more chunks than the stage's frames")
                 continue
+            if s.clip_start_only and sample.meta.get("start") != 0:
+                if "start" not in sample.meta:
+                    counter.skip(f"{raw.get('__url__', '?')}:{sample.key}: no window start recorded (encoded before "
+                                 "clip_start_only existed): re-encode with encode_latents", "no window start")
+                else:
+                    counter.filter("window does not start at frame 0 of its clip (clip_start_only)")
+                continue
             yield sample
 
     # MeshStream's iteration (endless persistent training stream, evaluation split) with
@@ -204,7 +211,8 @@ class SGTTDataModule(MeshDataModule):
             spec = StreamSpec(urls=self._resolve(st.train), frames=st.frames, vertex_buckets=self.vertex_buckets,
                               batch_size=st.batch_size, max_tokens=st.max_tokens, train=False, seed=self.seed,
                               rank=r, world_size=w, min_frames=self.min_frames, max_vertices=self.max_vertices,
-                              compute_normals=self.compute_normals, stage_name=st.name, normalise=self.normalise)
+                              compute_normals=self.compute_normals, stage_name=st.name, normalise=self.normalise,
+                              clip_start_only=self.clip_start_only)
             stream = MeshStream(spec) if self.source == "raw" else self._latent_stream(spec)
             for i, batch in enumerate(stream):
                 if per_stage is not None and i >= per_stage:

@@ -227,6 +227,10 @@ class StreamSpec:
     # training only: probability of composing a random rigid motion onto a clip
     # (data.augment.random_rigid_motion: VAE data; off for the generator, whose captions it would contradict)
     motion_augment: float = 0.0
+    # only windows that begin at frame 0 of their source clip (meta "start" == 0), cropped at
+    # frame 0: motions that start from the rest pose, as a sampler animates a static mesh
+    # (generator data; a window from mid-clip starts at any phase of its motion)
+    clip_start_only: bool = False
 
 
 NORMALISE_MODES = ("prep", "rest")
@@ -315,6 +319,9 @@ class MeshStream(IterableDataset):
             if T < s.min_frames:
                 counter.filter(f"fewer than min_frames={s.min_frames} frames")
                 continue
+            if s.clip_start_only and int(sample.meta["start"]) != 0:
+                counter.filter("window does not start at frame 0 of its clip (clip_start_only)")
+                continue
             yield self._crop(sample, rng, (faces_digest, N))
 
     def _crop(self, sample: schema.Sample, rng: np.random.Generator,
@@ -322,7 +329,7 @@ class MeshStream(IterableDataset):
         s = self.spec
         T = sample.vertices.shape[0]
         length = min(T, s.frames)
-        start = int(rng.integers(T - length + 1)) if (s.train and T > length) else 0
+        start = int(rng.integers(T - length + 1)) if (s.train and T > length and not s.clip_start_only) else 0
         vertices = np.ascontiguousarray(sample.vertices[start:start + length])
         meta = sample.meta
         center = np.asarray(meta["center"], dtype=np.float64).reshape(3)
@@ -341,6 +348,7 @@ class MeshStream(IterableDataset):
             edges=topo.edges,
             normals=topo.normals(vertices[0]) if s.compute_normals else None,
             caption=str(meta.get("caption", "")),
+            start=int(meta.get("start", 0)) + start,
             center=center.astype(np.float32),
             scale=float(scale),
             num_chunks=schema.num_chunks(length),

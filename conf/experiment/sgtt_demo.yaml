@@ -8,6 +8,15 @@
 #                            batch 4, paper form: own 1.047 vs another word's 1.051 (the text
 #                            is not used); pooled, batch 16: +26% at 300 steps, +80% at 1000
 #   data.batch_size ......... 16 (sgtt_tiny: 4)
+#   data.clip_start_only .... only windows that start at frame 0 of their clip (motions from the
+#                            rest pose, as a sampler animates a static mesh; the demo's latents are
+#                            encoded that way too: encode_latents --clip-start-only). A window from
+#                            mid-clip starts at any phase of its motion; the tiny flow averaged those
+#                            modes into small torn motions. Same latents (demo_mix32 + edge/freq VAE),
+#                            training shapes with training captions, 32 frames: 30 and 24 of 63 right
+#                            at SGTT seeds 42 and 1 (all windows: 19, 19, 24 at seeds 42, 1, 2); the
+#                            alien's "springs upward" lifts 28% / 37% (15% / 6%). Sway, bend, wave,
+#                            flap still fail (their horizontal direction is free in the data)
 #   trainer.max_steps ....... 1000
 #   model.sample_guidance 5.0, model.sample_guidance_max_t 0.8 (also the bundle's default sampling):
 #                            classifier-free guidance only for t <= 0.8 (none on the noisiest fifth
@@ -25,6 +34,7 @@ defaults:
 task_name: sgtt_demo
 data:
   batch_size: 16
+  clip_start_only: true
 model:
   net:
     text_pooled: true
