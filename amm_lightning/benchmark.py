@@ -43,6 +43,8 @@ CHUNK = 16
 # resolutions data_prep.synthetic.clip_spec never draws (it picks from 3, 4, 6, 8, 12, 16, 24, 32)
 HELD_OUT_SHAPES = (("sphere", 10), ("box", 5), ("cylinder", 10), ("torus", 7), ("figure", 5), ("limb", 5),
                    ("flag", 10))
+# the diagnostic reading (--training-shapes): the same seven shapes at resolutions it does draw
+TRAINING_SHAPES = (("sphere", 8), ("box", 4), ("cylinder", 8), ("torus", 8), ("figure", 4), ("limb", 4), ("flag", 8))
 STATIC_MESHES = ("alien", "dragon")
 # one paraphrase per word, none of them a training caption (tests/generator/test_benchmark.py)
 PARAPHRASES = {
@@ -77,7 +79,7 @@ def prompt_for(word: str, obj: str, training_caption: bool = False) -> str:
 # ------------------------------------------------------------------------------- meshes
 
 def held_out_meshes(static_dir: Path | None, names: list[str] | None = None, max_vertices: int | None = None,
-                    log=None) -> list[dict]:
+                    log=None, shapes=HELD_OUT_SHAPES) -> list[dict]:
     """[{name, obj, vertices (N, 3), faces (M, 3), labels (N,), kind}] (kind: the motion's
     shape argument: figure / limb / flag get their own motions, anything else the generic ones)."""
     meshes = []
@@ -91,7 +93,7 @@ def held_out_meshes(static_dir: Path | None, names: list[str] | None = None, max
                 meshes.append({"name": n, "obj": n, "vertices": np.asarray(m.vertices, np.float64),
                                "faces": np.asarray(m.faces, np.int64), "labels": np.zeros(len(m.vertices), int),
                                "kind": "mesh"})
-    for shape, res in HELD_OUT_SHAPES:
+    for shape, res in shapes:
         v, f, labels = make_shape(shape, res)
         v = v * 1.7 + np.array([0.4, -0.3, 0.2])  # own coordinates, still y up
         meshes.append({"name": f"{shape}{res}", "obj": OBJECT_NAMES[shape][0], "vertices": v,
@@ -258,7 +260,7 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
                   guidance: float | None = None, seed: int = 0, out_dir: Path | None = None, meshes: list | None = None,
                   device: str = "cpu", sheets: bool = True, log=print, max_vertices: int | None = None,
                   training_captions: bool = False, latents: str | None = None,
-                  guidance_max_t: float | None = None) -> dict:
+                  guidance_max_t: float | None = None, training_shapes: bool = False) -> dict:
     """Every (mesh, word) generated once and measured -> the JSON-able report. ``latents``: also the text-use
     check (evaluation/text_use.py). ``guidance`` / ``guidance_max_t`` None: the bundle's."""
     import torch
@@ -276,7 +278,8 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
                                                                                 for _ in range(5))
     rows, t0 = [], time.time()
     torch.manual_seed(seed)
-    for mesh in held_out_meshes(static_dir, meshes, max_vertices, log):
+    shapes = TRAINING_SHAPES if training_shapes else HELD_OUT_SHAPES
+    for mesh in held_out_meshes(None if training_shapes else static_dir, meshes, max_vertices, log, shapes):
         rest = mesh["vertices"]
         gts = {w: ground_truth(mesh, w, frames) for w in words}
         rel_gt = {w: relative(g, rest) for w, g in gts.items()}
@@ -315,7 +318,7 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
     text_acc = text_retrieval_accuracy(encoder, sorted({r["mesh_obj"] for r in rows}))
     report = {"bundle": str(bundle_dir), "words": words, "text_retrieval_accuracy": text_acc, "frames": frames,
               "steps": steps, "guidance": guidance, "guidance_max_t": guidance_max_t, "seed": seed,
-              "training_captions": training_captions, "rows": rows, "confusion": confusion.tolist(),
+              "training_captions": training_captions, "training_shapes": training_shapes, "rows": rows, "confusion": confusion.tolist(),
               "confusion_rot": confusion_rot.tolist(), "confusion_vae": confusion_vae.tolist(),
               "confusion_family": confusion_fam.tolist(),
               "accuracy_family": float(np.trace(confusion_fam) / max(confusion_fam.sum(), 1)),
@@ -364,7 +367,8 @@ def format_report(report: dict) -> str:
     W = len(words)
     n = sum(map(sum, report["confusion"]))
     which = "TRAINING captions (diagnostic, not held out)" if report.get("training_captions") else "paraphrased prompts"
-    lines = [f"text alignment on {len({r['mesh'] for r in rows})} held-out meshes x {W} words, {which}, "
+    where = "TRAINING shapes (diagnostic)" if report.get("training_shapes") else "held-out meshes"
+    lines = [f"text alignment on {len({r['mesh'] for r in rows})} {where} x {W} words, {which}, "
              f"{report['frames']} frames, {report['steps']} steps, CFG {report['guidance']}"
              f" (t <= {report.get('guidance_max_t', 1.0):g})",
              f"accuracy {report['accuracy_family']:.3f} ({int(round(report['accuracy_family'] * n))}/{n}; chance "
@@ -428,6 +432,8 @@ def main(argv: list[str] | None = None) -> int:
                         "also print its flow loss with the own caption / another word's / the null condition")
     p.add_argument("--training-captions", action="store_true",
                    help="diagnostic: prompt with the training caption templates instead of the held-out paraphrases")
+    p.add_argument("--training-shapes", action="store_true",
+                   help="diagnostic: the procedural shapes at resolutions the clip generator draws (no static meshes)")
     args = p.parse_args(argv)
     from amm_lightning.bundles import BundleError
 
@@ -447,7 +453,7 @@ def main(argv: list[str] | None = None) -> int:
                                args.meshes, args.device, sheets=not args.no_sheets,
                                log=lambda s: print(s, file=sys.stderr), max_vertices=args.max_vertices,
                                training_captions=args.training_captions, latents=args.latents,
-                               guidance_max_t=args.guidance_max_t)
+                               guidance_max_t=args.guidance_max_t, training_shapes=args.training_shapes)
     except (BenchmarkError, BundleError, FileNotFoundError) as e:
         print(f"benchmark: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2

@@ -28,6 +28,8 @@ def test_prompts_are_paraphrases_not_in_the_training_captions():
 def test_held_out_shapes_are_never_drawn_by_the_clip_generator():
     drawn = {(s["shape"], s["res"]) for s in (clip_spec(seed, i) for seed in range(3) for i in range(400))}
     assert not drawn & set(bm.HELD_OUT_SHAPES)
+    # the --training-shapes diagnostic: the same shapes, each at a resolution the generator draws
+    assert set(bm.TRAINING_SHAPES) <= drawn and {s for s, _ in bm.TRAINING_SHAPES} == {s for s, _ in bm.HELD_OUT_SHAPES}
 
 
 def test_measures_on_ground_truth_motions():
@@ -73,6 +75,15 @@ def test_cli_end_to_end_on_a_tiny_bundle(tiny_vae_bundle, tmp_path, capsys):
     assert len(list((tmp_path / "b" / "sheets").glob("sphere10_*.png"))) == 9
     assert bm.main(["--bundle", str(bundle), "--static-dir", str(tmp_path / "nope")]) == 2
     assert "benchmark: error:" in capsys.readouterr().err
+    # the diagnostic on a training resolution: the held-out name is unknown there, sphere8 is not
+    assert bm.main(["--bundle", str(bundle), "--training-shapes", "--meshes", "sphere10"]) == 2
+    capsys.readouterr()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert bm.main(["--bundle", str(bundle), "--training-shapes", "--meshes", "sphere8", "--frames", "20",
+                        "--steps", "1", "--no-sheets", "--out", str(tmp_path / "t")]) == 0
+    assert "1 TRAINING shapes (diagnostic) x 9 words" in capsys.readouterr().out
+    assert json.loads((tmp_path / "t" / "benchmark.json").read_text())["training_shapes"] is True
 
 
 def test_motion_family_recognises_a_word_at_another_tempo_and_phase():
