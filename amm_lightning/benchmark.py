@@ -79,11 +79,11 @@ def prompt_for(word: str, obj: str, training_caption: bool = False) -> str:
 # ------------------------------------------------------------------------------- meshes
 
 def held_out_meshes(static_dir: Path | None, names: list[str] | None = None, max_vertices: int | None = None,
-                    log=None, shapes=HELD_OUT_SHAPES) -> list[dict]:
+                    log=None, training_shapes: bool = False) -> list[dict]:
     """[{name, obj, vertices (N, 3), faces (M, 3), labels (N,), kind}] (kind: the motion's
     shape argument: figure / limb / flag get their own motions, anything else the generic ones)."""
     meshes = []
-    if static_dir is not None:
+    if static_dir is not None and not training_shapes:
         from amm_lightning.io.mesh_input import load_static_mesh
 
         for n in STATIC_MESHES:
@@ -93,7 +93,7 @@ def held_out_meshes(static_dir: Path | None, names: list[str] | None = None, max
                 meshes.append({"name": n, "obj": n, "vertices": np.asarray(m.vertices, np.float64),
                                "faces": np.asarray(m.faces, np.int64), "labels": np.zeros(len(m.vertices), int),
                                "kind": "mesh"})
-    for shape, res in shapes:
+    for shape, res in TRAINING_SHAPES if training_shapes else HELD_OUT_SHAPES:
         v, f, labels = make_shape(shape, res)
         v = v * 1.7 + np.array([0.4, -0.3, 0.2])  # own coordinates, still y up
         meshes.append({"name": f"{shape}{res}", "obj": OBJECT_NAMES[shape][0], "vertices": v,
@@ -278,8 +278,7 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
                                                                                 for _ in range(5))
     rows, t0 = [], time.time()
     torch.manual_seed(seed)
-    shapes = TRAINING_SHAPES if training_shapes else HELD_OUT_SHAPES
-    for mesh in held_out_meshes(None if training_shapes else static_dir, meshes, max_vertices, log, shapes):
+    for mesh in held_out_meshes(static_dir, meshes, max_vertices, log, training_shapes):
         rest = mesh["vertices"]
         gts = {w: ground_truth(mesh, w, frames) for w in words}
         rel_gt = {w: relative(g, rest) for w, g in gts.items()}
@@ -318,7 +317,8 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
     text_acc = text_retrieval_accuracy(encoder, sorted({r["mesh_obj"] for r in rows}))
     report = {"bundle": str(bundle_dir), "words": words, "text_retrieval_accuracy": text_acc, "frames": frames,
               "steps": steps, "guidance": guidance, "guidance_max_t": guidance_max_t, "seed": seed,
-              "training_captions": training_captions, "training_shapes": training_shapes, "rows": rows, "confusion": confusion.tolist(),
+              "training_captions": training_captions, "training_shapes": training_shapes,
+              "rows": rows, "confusion": confusion.tolist(),
               "confusion_rot": confusion_rot.tolist(), "confusion_vae": confusion_vae.tolist(),
               "confusion_family": confusion_fam.tolist(),
               "accuracy_family": float(np.trace(confusion_fam) / max(confusion_fam.sum(), 1)),

@@ -227,9 +227,7 @@ class StreamSpec:
     # training only: probability of composing a random rigid motion onto a clip
     # (data.augment.random_rigid_motion: VAE data; off for the generator, whose captions it would contradict)
     motion_augment: float = 0.0
-    # only windows that begin at frame 0 of their source clip (meta "start" == 0), cropped at
-    # frame 0: motions that start from the rest pose, as a sampler animates a static mesh
-    # (generator data; a window from mid-clip starts at any phase of its motion)
+    # only windows at frame 0 of their clip (meta "start" 0), cropped at 0: motions from the rest pose (generator)
     clip_start_only: bool = False
 
 
