@@ -177,6 +177,16 @@ def decode_sample(raw: dict[str, Any]) -> Sample:
     return Sample(key=key, vertices=vertices, faces=faces, meta=meta)
 
 
+def window_start(raw: dict[str, Any]) -> int | None:
+    """A raw sample's meta ``start`` without decoding its arrays (a filter's cheap look);
+    None when it cannot be read (decode_sample then says what is wrong)."""
+    try:
+        start = json.loads(raw[META_KEY].decode("utf-8"))["start"]
+    except Exception:
+        return None
+    return start if isinstance(start, int) and not isinstance(start, bool) else None
+
+
 def validate(where: str, vertices: np.ndarray, faces: np.ndarray, meta: dict[str, Any]) -> None:
     """Shape, range and finiteness checks shared by writer and reader."""
     if vertices.ndim != 3 or vertices.shape[-1] != 3:

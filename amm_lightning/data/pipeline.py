@@ -302,6 +302,9 @@ class MeshStream(IterableDataset):
                  counter: SkipCounter) -> Iterator[LoaderSample]:
         s = self.spec
         for raw in raws:
+            if s.clip_start_only and schema.window_start(raw) not in (0, None):  # before decoding the arrays
+                counter.filter("window does not start at frame 0 of its clip (clip_start_only)")
+                continue
             try:
                 sample = schema.decode_sample(raw)
             except schema.SampleError as exn:
@@ -316,9 +319,6 @@ class MeshStream(IterableDataset):
                 continue
             if T < s.min_frames:
                 counter.filter(f"fewer than min_frames={s.min_frames} frames")
-                continue
-            if s.clip_start_only and int(sample.meta["start"]) != 0:
-                counter.filter("window does not start at frame 0 of its clip (clip_start_only)")
                 continue
             yield self._crop(sample, rng, (faces_digest, N))
 
@@ -346,7 +346,7 @@ class MeshStream(IterableDataset):
             edges=topo.edges,
             normals=topo.normals(vertices[0]) if s.compute_normals else None,
             caption=str(meta.get("caption", "")),
-            start=int(meta.get("start", 0)) + start,
+            start=int(meta["start"]) + start,
             center=center.astype(np.float32),
             scale=float(scale),
             num_chunks=schema.num_chunks(length),

@@ -83,3 +83,13 @@ def test_latent_stream_filters_and_names_latents_without_a_start(latent_root, ti
     with pytest.warns(BadSampleWarning, match="no window start recorded .* re-encode"):
         kept = list(stream._decoded(raws, np.random.default_rng(0), counter))
     assert [x.meta.get("start") for x in kept] == [0] and counter.reasons["no window start"] == 1
+
+
+def test_window_start_reads_the_meta_without_decoding_and_leaves_bad_ones_to_decode(gen_data_root):
+    from data_prep import schema
+
+    raw = next(iter(raw_samples(resolve_shards(str(gen_data_root / "demo" / SUBSET / "*.tar")), SkipCounter())))
+    assert schema.window_start(raw) == schema.decode_sample(raw).meta["start"]
+    for bad in (b"{not json", b'{"start": "0"}', b"{}"):
+        assert schema.window_start({**raw, schema.META_KEY: bad}) is None
+    assert schema.window_start({k: v for k, v in raw.items() if k != schema.META_KEY}) is None
