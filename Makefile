@@ -17,6 +17,9 @@ DEMO_MESHES ?= $(wildcard $(REAL_DATA)/*.glb $(REAL_DATA)/*.gltf $(REAL_DATA)/*/
 DEMO_MESH_CLIPS ?= 12
 # procedural rest poses scaled per axis by up to e^+-this before their motion (0: the plain shapes)
 DEMO_STRETCH ?= 0
+# procedural clips in their shapes' own frame (a sway goes along x): the generator learns which
+# way a word moves; the VAE turns them to random headings itself (vae_demo: data.heading_augment)
+DEMO_ORIENTATION ?= fixed
 
 .PHONY: venv test demo demo-data clean-demo
 
@@ -35,7 +38,7 @@ test: venv
 # real sample files (when present) + procedural clips, 16/32-frame windows, <= 4096 vertices
 $(DEMO_DATA)/.done: | venv
 	$(call say,1/7,"prepare the bundled data -> $(DEMO_DATA)")
-	$(BIN)/python -m data_prep $(wildcard $(REAL_DATA)) --synthetic $(DEMO_CLIPS) --synthetic-seed 0 --synthetic-stretch $(DEMO_STRETCH) \
+	$(BIN)/python -m data_prep $(wildcard $(REAL_DATA)) --synthetic $(DEMO_CLIPS) --synthetic-seed 0 --synthetic-stretch $(DEMO_STRETCH) --synthetic-orientation $(DEMO_ORIENTATION) \
 	  $(if $(DEMO_MESHES),--synthetic-meshes $(DEMO_MESHES) --synthetic-mesh-clips $(DEMO_MESH_CLIPS)) \
 	  --windows 16 32 --subsets 4096 -j 2 --out $(DEMO_DATA)
 	touch $@

@@ -61,8 +61,43 @@ def random_rigid_motion(vertices: np.ndarray, center: np.ndarray, scale: float, 
     shift = (float(rng.uniform(0.0, max_shift)) * extent * _profile(rng, u))[:, None] * direction  # (T, 3)
     c = v[0].mean(axis=0)
     moved = np.einsum("tij,tnj->tni", _axis_angle(axis, angle), v - c) + c + shift[:, None, :]
-    # data_prep's window rule (data_prep.process.normalise), composed with the clip's own frame
+    return _renormalise(moved, center, scale)
+
+
+def random_heading(vertices: np.ndarray, center: np.ndarray, scale: float, rng: np.random.Generator
+                   ) -> tuple[np.ndarray, np.ndarray, float]:
+    """(T, N, 3) clip -> the whole clip turned by one random angle about +y (the same turn in
+    every frame), re-normalised, with its composed (center, scale).
+
+    Why: procedural clips can be written in their shape's own frame (data_prep
+    ``--synthetic-orientation fixed``: a generator then learns which way a sway goes); the
+    VAE, which must encode any mesh in any heading, gets the headings back here."""
+    v = np.asarray(vertices, np.float64)
+    if v.ndim != 3 or not v.shape[1]:
+        return vertices, center, scale
+    c = v[0].mean(axis=0)
+    r = _axis_angle(np.array([0.0, 1.0, 0.0]), np.array([rng.uniform(-np.pi, np.pi)]))[0]  # (3, 3)
+    return _renormalise((v - c) @ r.T + c, center, scale)
+
+
+def _renormalise(moved: np.ndarray, center: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """data_prep's window rule (data_prep.process.normalise) on a moved clip, composed with
+    the clip's own frame: original = out * scale' + center'."""
     c0 = moved[0].mean(axis=0)
     s = 2.0 * float(np.abs(moved - c0).max())
+    if not s > 0:
+        return moved.astype(np.float32), np.asarray(center, np.float64), float(scale)
     out = ((moved - c0) / s).astype(np.float32)
     return out, np.asarray(center, np.float64) + scale * c0, float(scale) * s
+
+
+def augment_clip(vertices: np.ndarray, center: np.ndarray, scale: float, rng: np.random.Generator,
+                 heading: float = 0.0, motion: float = 0.0) -> tuple[np.ndarray, np.ndarray, float]:
+    """A training clip with, at probability ``heading``, a random heading (``random_heading``)
+    and then, at probability ``motion``, a random rigid motion (``random_rigid_motion``).
+    A probability of 0 draws nothing from ``rng`` (streams stay as they were without it)."""
+    if heading > 0 and rng.random() < heading:
+        vertices, center, scale = random_heading(vertices, center, scale, rng)
+    if motion > 0 and rng.random() < motion:
+        vertices, center, scale = random_rigid_motion(vertices, center, scale, rng)
+    return vertices, center, scale

@@ -107,6 +107,9 @@ class MeshDataModule(pl.LightningDataModule):
             phase of its motion, and a tiny flow averages those modes into a torn blur.
         motion_augment: probability that a training clip gets a random rigid motion (turn
             about a random axis, drift, hops) composed on (data.augment; 0 = off, the paper).
+        heading_augment: probability that a training clip is turned, every frame alike, to
+            a random heading about +y (data.augment.random_heading; 0 = off): VAE data from
+            clips written in their shape's own frame (data_prep --synthetic-orientation fixed).
         seed: base seed; training streams are seeded by (seed, stage, the global step and
             epoch at which they were built, rank, worker).
         rank / world_size: override the trainer's (tests, tools).
@@ -137,6 +140,7 @@ class MeshDataModule(pl.LightningDataModule):
         plan_topology: str | dict | None = None,
         normalise: str = "prep",
         motion_augment: float = 0.0,
+        heading_augment: float = 0.0,
         clip_start_only: bool = False,
         seed: int = 0,
         rank: int | None = None,
@@ -146,9 +150,10 @@ class MeshDataModule(pl.LightningDataModule):
         if normalise not in NORMALISE_MODES:
             raise ValueError(f"data.normalise must be one of {NORMALISE_MODES}, got {normalise!r}")
         self.normalise = normalise
-        if not 0.0 <= float(motion_augment) <= 1.0:
-            raise ValueError(f"data.motion_augment is a probability in [0, 1], got {motion_augment!r}")
-        self.motion_augment = float(motion_augment)
+        for name, p in (("motion_augment", motion_augment), ("heading_augment", heading_augment)):
+            if not 0.0 <= float(p) <= 1.0:
+                raise ValueError(f"data.{name} is a probability in [0, 1], got {p!r}")
+        self.motion_augment, self.heading_augment = float(motion_augment), float(heading_augment)
         self.clip_start_only = bool(clip_start_only)
         self.data_dir = None if data_dir is None else str(data_dir)
         self.stages: list[Stage] = parse_stages(_plain(stages), batch_size, max_tokens,
@@ -291,7 +296,8 @@ class MeshDataModule(pl.LightningDataModule):
             rank=r, world_size=w, min_frames=self.min_frames, max_vertices=self.max_vertices,
             compute_normals=self.compute_normals, topology_cache=self.topology_cache,
             expected_samples=self._expected(st.train), topology_plan=self.topology_plan_options(),
-            normalise=self.normalise, motion_augment=self.motion_augment, clip_start_only=self.clip_start_only,
+            normalise=self.normalise, motion_augment=self.motion_augment, heading_augment=self.heading_augment,
+            clip_start_only=self.clip_start_only,
         ))
 
     def eval_stream(self, split: str, stage_index: int | None = None, rank: int | None = None,

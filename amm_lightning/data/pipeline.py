@@ -1,6 +1,5 @@
-"""The per-worker streaming pipeline: shards -> raw samples -> decode (schema) -> crop ->
-shuffle -> bucket -> collate. Batching happens here, inside the worker, so the
-DataLoader runs with batch_size=None.
+"""The per-worker streaming pipeline: shards -> raw samples -> decode (schema) -> crop (+ augment)
+-> shuffle -> bucket -> collate. Batching happens here, inside the worker (DataLoader batch_size=None).
 
 Training streams are endless and persistent: each (rank, worker) reads its shards in a
 freshly shuffled order pass after pass, and every ``iter()`` of the stream continues
@@ -30,7 +29,7 @@ from torch.utils.data import IterableDataset, get_worker_info
 from webdataset.tariterators import group_by_keys
 
 from data_prep import schema
-from amm_lightning.data.augment import random_rigid_motion
+from amm_lightning.data.augment import augment_clip
 from amm_lightning.data.bucketing import Bucketer, bucketed
 from amm_lightning.data.collate import LoaderSample, collate_samples
 from amm_lightning.data.mesh_features import TopologyCache
@@ -224,9 +223,10 @@ class StreamSpec:
     # frames); "rest": each (cropped) clip re-scaled so its first frame fills [-0.5, 0.5]^3
     # about its centroid, as animate() normalises the one mesh a sampler has (generator data)
     normalise: str = "prep"
-    # training only: probability of composing a random rigid motion onto a clip
-    # (data.augment.random_rigid_motion: VAE data; off for the generator, whose captions it would contradict)
+    # training only, VAE data (off for the generator: its captions name directions): probabilities
+    # of a random rigid motion / a random heading about +y on a clip (data.augment.augment_clip)
     motion_augment: float = 0.0
+    heading_augment: float = 0.0
     # only windows at frame 0 of their clip (meta "start" 0), cropped at 0: motions from the rest pose (generator)
     clip_start_only: bool = False
 
@@ -332,8 +332,8 @@ class MeshStream(IterableDataset):
         meta = sample.meta
         center = np.asarray(meta["center"], dtype=np.float64).reshape(3)
         scale = float(meta["scale"])
-        if s.train and s.motion_augment > 0 and rng.random() < s.motion_augment:
-            vertices, center, scale = random_rigid_motion(vertices, center, scale, rng)
+        if s.train:
+            vertices, center, scale = augment_clip(vertices, center, scale, rng, s.heading_augment, s.motion_augment)
         if s.normalise == "rest":
             vertices, center, scale = rest_normalise(vertices, center, scale)
         if self.topologies is None:

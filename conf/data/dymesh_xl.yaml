@@ -31,6 +31,9 @@ min_frames: 2
 # VAE training only: probability that a clip gets a random rigid motion (turn about a random
 # axis, drift, hops) composed on (amm_lightning/data/augment.py); 0 = the paper's data as is
 motion_augment: 0.0
+# VAE training only: probability that a clip is turned, every frame alike, to a random heading
+# about +y (for data written in its shapes' own frame: data_prep --synthetic-orientation fixed)
+heading_augment: 0.0
 compute_normals: true
 topology_cache: 64      # per-worker LRU of per-mesh edge lists (windows of a clip share faces)
 # PLTA topology plans (hop bands + sparse layout) built in the loader workers, batch key

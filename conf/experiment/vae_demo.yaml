@@ -7,6 +7,10 @@
 #                              32-frame ladder rungs 0.29 -> 0.17 x static over two seeds;
 #                              data=demo_mix for the plain mix)
 #   data.motion_augment ...... a random rigid motion on half the clips (data/augment.py)
+#   data.heading_augment ..... every clip turned to a random heading about +y: the demo's procedural
+#                              clips are written in their shapes' own frame (data_prep
+#                              --synthetic-orientation fixed, for the generator); the VAE sees
+#                              every heading, as it did when data_prep turned the clips
 #   model.net.traj_bands ..... 2 Fourier bands for the chunk trajectories (paper: 10; the high
 #                              bands are hash-like for small motions: a tiny model on little data
 #                              fits them instead of the motion; 800-step ladder 0.29-0.42 x static
@@ -37,6 +41,7 @@ trainer:
   check_val_every_n_epoch: 4  # 4 validations in 800 steps, not 16: the demo's minutes go to training
 data:
   motion_augment: 0.5
+  heading_augment: 1.0
 model:
   edge_weight: 16.0
   net:

@@ -332,17 +332,21 @@ def read_rest_mesh(mesh: str) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(clip.vertices[0], np.float64), np.asarray(clip.faces, np.int64)
 
 
-ORIENTATIONS = ("upright", "any")
+ORIENTATIONS = ("upright", "any", "fixed")
 
 
 def clip_rotation(draws: list[float], orientation: str = "upright") -> np.ndarray:
     """The clip's random rotation (3, 3) from its four normal draws. "upright": a turn about
     +y only, so "up" stays up (a jump rises, a spin turns about the vertical, as in real
     captioned data; a generator learns a direction from the words); "any": a uniform 3-D
-    rotation (a jump may go sideways: the words then say nothing about the direction)."""
+    rotation (a jump may go sideways: the words then say nothing about the direction); "fixed":
+    no turn, every motion in the shape's own frame (a sway goes along x, a wave along the
+    flag's length: a sideways direction the words cannot name is not left to chance)."""
     if orientation not in ORIENTATIONS:
         raise ValueError(f"synthetic orientation must be one of {ORIENTATIONS}, got {orientation!r}")
     q = np.asarray(draws, np.float64)
+    if orientation == "fixed":
+        return np.eye(3)
     if orientation == "upright":
         return axis_rotation(1, np.arctan2(q[1], q[0]))
     x, y, z, w = q / np.linalg.norm(q)

@@ -91,6 +91,25 @@ def test_upright_clips_keep_up_and_any_turns_it():
         assert abs(peak[1]) > 0.99 * np.abs(peak).max(), (i, peak)
 
 
+def test_fixed_orientation_keeps_the_shapes_own_frame():
+    """'fixed' does not turn a clip: a sway of a shape stays in its x-y plane (its rest pose is
+    the shape's own, up to the clip's scale and shift), whatever the clip's rotation draws."""
+    from data_prep.synthetic import clip_rotation, clip_spec, make_shape
+
+    np.testing.assert_array_equal(clip_rotation([0.3, -1.2, 0.5, 2.0], "fixed"), np.eye(3))
+    sways = [i for i in range(200) if clip_spec(0, i)["motion"] == "sway"][:3]
+    assert sways
+    for i in sways:
+        s = clip_spec(0, i)
+        clip, turned = make_clip(0, i, orientation="fixed"), make_clip(0, i)
+        v, _, _ = make_shape(s["shape"], s["res"])
+        np.testing.assert_allclose((clip.vertices[0] - clip.vertices[0].mean(0)) / s["scale"],
+                                   v - v.mean(0), atol=1e-5)
+        d = clip.vertices - clip.vertices[:1]  # (T, N, 3): a sway is a rotation about z
+        assert np.abs(d[..., 2]).max() < 1e-4 * np.abs(d).max(), i
+        assert np.abs((turned.vertices - turned.vertices[:1])[..., 2]).max() > 1e-2 * np.abs(d).max()
+
+
 def _pairwise(x):
     return np.linalg.norm(x[:, None] - x[None], axis=-1)
 
