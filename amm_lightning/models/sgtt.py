@@ -257,6 +257,7 @@ class SGTTConfig:
     rope_base: float = 10000.0
     grad_checkpoint: bool = False
     text_pooled: bool = False
+    text_tokens: bool = True
 
     def __post_init__(self):
         if self.shape_guidance not in SHAPE_GUIDANCE:
@@ -307,7 +308,7 @@ class SGTT(nn.Module):
             self.shape_embed = nn.Sequential(nn.Linear(self.shape_dim, width), nn.SiLU(), nn.Linear(width, width))
         self.text_norm = nn.LayerNorm(text_dim, elementwise_affine=False, eps=1e-6)  # encoders differ in scale
         self.text_embed = nn.Linear(text_dim, width)
-        self.text_pooled = cfg.text_pooled
+        self.text_pooled, self.text_tokens = cfg.text_pooled, cfg.text_tokens
         if cfg.text_pooled:
             self.pool_embed = nn.Sequential(nn.Linear(text_dim, width), nn.SiLU(), nn.Linear(width, width))
         self.blocks = nn.ModuleList(SGTTBlock(width, cfg.heads, cfg.mlp_ratio, text_out=i < cfg.depth - 1)
@@ -394,6 +395,8 @@ class SGTT(nn.Module):
         ctx = torch.where(text_mask[:, :, None], ctx, torch.zeros((), dtype=ctx.dtype, device=dev))
         rope = rope_cos_sin(C, self.width // self.heads, self.rope_base, dev)
 
+        if not self.text_tokens:  # the joint attention sees no text keys: the pooled path alone
+            text_mask = torch.zeros_like(text_mask)
         for blk in self.blocks:
             args = (x, ctx, cond_x, cond_c, rope, token_mask, chunk_mask, text_mask)
             if self.grad_checkpoint and self.training and torch.is_grad_enabled():

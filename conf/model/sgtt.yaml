@@ -16,6 +16,7 @@ net:
   shape_guidance: both     # V0^n at the input and in every block's modulation
   grad_checkpoint: false
   text_pooled: false       # paper: off; true adds the pooled text to every modulation (SD3; models/sgtt.py)
+  text_tokens: true        # paper: on (the joint attention sees the text states); false: the pooled text alone
 
 # exported VAE bundle (python -m amm_lightning.export ...); its hash is recorded and checked
 vae_bundle: ${paths.export_dir}/vae_curriculum

@@ -146,6 +146,22 @@ def test_pooled_text_reaches_the_modulation_without_attention():
     assert outs[False] < 1e-5 < 1e-3 < outs[True], outs
 
 
+def test_text_tokens_off_leaves_the_pooled_text_alone():
+    # text_tokens=False: the joint attention sees no text keys, so only the masked mean of the
+    # text states matters: [a, b] and [a, b, a, b] have the same mean; with the tokens in the
+    # joint attention the doubled keys change its weights.
+    zs, ts, ss, xs = _sample(2, 6, 2, seed=5)
+    twice = torch.cat([xs, xs], dim=1)  # (1, 4, D)
+    gaps = {}
+    for tokens in (True, False):
+        net = _net(text_pooled=True, text_tokens=tokens)
+        with torch.no_grad():
+            gaps[tokens] = (net(zs, ts, ss, xs) - net(zs, ts, ss, twice)).abs().max().item()
+            other = torch.randn(xs.shape, generator=torch.Generator().manual_seed(6))
+            assert (net(zs, ts, ss, xs) - net(zs, ts, ss, other)).abs().max() > 1e-3  # the text still counts
+    assert gaps[False] < 1e-5 < 1e-3 < gaps[True], gaps
+
+
 def test_fresh_model_trains_output_head():
     torch.manual_seed(0)
     net = SGTT.from_preset("tiny", text_dim=D_TEXT)
