@@ -29,6 +29,8 @@ concatenation at the input is the literal reading, guidance in every block an ad
 Pooled text (``text_pooled``, off by default = the paper): SD3's MMDiT also adds a pooled text
 vector to the timestep embedding, so the text reaches every AdaLN modulation directly and not
 only through the joint attention: c = t_emb + MLP(masked mean of the normalised text states).
+``text_tokens=False`` (with text_pooled; default on = the paper) hides the text states from the
+joint attention, so the pooled vector is the text's only path (a measured diagnostic).
 
 Padding: token_mask (B, n), chunk_mask (B, C), text_mask (B, L), bool, True = real. Attention
 uses key-padding masks; a sequence whose keys are all padding attends to everything instead
@@ -264,6 +266,8 @@ class SGTTConfig:
             raise ValueError(f"SGTT: shape_guidance must be one of {SHAPE_GUIDANCE}, got {self.shape_guidance!r}")
         if self.width % self.heads or (self.width // self.heads) % 2:
             raise ValueError(f"SGTT: width {self.width} must split into {self.heads} heads of even size (RoPE)")
+        if not self.text_tokens and not self.text_pooled:
+            raise ValueError("SGTT: text_tokens=False needs text_pooled=True (else the text reaches nothing)")
         self.shape_dim = self.shape_dim or self.latent_dim
         self.mlp_ratio = float(self.mlp_ratio)
 

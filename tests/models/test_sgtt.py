@@ -160,6 +160,8 @@ def test_text_tokens_off_leaves_the_pooled_text_alone():
             other = torch.randn(xs.shape, generator=torch.Generator().manual_seed(6))
             assert (net(zs, ts, ss, xs) - net(zs, ts, ss, other)).abs().max() > 1e-3  # the text still counts
     assert gaps[False] < 1e-5 < 1e-3 < gaps[True], gaps
+    with pytest.raises(ValueError, match="text_pooled"):
+        SGTT.from_preset("tiny", text_dim=D_TEXT, text_tokens=False)
 
 
 def test_fresh_model_trains_output_head():
