@@ -141,6 +141,7 @@ def animate(vae, sgtt, text_encoder, vertices, faces, prompts: str | Sequence[st
     m_v, s_v = stats["vertex"]
     shape_lat = ((shape.v0_latent.float() - m_v) / s_v).expand(P * S, n, D)
     token_mask = shape.token_mask.expand(P * S, n)
+    token_pos = torch.as_tensor(v_norm, device=device)[shape.token_idx[0]].float()[None].expand(P * S, n, 3)
     C = int(vae.num_chunks(num_frames))
     chunk_mask = torch.ones(P * S, C, dtype=torch.bool, device=device)
 
@@ -152,7 +153,7 @@ def animate(vae, sgtt, text_encoder, vertices, faces, prompts: str | Sequence[st
     def velocity(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         return guided_velocity(sgtt, x, t, text, text_mask, null.tokens.float().to(device), null.mask.to(device),
                                scale=guidance, max_t=guidance_max_t, shape_latent=shape_lat, token_mask=token_mask,
-                               chunk_mask=chunk_mask)
+                               chunk_mask=chunk_mask, token_pos=token_pos)
 
     def on_step(i: int, t: float, x: torch.Tensor) -> None:
         if check_finite and i == 0 and not torch.isfinite(x).all():  # once: a broken network fails in one step

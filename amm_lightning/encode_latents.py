@@ -209,7 +209,8 @@ def encode_shards(bundle: str | Path, shards: Sequence[str], out_dir: str | Path
         for name, group_urls in groups.items():
             settings = {"vae_bundle_hash": vae.hash, "text_encoder": encoder_id, "source_shards": group_urls,
                         "source_stat": _source_stat(group_urls), "normalise": normalise,
-                        "max_vertices": max_vertices, "shard_samples": int(shard_samples)}
+                        "max_vertices": max_vertices, "shard_samples": int(shard_samples),
+                        "token_idx": True}  # folders written before token_idx.npy are re-encoded
             if clip_start_only:  # only when set, so folders encoded before the option stay up to date
                 settings["clip_start_only"] = True
             current = _current_folder(out_root / name, settings)
@@ -265,7 +266,7 @@ def _encode_folder(vae: FrozenVAE, encoder, urls: list[str], writer: LatentFolde
                 key, lat["shape_latent"][b, :k].numpy(), lat["mu"][b, :c, :k].numpy(),
                 lat["logvar"][b, :c, :k].numpy(), batch["vertices"][b, 0, :nv].numpy(),
                 faces[(faces >= 0).all(-1)].numpy(), meta,
-                None if texts is None else texts[b].numpy())
+                None if texts is None else texts[b].numpy(), lat["token_idx"][b, :k].numpy())
             writer.write(raw, c, k)
         if progress:
             print(f"\r[encode_latents] {writer.name}: {sum(writer.shard_samples)} samples "

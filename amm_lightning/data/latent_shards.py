@@ -15,6 +15,8 @@ Tar members per sample (arrays as .npy without pickle, as data_prep/schema.py do
     <key>.logvar.npy        (C, n, 32) float32  posterior log-variance per chunk
     <key>.rest.npy          (N, 3) float32   rest pose (normalised), for sampling runs
     <key>.faces.npy         (M, 3) int32     faces of the rest pose
+    <key>.token_idx.npy     (n,) int32       optional: each token's FPS vertex (index into rest):
+                                             token_pos = rest[token_idx] (SGTT token_pos_bands)
     <key>.text.npy          (L, D) float16   optional: frozen text encoder states of the
                                              caption (valid tokens only)
     <key>.meta.json         key, caption, num_chunks, num_tokens, num_frames, num_vertices,
@@ -46,6 +48,7 @@ LOGVAR_KEY = "logvar.npy"
 REST_KEY = "rest.npy"
 FACES_KEY = "faces.npy"
 TEXT_KEY = "text.npy"
+TOKEN_IDX_KEY = "token_idx.npy"
 META_KEY = "meta.json"
 REQUIRED_MEMBERS = (SHAPE_KEY, MU_KEY, LOGVAR_KEY, REST_KEY, FACES_KEY, META_KEY)
 META_FIELDS = ("caption", "num_chunks", "num_tokens", "num_frames", "num_vertices", "center", "scale")
@@ -87,6 +90,7 @@ class LatentSample:
     faces: np.ndarray  # (M, 3) int64
     meta: dict[str, Any]
     text: np.ndarray | None = None  # (L, D_text) float32
+    token_idx: np.ndarray | None = None  # (n,) int64, rows of rest
 
     @property
     def num_tokens(self) -> int:
@@ -103,12 +107,13 @@ class LatentSample:
 
 def encode_latent_sample(key: str, shape_latent: np.ndarray, mu: np.ndarray, logvar: np.ndarray,
                          rest: np.ndarray, faces: np.ndarray, meta: dict[str, Any],
-                         text: np.ndarray | None = None) -> dict[str, Any]:
+                         text: np.ndarray | None = None, token_idx: np.ndarray | None = None) -> dict[str, Any]:
     """The dict webdataset's TarWriter takes (member name -> bytes). Validates first."""
     sample = LatentSample(key, np.asarray(shape_latent, np.float32), np.asarray(mu, np.float32),
                           np.asarray(logvar, np.float32), np.asarray(rest, np.float32),
                           np.asarray(faces).astype(np.int64), dict(meta),
-                          None if text is None else np.asarray(text, np.float32))
+                          None if text is None else np.asarray(text, np.float32),
+                          None if token_idx is None else np.asarray(token_idx).astype(np.int64))
     validate_latent_sample(key, sample)
     raw = {
         "__key__": key,
@@ -121,6 +126,8 @@ def encode_latent_sample(key: str, shape_latent: np.ndarray, mu: np.ndarray, log
     }
     if sample.text is not None:
         raw[TEXT_KEY] = npy_bytes(sample.text.astype(np.float16))
+    if sample.token_idx is not None:
+        raw[TOKEN_IDX_KEY] = npy_bytes(sample.token_idx.astype(np.int32))
     return raw
 
 
@@ -142,6 +149,7 @@ def decode_latent_sample(raw: dict[str, Any]) -> LatentSample:
             faces=npy_load(raw[FACES_KEY]).astype(np.int64),
             meta=json.loads(raw[META_KEY].decode("utf-8")),
             text=npy_load(raw[TEXT_KEY]).astype(np.float32) if TEXT_KEY in raw else None,
+            token_idx=npy_load(raw[TOKEN_IDX_KEY]).astype(np.int64) if TOKEN_IDX_KEY in raw else None,
         )
     except Exception as e:  # corrupt member
         raise LatentShardError(f"{where}: unreadable member ({type(e).__name__}: {e})") from e
@@ -167,6 +175,10 @@ def validate_latent_sample(where: str, s: LatentSample) -> None:
     if s.faces.ndim != 2 or s.faces.shape[1] != 3 or (s.faces.size and (s.faces.min() < 0
                                                                           or s.faces.max() >= s.rest.shape[0])):
         raise LatentShardError(f"{where}: faces must be (M, 3) with indices in [0, {s.rest.shape[0]})")
+    if s.token_idx is not None and (s.token_idx.shape != (n,) or (s.token_idx.min() < 0
+                                                                  or s.token_idx.max() >= s.rest.shape[0])):
+        raise LatentShardError(f"{where}: token_idx must be ({n},) with indices in [0, {s.rest.shape[0]}), "
+                               f"got shape {s.token_idx.shape}")
     if s.text is not None and (s.text.ndim != 2 or s.text.shape[0] < 1 or not np.isfinite(s.text).all()):
         raise LatentShardError(f"{where}: text must be finite (L >= 1, D), got {s.text.shape}")
     if not isinstance(s.meta, dict):

@@ -87,6 +87,7 @@ def text_use(bundle, folder: str, max_samples: int = 64, timesteps=TIMESTEPS, se
         other = samples[others[int(rng.integers(len(others)))]]
         z = (torch.as_tensor(s.mu, device=device)[None] - m_t) / s_t  # (1, C, n, D)
         shape = (torch.as_tensor(s.shape_latent, device=device)[None] - m_v) / s_v  # (1, n, D)
+        pos = None if s.token_idx is None else torch.as_tensor(s.rest[s.token_idx], device=device)[None]  # (1, n, 3)
         texts = {"own": (torch.as_tensor(s.text, device=device)[None], None),
                  "other_word": (torch.as_tensor(other.text, device=device)[None], None),
                  "null": (null_tokens, null_mask)}
@@ -96,7 +97,7 @@ def text_use(bundle, folder: str, max_samples: int = 64, timesteps=TIMESTEPS, se
             z_t, target = (1 - tt) * z + tt * eps, z - eps  # flow/: t = 1 noise, v = Z - eps
             with torch.no_grad():
                 for name, (tokens, mask) in texts.items():
-                    v = net(z_t, tt, shape, tokens.float(), text_mask=mask)
+                    v = net(z_t, tt, shape, tokens.float(), text_mask=mask, token_pos=pos)
                     losses[t][name].append(float((v - target).square().mean()))
     table = {t: {k: float(np.mean(v)) for k, v in d.items()} for t, d in losses.items()}
     mean = {k: float(np.mean([table[t][k] for t in timesteps])) for k in ("own", "other_word", "null")}

@@ -32,6 +32,12 @@ only through the joint attention: c = t_emb + MLP(masked mean of the normalised 
 ``text_tokens=False`` (with text_pooled; default on = the paper) hides the text states from the
 joint attention, so the pooled vector is the text's only path (a measured diagnostic).
 
+Token positions (``token_pos_bands`` > 0; 0 = the paper): each token's rest position (its FPS
+vertex, token_pos (B, n, 3)) as Fourier features joins V0^n wherever V0^n goes. Why: a rigid
+turn moves a token by (R_t - I) p, a function of its position p; V0^n carries p only loosely
+(a linear read-out of the demo VAE's V0^n explains ~78% of its variance), so the tokens of a
+generated spin disagree and the mesh tears.
+
 Padding: token_mask (B, n), chunk_mask (B, C), text_mask (B, L), bool, True = real. Attention
 uses key-padding masks; a sequence whose keys are all padding attends to everything instead
 (finite garbage, never NaN) and padded positions are zeroed after every block, so a padded
@@ -53,6 +59,7 @@ import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint
 
 from .attention import MLP
+from .embedding import FourierEmbed
 
 SGTT_PRESETS: dict[str, dict] = {
     "tiny": dict(width=64, depth=2, heads=4, mlp_ratio=2.0),  # CPU tests
@@ -260,6 +267,7 @@ class SGTTConfig:
     grad_checkpoint: bool = False
     text_pooled: bool = False
     text_tokens: bool = True
+    token_pos_bands: int = 0
 
     def __post_init__(self):
         if self.shape_guidance not in SHAPE_GUIDANCE:
@@ -268,8 +276,12 @@ class SGTTConfig:
             raise ValueError(f"SGTT: width {self.width} must split into {self.heads} heads of even size (RoPE)")
         if not self.text_tokens and not self.text_pooled:
             raise ValueError("SGTT: text_tokens=False needs text_pooled=True (else the text reaches nothing)")
+        if isinstance(self.token_pos_bands, bool) or int(self.token_pos_bands) != self.token_pos_bands \
+                or self.token_pos_bands < 0:
+            raise ValueError(f"SGTT: token_pos_bands must be a whole number >= 0, got {self.token_pos_bands!r}")
         self.shape_dim = self.shape_dim or self.latent_dim
         self.mlp_ratio = float(self.mlp_ratio)
+        self.token_pos_bands = int(self.token_pos_bands)
 
     @classmethod
     def from_preset(cls, name: str, **overrides) -> "SGTTConfig":
@@ -305,11 +317,13 @@ class SGTT(nn.Module):
         self.shape_at_input = cfg.shape_guidance in ("input", "both")
         self.shape_in_blocks = cfg.shape_guidance in ("every_block", "both")
         width, text_dim = cfg.width, cfg.text_dim
+        self.pos_embed = FourierEmbed(3, cfg.token_pos_bands) if cfg.token_pos_bands else None
+        shape_in = self.shape_dim + (self.pos_embed.out_dim if self.pos_embed is not None else 0)
 
-        self.x_embed = nn.Linear(cfg.latent_dim + (self.shape_dim if self.shape_at_input else 0), width)
+        self.x_embed = nn.Linear(cfg.latent_dim + (shape_in if self.shape_at_input else 0), width)
         self.t_embed = TimestepEmbedder(width)
         if self.shape_in_blocks:
-            self.shape_embed = nn.Sequential(nn.Linear(self.shape_dim, width), nn.SiLU(), nn.Linear(width, width))
+            self.shape_embed = nn.Sequential(nn.Linear(shape_in, width), nn.SiLU(), nn.Linear(width, width))
         self.text_norm = nn.LayerNorm(text_dim, elementwise_affine=False, eps=1e-6)  # encoders differ in scale
         self.text_embed = nn.Linear(text_dim, width)
         self.text_pooled, self.text_tokens = cfg.text_pooled, cfg.text_tokens
@@ -346,12 +360,17 @@ class SGTT(nn.Module):
             nn.init.zeros_(lin.weight)
             nn.init.zeros_(lin.bias)
 
-    def _check(self, z_t, t, shape_latent, text, token_mask, chunk_mask, text_mask):
+    def _check(self, z_t, t, shape_latent, text, token_mask, chunk_mask, text_mask, token_pos):
         if z_t.dim() != 4 or z_t.shape[-1] != self.latent_dim:
             raise ValueError(f"SGTT: z_t must be (B, C, n, {self.latent_dim}), got {tuple(z_t.shape)}")
         B, C, n, _ = z_t.shape
+        if self.pos_embed is not None and token_pos is None:
+            raise ValueError("SGTT: this network (token_pos_bands > 0) needs token_pos (B, n, 3): the rest "
+                             "position of each token (latents encoded before token positions were stored "
+                             "lack them: re-encode with python -m amm_lightning.encode_latents)")
         want = {"t": (t, (B,)), "shape_latent": (shape_latent, (B, n, self.shape_dim)),
-                "token_mask": (token_mask, (B, n)), "chunk_mask": (chunk_mask, (B, C))}
+                "token_mask": (token_mask, (B, n)), "chunk_mask": (chunk_mask, (B, C)),
+                "token_pos": (token_pos if self.pos_embed is not None else None, (B, n, 3))}
         if text.dim() != 3 or text.shape[0] != B or text.shape[2] != self.text_dim:
             raise ValueError(f"SGTT: text must be (B={B}, L, {self.text_dim}), got {tuple(text.shape)}")
         want["text_mask"] = (text_mask, (B, text.shape[1]))
@@ -361,10 +380,11 @@ class SGTT(nn.Module):
 
     def forward(self, z_t: torch.Tensor, t: torch.Tensor, shape_latent: torch.Tensor, text: torch.Tensor,
                 token_mask: torch.Tensor | None = None, chunk_mask: torch.Tensor | None = None,
-                text_mask: torch.Tensor | None = None) -> torch.Tensor:
-        """z_t (B, C, n, 32), t (B,), shape_latent (B, n, 32), text (B, L, D) -> v (B, C, n, 32)."""
+                text_mask: torch.Tensor | None = None, token_pos: torch.Tensor | None = None) -> torch.Tensor:
+        """z_t (B, C, n, 32), t (B,), shape_latent (B, n, 32), text (B, L, D) -> v (B, C, n, 32).
+        token_pos (B, n, 3): the tokens' rest positions (needed with token_pos_bands > 0, else unused)."""
         t = t.expand(z_t.shape[0]) if t.dim() == 0 else t
-        self._check(z_t, t, shape_latent, text, token_mask, chunk_mask, text_mask)
+        self._check(z_t, t, shape_latent, text, token_mask, chunk_mask, text_mask, token_pos)
         B, C, n, _ = z_t.shape
         dev = z_t.device
         token_mask = torch.ones(B, n, dtype=torch.bool, device=dev) if token_mask is None else token_mask.bool()
@@ -378,6 +398,9 @@ class SGTT(nn.Module):
         zero = torch.zeros((), dtype=z_t.dtype, device=dev)
         z_t = torch.where(real, z_t, zero)  # padding may hold anything (even NaN) on input
         shape_latent = torch.where(token_mask[:, :, None], shape_latent, zero.to(shape_latent.dtype))
+        if self.pos_embed is not None:  # V0^n with the tokens' positions: (B, n, 32 + 3 (1 + 2 bands))
+            pos = torch.where(token_mask[:, :, None], token_pos.to(shape_latent.dtype), zero.to(shape_latent.dtype))
+            shape_latent = torch.cat([shape_latent, self.pos_embed(pos.float()).to(shape_latent.dtype)], dim=-1)
         text = torch.where(text_mask[:, :, None], text, torch.zeros((), dtype=text.dtype, device=dev))
 
         if self.shape_at_input:  # V0^n joins every chunk's latent: (B, C, n, 32 + 32)
@@ -412,4 +435,5 @@ class SGTT(nn.Module):
 
     def extra_repr(self) -> str:
         return (f"latent_dim={self.latent_dim}, width={self.width}, depth={self.depth}, heads={self.heads}, "
-                f"text_dim={self.text_dim}, shape_guidance={self.shape_guidance!r}, text_pooled={self.text_pooled}")
+                f"text_dim={self.text_dim}, shape_guidance={self.shape_guidance!r}, text_pooled={self.text_pooled}, "
+                f"token_pos_bands={self.cfg.token_pos_bands}")

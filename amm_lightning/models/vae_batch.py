@@ -47,7 +47,8 @@ def run_vae(net: nn.Module, batch: dict, *, sample_posterior: bool = True):
 @torch.no_grad()
 def encode_mesh_batch(net: nn.Module, batch: dict) -> dict[str, torch.Tensor]:
     """Collated mesh batch (docs/CONTRACTS.md) -> the latent batch keys of collate_latents:
-    shape_latent (B, n, D), mu / logvar (B, C, n, D), token_mask (B, n), chunk_mask (B, C).
+    shape_latent (B, n, D), mu / logvar (B, C, n, D), token_mask (B, n), chunk_mask (B, C),
+    token_idx (B, n) (each token's FPS vertex) and token_pos (B, n, 3) (its rest position).
     Runs the encoder only (in fp32, whatever the surrounding autocast) on the inputs
     run_vae gives the full pass (vae_inputs)."""
     (vertices, *graph), kwargs = vae_inputs(batch)
@@ -64,4 +65,7 @@ def encode_mesh_batch(net: nn.Module, batch: dict) -> dict[str, torch.Tensor]:
         "logvar": enc.logvar.float() * valid,
         "token_mask": tok,
         "chunk_mask": cm,
+        "token_idx": enc.shape.token_idx * tok,
+        "token_pos": vertices[:, 0].float().gather(1, enc.shape.token_idx[..., None].expand(-1, -1, 3))
+        * tok[..., None],
     }

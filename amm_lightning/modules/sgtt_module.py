@@ -256,9 +256,11 @@ class SGTTLitModule(BaseLitModule):
     def latents_of(self, batch: dict, generator: torch.Generator | None = None,
                    sample: bool | None = None) -> dict[str, torch.Tensor]:
         """Normalised training latents of a latent or mesh batch:
-        z (B, C, n, D), shape (B, n, D), token_mask (B, n), chunk_mask (B, C), mu (raw)."""
+        z (B, C, n, D), shape (B, n, D), token_mask (B, n), chunk_mask (B, C), mu (raw), and
+        token_pos (B, n, 3) or None (latents encoded before token positions were stored)."""
         if "mu" in batch:
             lat = {k: batch[k] for k in ("shape_latent", "mu", "logvar", "token_mask", "chunk_mask")}
+            lat["token_pos"] = batch.get("token_pos")
         elif "vertices" in batch:
             lat = encode_mesh_batch(self.vae.net, batch)
         else:
@@ -274,7 +276,7 @@ class SGTTLitModule(BaseLitModule):
         real = (cm[:, :, None] & tm[:, None, :])[..., None]  # (B, C, n, 1)
         z = torch.where(real, (z - m_traj) / s_traj, torch.zeros((), device=z.device))
         shape = torch.where(tm[..., None], (lat["shape_latent"].float() - m_v) / s_v, torch.zeros((), device=z.device))
-        return {"z": z, "shape": shape, "token_mask": tm, "chunk_mask": cm, "mu": mu}
+        return {"z": z, "shape": shape, "token_mask": tm, "chunk_mask": cm, "mu": mu, "token_pos": lat["token_pos"]}
 
     def text_of(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
         """(tokens (B, L, D), mask (B, L)) of the captions: cached in the batch or encoded now."""
@@ -317,7 +319,7 @@ class SGTTLitModule(BaseLitModule):
         p = self.cfg_dropout_p if dropout is None else float(dropout)
         text, text_mask, dropped = cfg_dropout(text, text_mask, null, null_mask, p, generator)
         v = self.net(z_t, t, lat["shape"], text, token_mask=lat["token_mask"], chunk_mask=lat["chunk_mask"],
-                     text_mask=text_mask)
+                     text_mask=text_mask, token_pos=lat["token_pos"])
         mask = latent_mask(lat["token_mask"], lat["chunk_mask"])
         loss = flow_loss(v, target, mask, reduction=reduction)
         return {"loss": loss, "dropped": dropped.float().mean(), "t": t}

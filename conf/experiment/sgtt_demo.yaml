@@ -24,6 +24,12 @@
 #                            demo bundle of 2026-12-18 on the benchmark, seeds 0 / 1: accuracy 21, 19
 #                            of 72 (paper setting 20, 22), rho_abn^2 0.017, 0.020 (0.024, 0.028:
 #                            fewer torn meshes), alien jump lift 20%, 14% (18%, 10%)
+#   model.net.token_pos_bands 4: each token's rest position (its FPS vertex) as Fourier features beside
+#                            V0^n (models/sgtt.py; the paper conditions on V0^n alone, whose linear
+#                            read-out explains ~78% of the position's variance). Same latents (fixed-
+#                            heading clips, s6 VAE), SGTT seeds 42 / 1: training shapes + captions at 32
+#                            frames 45 / 49 of 63 (without: 35 / 32; spin 6 of 7), at 16 frames 54 / 52
+#                            (43 / 38); paraphrases 24 / 24 of 72 (28 / 20: the text limits those)
 #   trainer.check_val_every_n_epoch 5: a validation (10 batches of flow losses + one sampled
 #                            animation) every 250 steps instead of 50: 20 of them took ~160 s
 #                            of the demo's 15 minutes (the last one still runs: FinalValidation)
@@ -38,6 +44,7 @@ data:
 model:
   net:
     text_pooled: true
+    token_pos_bands: 4
   sample_guidance: 5.0
   sample_guidance_max_t: 0.8
 trainer:

@@ -88,3 +88,37 @@ def test_bad_meshes(parts, mesh):
         _run(parts, (bad, f), "a box jumps", 16)
     with pytest.raises(ValueError, match="out of range"):
         _run(parts, (v, f + len(v)), "a box jumps", 16)
+
+
+def test_token_positions_reach_the_sgtt_in_the_rest_frame(parts, mesh):
+    # An SGTT with token_pos_bands gets each token's FPS vertex of the rest-normalised mesh: the
+    # same positions whatever the mesh's own scale and place, and the sample depends on them.
+    from amm_lightning.animate import mesh_latents, normalise_rest
+    from amm_lightning.models.sgtt import SGTT
+
+    vae, _, enc = parts
+    torch.manual_seed(0)
+    sgtt = SGTT.from_preset("tiny", token_pos_bands=2).eval()
+    with torch.no_grad():
+        sgtt.final.linear.weight.normal_(0.0, 0.1)
+    seen = []
+
+    def record(z_t, t, *args, **kw):
+        seen.append(kw["token_pos"])
+        return sgtt(z_t, t, *args, **kw)
+
+    v, f = mesh
+    runs = [animate(vae.net, record, enc, verts, f, "a box spins", 16, latent_stats=vae.latent_stats, steps=2)
+            for verts in (v, (v - 10.0) * 0.25)]
+    v_norm = torch.as_tensor(normalise_rest(np.asarray(v, np.float64))[0])
+    shape, _ = mesh_latents(vae.net, v_norm, f)
+    want = v_norm[shape.token_idx[0]].float()
+    assert len(seen) == 4 and seen[0].shape[1:] == want.shape and want.abs().max() > 0.2
+    for pos in seen:
+        torch.testing.assert_close(pos[0], want, rtol=0, atol=1e-5)
+    assert torch.isfinite(runs[0]).all()
+    seen.clear()
+    with torch.no_grad():  # other positions, same everything else: another sample
+        moved = animate(vae.net, lambda z, t, *a, **kw: sgtt(z, t, *a, **{**kw, "token_pos": kw["token_pos"].flip(1)}),
+                        enc, v, f, "a box spins", 16, latent_stats=vae.latent_stats, steps=2)
+    assert not torch.allclose(moved, runs[0])

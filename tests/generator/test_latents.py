@@ -24,12 +24,12 @@ def _latent_samples(folder: Path) -> dict:
     return {s.key: s for s in map(decode_latent_sample, raw_samples(urls, SkipCounter()))}
 
 
-def _module(bundle: Path, **kw):
+def _module(bundle: Path, net_kw: dict | None = None, **kw):
     from amm_lightning.models.sgtt import SGTT
     from amm_lightning.modules.sgtt_module import SGTTLitModule
 
     torch.manual_seed(0)
-    net = SGTT.from_preset("tiny")
+    net = SGTT.from_preset("tiny", **(net_kw or {}))
     with torch.no_grad():  # a fresh SGTT predicts 0 everywhere: make the loss depend on its input
         net.final.linear.weight.normal_(0.0, 0.05)
         for blk in net.blocks:
@@ -118,6 +118,47 @@ def test_cached_and_on_the_fly_give_the_same_loss(gen_data_root, tiny_vae_bundle
     assert "text" in text_batch and text_batch["text_mask"].any(1).all()
     with torch.no_grad():
         torch.testing.assert_close(loss(text_batch, 7), on_the_fly, rtol=1e-2, atol=1e-4)
+
+
+def test_cached_token_positions_are_the_fps_vertices(gen_data_root, tiny_vae_bundle, latent_root):
+    """token_idx.npy: each token's FPS vertex. The cached batch's token_pos (rest[token_idx]) equals
+    the on-the-fly encoding's, an SGTT with token_pos_bands gets the same loss from both, and a
+    latent without token_idx (encoded before it was stored) is refused with the re-encode hint."""
+    import dataclasses
+
+    from amm_lightning.models.vae_batch import encode_mesh_batch
+
+    batch = next(iter(mesh_batches(gen_data_root / "demo", "DM_4096v_16f_val", batch_size=4)))
+    cached = _latent_samples(latent_root / "latents" / "demo" / "DM_4096v_16f_val")
+    lat_batch = collate_latents([cached[k] for k in batch["keys"]])
+    module = _module(tiny_vae_bundle, net_kw={"token_pos_bands": 2})
+    with torch.no_grad():
+        fly = encode_mesh_batch(module.vae.net, batch)
+        n = lat_batch["token_pos"].shape[1]
+        torch.testing.assert_close(lat_batch["token_pos"], fly["token_pos"][:, :n], rtol=0, atol=1e-6)
+        for b in range(len(batch["keys"])):  # positions of real vertices, distinct per token
+            k, nv = int(fly["token_mask"][b].sum()), int(batch["num_vertices"][b])
+            idx = fly["token_idx"][b, :k]
+            assert idx.max() < nv and idx.unique().numel() == k
+        assert lat_batch["token_pos"].abs().max() > 0.1
+
+        def loss(b):
+            return module.flow_losses(b, generator=torch.Generator().manual_seed(7))["loss"]
+
+        torch.testing.assert_close(loss(lat_batch), loss(batch), rtol=1e-4, atol=1e-5)
+        old = collate_latents([dataclasses.replace(cached[k], token_idx=None) for k in batch["keys"]])
+        assert "token_pos" not in old
+        with pytest.raises(ValueError, match="re-encode"):
+            loss(old)
+
+    from amm_lightning.data.latent_shards import encode_latent_sample
+
+    s = next(iter(cached.values()))
+    raw = encode_latent_sample(s.key, s.shape_latent, s.mu, s.logvar, s.rest, s.faces, s.meta, s.text, s.token_idx)
+    assert (decode_latent_sample(raw).token_idx == s.token_idx).all()  # round trip
+    for bad in (s.token_idx[:-1], s.token_idx * 0 + s.rest.shape[0], s.token_idx * 0 - 1):
+        with pytest.raises(LatentShardError, match="token_idx"):
+            encode_latent_sample(s.key, s.shape_latent, s.mu, s.logvar, s.rest, s.faces, s.meta, s.text, bad)
 
 
 def test_latents_are_of_rest_normalised_clips(latent_root, gen_data_root):

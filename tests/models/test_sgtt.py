@@ -164,6 +164,42 @@ def test_text_tokens_off_leaves_the_pooled_text_alone():
         SGTT.from_preset("tiny", text_dim=D_TEXT, text_tokens=False)
 
 
+def test_token_positions_reach_the_output_and_padding_stays_out():
+    # token_pos_bands > 0: each token's rest position joins V0^n. The output depends on the
+    # positions, a padded batch (NaN positions on padding) equals each sample alone, it trains
+    # (gradients reach the position path), and a call without positions is refused.
+    net = _net(token_pos_bands=3)
+    sizes = [(2, 7, 5), (1, 4, 3)]
+    samples = [_sample(*s, seed=10 + i) for i, s in enumerate(sizes)]
+    pos = [torch.rand(1, n, 3, generator=torch.Generator().manual_seed(20 + i)) - 0.5
+           for i, (_, n, _) in enumerate(sizes)]
+    with torch.no_grad():
+        zs, ts, ss, xs = samples[0]
+        base = net(zs, ts, ss, xs, token_pos=pos[0])
+        moved = net(zs, ts, ss, xs, token_pos=pos[0].roll(1, dims=1))  # same points, other tokens
+        assert (base - moved).abs().max() > 1e-3
+        B, Cm, nm, Lm = 2, 2, 7, 5
+        z, shape, text = torch.zeros(B, Cm, nm, 32), torch.zeros(B, nm, 32), torch.zeros(B, Lm, D_TEXT)
+        tp, t = torch.full((B, nm, 3), float("nan")), torch.zeros(B)
+        tm, cm, xm = (torch.zeros(B, k, dtype=torch.bool) for k in (nm, Cm, Lm))
+        for b, ((C, n, L), (zb, tb, sb, xb)) in enumerate(zip(sizes, samples)):
+            z[b, :C, :n], t[b], shape[b, :n], text[b, :L], tp[b, :n] = zb[0], tb[0], sb[0], xb[0], pos[b][0]
+            tm[b, :n], cm[b, :C], xm[b, :L] = True, True, True
+        v = net(z, t, shape, text, token_mask=tm, chunk_mask=cm, text_mask=xm, token_pos=tp)
+        assert torch.isfinite(v).all()
+        for b, ((C, n, L), (zb, tb, sb, xb)) in enumerate(zip(sizes, samples)):
+            torch.testing.assert_close(v[b, :C, :n], net(zb, tb, sb, xb, token_pos=pos[b])[0], atol=2e-5, rtol=1e-4)
+    net.train()
+    net(zs, ts, ss, xs, token_pos=pos[0]).square().mean().backward()
+    assert net.x_embed.weight.grad[:, -net.pos_embed.out_dim:].abs().sum() > 0
+    with pytest.raises(ValueError, match="token_pos"):
+        net(zs, ts, ss, xs)
+    with pytest.raises(ValueError, match="token_pos"):
+        net(zs, ts, ss, xs, token_pos=pos[0][:, :3])
+    with pytest.raises(ValueError, match="token_pos_bands"):
+        SGTT.from_preset("tiny", text_dim=D_TEXT, token_pos_bands=-1)
+
+
 def test_fresh_model_trains_output_head():
     torch.manual_seed(0)
     net = SGTT.from_preset("tiny", text_dim=D_TEXT)
