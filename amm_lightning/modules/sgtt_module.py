@@ -435,6 +435,14 @@ class SGTTLitModule(BaseLitModule):
                 from amm_lightning.data.latent_shards import text_mismatch
 
                 raise ConditioningMismatchError(text_mismatch(m, ours, self.vae_bundle))
+            if getattr(getattr(self.net, "cfg", None), "token_pos_bands", 0) and \
+                    not (m.get("encode_settings") or {}).get("token_idx"):
+                from amm_lightning.data.latent_shards import encode_command
+
+                raise ConditioningMismatchError(
+                    f"{m.get('folder', m.get('subset'))}: latents without token positions (encoded before "
+                    f"token_idx.npy was stored), but model.net.token_pos_bands={self.net.cfg.token_pos_bands} "
+                    f"needs them (re-encode: {encode_command(m.get('folder', '.'), self.vae_bundle, m)})")
             if m.get("normalise", "rest") != "rest":
                 raise ConditioningMismatchError(
                     f"latent shards {m.get('subset')!r} were encoded in {m.get('normalise')!r} coordinates; "

@@ -123,3 +123,15 @@ def test_datamodule_text_encoder_check_names_the_folder(tmp_path):
         f"uses 'minilm' (weights bbbbbbbbbbbb...) (re-encode with this text encoder: python -m "
         f"amm_lightning.encode_latents --bundle exports/vae --data-dir /data/demo --shards {TRAIN} --out {tmp_path} "
         "--text-encoder minilm)")
+
+
+def test_latents_without_token_positions_for_an_sgtt_that_needs_them(monkeypatch, capsys, tiny_vae_bundle,
+                                                                     latents, tmp_path):
+    folder = latents / "latents" / "demo" / TRAIN
+    settings = json.loads((folder / "manifest.json").read_text())["encode_settings"]
+    assert settings.pop("token_idx") is True  # what encode_latents writes now
+    _edit_manifest(folder, encode_settings=settings)  # a folder written before token_idx.npy
+    assert _amm_train(monkeypatch, tmp_path / "run", latents, tiny_vae_bundle, "model.net.token_pos_bands=2") == 2
+    line = _error_line(capsys)
+    assert line.startswith(f"amm-train: error: {folder}: latents without token positions"), line
+    assert "model.net.token_pos_bands=2" in line and "(re-encode: python -m amm_lightning.encode_latents" in line
