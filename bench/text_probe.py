@@ -1,0 +1,67 @@
+"""Is the text encoder the limit on paraphrased prompts? A linear classifier (softmax regression)
+from the encoder's pooled states of the procedural training captions to their motion words, read
+on the benchmark's paraphrases (amm_lightning.benchmark.PARAPHRASES, 8 objects x 9 words), next
+to the nearest-training-caption reading the benchmark prints. Pooled = masked mean of the token
+states, as is or per-token LayerNormed first (what the SGTT's pooled path averages), optionally
+L2-normalised.
+
+    python bench/text_probe.py [--encoder minilm]
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import torch
+import torch.nn.functional as F
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--encoder", default="minilm")
+    p.add_argument("--steps", type=int, default=500)
+    p.add_argument("--threads", type=int, default=2)
+    args = p.parse_args()
+    from amm_lightning.benchmark import PARAPHRASES
+    from amm_lightning.models.text_encoder import build_text_encoder
+    from data_prep.synthetic import CAPTIONS, MESH_OBJECT_NAMES, MOTIONS, OBJECT_NAMES
+
+    torch.set_num_threads(args.threads)
+    enc = build_text_encoder(args.encoder)
+    objs = sorted({o for names in OBJECT_NAMES.values() for o in names} | set(MESH_OBJECT_NAMES))
+    caps = [(t.format(obj=o), i) for i, w in enumerate(MOTIONS) for t in CAPTIONS[w] for o in objs]
+    held = ["alien", "ball", "cube", "tube", "ring", "figure", "arm", "flag"]
+    paras = [(PARAPHRASES[w].format(obj=o), i) for i, w in enumerate(MOTIONS) for o in held]
+    y, yp = torch.tensor([i for _, i in caps]), torch.tensor([i for _, i in paras])
+
+    def pooled(texts: list[str], layer_norm: bool) -> torch.Tensor:
+        with torch.no_grad():
+            st = enc(texts)
+        x, m = st.tokens.float(), st.mask[..., None].float()
+        if layer_norm:
+            x = F.layer_norm(x, x.shape[-1:])
+        return (x * m).sum(1) / m.sum(1).clamp(min=1)
+
+    print(f"{len(caps)} training captions, {len(paras)} paraphrases, {len(MOTIONS)} words")
+    for layer_norm in (False, True):
+        xc, xp = pooled([c for c, _ in caps], layer_norm), pooled([q for q, _ in paras], layer_norm)
+        for l2 in (False, True):
+            a, b = (F.normalize(xc, dim=-1), F.normalize(xp, dim=-1)) if l2 else (xc, xp)
+            torch.manual_seed(0)
+            lin = torch.nn.Linear(a.shape[1], len(MOTIONS))
+            opt = torch.optim.AdamW(lin.parameters(), lr=1e-2, weight_decay=1e-2)
+            for _ in range(args.steps):
+                loss = F.cross_entropy(lin(a), y)
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+            with torch.no_grad():
+                pred = lin(b).argmax(1)
+                near = y[(F.normalize(b, dim=-1) @ F.normalize(a, dim=-1).T).argmax(1)]
+            per = " ".join(f"{w} {int(((pred == yp) & (yp == i)).sum())}" for i, w in enumerate(MOTIONS))
+            print(f"layer_norm {layer_norm!s:5} l2 {l2!s:5}: linear probe {float((pred == yp).float().mean()):.3f} "
+                  f"({per}); nearest caption {float((near == yp).float().mean()):.3f}")
+
+
+if __name__ == "__main__":
+    main()
