@@ -35,8 +35,9 @@ joint attention, so the pooled vector is the text's only path (a measured diagno
 Token positions (``token_pos_bands`` > 0; 0 = the paper): each token's rest position (its FPS
 vertex, token_pos (B, n, 3)) as Fourier features joins V0^n wherever V0^n goes. Why: a rigid
 turn moves a token by (R_t - I) p, a function of its position p; V0^n carries p only loosely
-(a linear read-out of the demo VAE's V0^n explains ~78% of its variance), so the tokens of a
-generated spin disagree and the mesh tears.
+(a linear read-out of the demo VAE's V0^n explains ~78% of its variance: bench/probe_shape_positions.py).
+With positions the demo's SGTT makes the turns, twists and bends of its training shapes (32 frames:
+45-49 of 63 right against 32-35; docs/BENCHMARKS.md).
 
 Padding: token_mask (B, n), chunk_mask (B, C), text_mask (B, L), bool, True = real. Attention
 uses key-padding masks; a sequence whose keys are all padding attends to everything instead
