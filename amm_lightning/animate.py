@@ -141,7 +141,8 @@ def animate(vae, sgtt, text_encoder, vertices, faces, prompts: str | Sequence[st
     m_v, s_v = stats["vertex"]
     shape_lat = ((shape.v0_latent.float() - m_v) / s_v).expand(P * S, n, D)
     token_mask = shape.token_mask.expand(P * S, n)
-    token_pos = torch.as_tensor(v_norm, device=device)[shape.token_idx[0]].float()[None].expand(P * S, n, 3)
+    rest = torch.as_tensor(v_norm, device=device)  # (N, 3)
+    token_pos = rest[shape.token_idx[0]].float()[None].expand(P * S, n, 3)
     C = int(vae.num_chunks(num_frames))
     chunk_mask = torch.ones(P * S, C, dtype=torch.bool, device=device)
 
@@ -167,7 +168,6 @@ def animate(vae, sgtt, text_encoder, vertices, faces, prompts: str | Sequence[st
     z = sample_ode(velocity, noise, steps=steps, method=sampler, callback=on_step)  # (P*S, C, n, D)
     m_t, s_t = stats["traj"]
     z = z.float() * s_t + m_t
-    rest = torch.as_tensor(v_norm, device=device)
     out = torch.empty(P * S, num_frames, v.shape[0], 3, dtype=torch.float32)
     for i in range(P * S):  # one decode at a time bounds memory on large meshes
         with torch.autocast(device_type=device.type, enabled=False):

@@ -22,16 +22,17 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=500)
     p.add_argument("--threads", type=int, default=2)
     args = p.parse_args()
-    from amm_lightning.benchmark import PARAPHRASES
+    from amm_lightning.benchmark import prompt_for
+    from amm_lightning.evaluation.text_use import caption_words
     from amm_lightning.models.text_encoder import build_text_encoder
-    from data_prep.synthetic import CAPTIONS, MESH_OBJECT_NAMES, MOTIONS, OBJECT_NAMES
+    from data_prep.synthetic import MOTIONS
 
     torch.set_num_threads(args.threads)
     enc = build_text_encoder(args.encoder)
-    objs = sorted({o for names in OBJECT_NAMES.values() for o in names} | set(MESH_OBJECT_NAMES))
-    caps = [(t.format(obj=o), i) for i, w in enumerate(MOTIONS) for t in CAPTIONS[w] for o in objs]
+    word_index = {w: i for i, w in enumerate(MOTIONS)}
+    caps = sorted((c, word_index[w]) for c, w in caption_words().items())  # every procedural caption, lower case
     held = ["alien", "ball", "cube", "tube", "ring", "figure", "arm", "flag"]
-    paras = [(PARAPHRASES[w].format(obj=o), i) for i, w in enumerate(MOTIONS) for o in held]
+    paras = [(prompt_for(w, o), i) for i, w in enumerate(MOTIONS) for o in held]
     y, yp = torch.tensor([i for _, i in caps]), torch.tensor([i for _, i in paras])
 
     def pooled(texts: list[str], layer_norm: bool) -> torch.Tensor:

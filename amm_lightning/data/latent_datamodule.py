@@ -75,7 +75,7 @@ def collate_latents(samples: list[LatentSample], skipped: int = 0) -> dict:
     if all(s.token_idx is not None for s in samples):  # the tokens' rest positions (SGTT token_pos_bands)
         pos = np.zeros((B, n, 3), np.float32)
         for b, s in enumerate(samples):
-            pos[b, :s.num_tokens] = s.rest[s.token_idx]
+            pos[b, :s.num_tokens] = s.token_pos
         batch["token_pos"] = torch.from_numpy(pos)
     if all(s.text is not None for s in samples):
         L, Dt = max(s.text.shape[0] for s in samples), samples[0].text.shape[1]

@@ -101,6 +101,11 @@ class LatentSample:
         return self.mu.shape[0]
 
     @property
+    def token_pos(self) -> np.ndarray | None:
+        """(n, 3) each token's rest position, or None (latents written before token_idx.npy)."""
+        return None if self.token_idx is None else self.rest[self.token_idx]
+
+    @property
     def caption(self) -> str:
         return str(self.meta.get("caption", ""))
 

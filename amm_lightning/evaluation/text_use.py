@@ -87,7 +87,7 @@ def text_use(bundle, folder: str, max_samples: int = 64, timesteps=TIMESTEPS, se
         other = samples[others[int(rng.integers(len(others)))]]
         z = (torch.as_tensor(s.mu, device=device)[None] - m_t) / s_t  # (1, C, n, D)
         shape = (torch.as_tensor(s.shape_latent, device=device)[None] - m_v) / s_v  # (1, n, D)
-        pos = None if s.token_idx is None else torch.as_tensor(s.rest[s.token_idx], device=device)[None]  # (1, n, 3)
+        pos = None if s.token_pos is None else torch.as_tensor(s.token_pos, device=device)[None]  # (1, n, 3)
         texts = {"own": (torch.as_tensor(s.text, device=device)[None], None),
                  "other_word": (torch.as_tensor(other.text, device=device)[None], None),
                  "null": (null_tokens, null_mask)}
