@@ -31,12 +31,6 @@ vector to the timestep embedding, so the text reaches every AdaLN modulation dir
 only through the joint attention: c = t_emb + MLP(masked mean of the normalised text states).
 ``text_tokens=False`` (with text_pooled; default on = the paper) hides the text states from the
 joint attention, so the pooled vector is the text's only path (a measured diagnostic).
-``text_pool`` says what is pooled ("layer_norm": the mean of the per-token normalised states;
-"sentence": the L2-normalised mean of the raw states, the encoder's sentence embedding) and
-``text_rank`` > 0 passes it through a linear bottleneck of that many directions first (0 = none).
-Why: the SGTT reads its training captions' phrasings well but paraphrases poorly, while a linear
-read-out of the sentence embedding reads the paraphrases (bench/text_probe.py); a few linear
-directions are what such a read-out uses, and all a bottleneck lets through.
 
 Token positions (``token_pos_bands`` > 0; 0 = the paper): each token's rest position (its FPS
 vertex, token_pos (B, n, 3)) as Fourier features joins V0^n wherever V0^n goes. Why: a rigid
@@ -76,7 +70,6 @@ SGTT_PRESETS: dict[str, dict] = {
 }
 
 SHAPE_GUIDANCE = ("input", "every_block", "both")
-TEXT_POOLS = ("layer_norm", "sentence")
 
 
 def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
@@ -276,8 +269,6 @@ class SGTTConfig:
     text_pooled: bool = False
     text_tokens: bool = True
     token_pos_bands: int = 0
-    text_pool: str = "layer_norm"
-    text_rank: int = 0
 
     def __post_init__(self):
         if self.shape_guidance not in SHAPE_GUIDANCE:
@@ -289,14 +280,7 @@ class SGTTConfig:
         if isinstance(self.token_pos_bands, bool) or int(self.token_pos_bands) != self.token_pos_bands \
                 or self.token_pos_bands < 0:
             raise ValueError(f"SGTT: token_pos_bands must be a whole number >= 0, got {self.token_pos_bands!r}")
-        if self.text_pool not in TEXT_POOLS:
-            raise ValueError(f"SGTT: text_pool must be one of {TEXT_POOLS}, got {self.text_pool!r}")
-        if isinstance(self.text_rank, bool) or int(self.text_rank) != self.text_rank or self.text_rank < 0:
-            raise ValueError(f"SGTT: text_rank must be a whole number >= 0, got {self.text_rank!r}")
-        if (self.text_pool != "layer_norm" or self.text_rank) and not self.text_pooled:
-            raise ValueError("SGTT: text_pool / text_rank shape the pooled text: they need text_pooled=True")
         self.shape_dim = self.shape_dim or self.latent_dim
-        self.text_rank = int(self.text_rank)
         self.mlp_ratio = float(self.mlp_ratio)
         self.token_pos_bands = int(self.token_pos_bands)
 
@@ -344,11 +328,8 @@ class SGTT(nn.Module):
         self.text_norm = nn.LayerNorm(text_dim, elementwise_affine=False, eps=1e-6)  # encoders differ in scale
         self.text_embed = nn.Linear(text_dim, width)
         self.text_pooled, self.text_tokens = cfg.text_pooled, cfg.text_tokens
-        self.text_pool = cfg.text_pool
-        if cfg.text_pooled:  # text_rank > 0: a linear bottleneck of that many directions first
-            self.pool_down = nn.Linear(text_dim, cfg.text_rank, bias=False) if cfg.text_rank else None
-            self.pool_embed = nn.Sequential(nn.Linear(cfg.text_rank or text_dim, width), nn.SiLU(),
-                                            nn.Linear(width, width))
+        if cfg.text_pooled:
+            self.pool_embed = nn.Sequential(nn.Linear(text_dim, width), nn.SiLU(), nn.Linear(width, width))
         self.blocks = nn.ModuleList(SGTTBlock(width, cfg.heads, cfg.mlp_ratio, text_out=i < cfg.depth - 1)
                                     for i in range(cfg.depth))
         self.final = FinalLayer(width, cfg.latent_dim)
@@ -370,8 +351,7 @@ class SGTT(nn.Module):
         for m in self.modules():
             if isinstance(m, nn.Linear):
                 nn.init.xavier_uniform_(m.weight)
-                if m.bias is not None:
-                    nn.init.zeros_(m.bias)
+                nn.init.zeros_(m.bias)
         for lin in (self.t_embed.mlp[0], self.t_embed.mlp[2]):
             nn.init.normal_(lin.weight, std=0.02)
         zero = [self.final.mod[-1], self.final.linear]
@@ -431,8 +411,10 @@ class SGTT(nn.Module):
         x = torch.where(real, self.x_embed(x), zero.to(self.x_embed.weight.dtype))  # (B, C, n, W)
         temb = self.t_embed(t)  # (B, W)
         text_n = self.text_norm(text)  # (B, L, D)
-        if self.text_pooled:
-            temb = temb + self.pool_embed(self._pool_text(text, text_n, text_mask).to(temb.dtype))  # (B, W)
+        if self.text_pooled:  # masked mean over the real text tokens -> (B, D) -> (B, W)
+            m = text_mask[:, :, None].to(text_n.dtype)
+            pooled = (text_n * m).sum(1) / m.sum(1).clamp(min=1.0)
+            temb = temb + self.pool_embed(pooled.to(temb.dtype))
         cond_x = temb[:, None, None, :]  # (B, 1, 1, W)
         if self.shape_in_blocks:
             cond_x = cond_x + self.shape_embed(shape_latent.to(temb.dtype))[:, None]  # (B, 1, n, W)
@@ -452,19 +434,7 @@ class SGTT(nn.Module):
         v = self.final(x, cond_x)  # (B, C, n, 32)
         return torch.where(real, v, torch.zeros((), dtype=v.dtype, device=dev))
 
-    def _pool_text(self, text: torch.Tensor, text_n: torch.Tensor, text_mask: torch.Tensor) -> torch.Tensor:
-        """The pooled text (B, D), or (B, text_rank) through the bottleneck. "layer_norm": masked mean
-        of the per-token normalised states; "sentence": masked mean of the raw states, L2-normalised
-        (x sqrt(D): unit RMS), the sentence embedding a MiniLM-style encoder is trained to make
-        semantic (a linear probe reads the paraphrases best from it: bench/text_probe.py)."""
-        m = text_mask[:, :, None].to(text_n.dtype)
-        src = text_n if self.text_pool == "layer_norm" else text.to(text_n.dtype)
-        pooled = (src * m).sum(1) / m.sum(1).clamp(min=1.0)  # (B, D)
-        if self.text_pool == "sentence":
-            pooled = F.normalize(pooled.float(), dim=-1).to(pooled.dtype) * math.sqrt(pooled.shape[-1])
-        return pooled if self.pool_down is None else self.pool_down(pooled)
-
     def extra_repr(self) -> str:
         return (f"latent_dim={self.latent_dim}, width={self.width}, depth={self.depth}, heads={self.heads}, "
                 f"text_dim={self.text_dim}, shape_guidance={self.shape_guidance!r}, text_pooled={self.text_pooled}, "
-                f"token_pos_bands={self.cfg.token_pos_bands}, text_pool={self.text_pool!r}, text_rank={self.cfg.text_rank}")
+                f"token_pos_bands={self.cfg.token_pos_bands}")

@@ -18,8 +18,6 @@ net:
   text_pooled: false       # paper: off; true adds the pooled text to every modulation (SD3; models/sgtt.py)
   text_tokens: true        # paper: on (the joint attention sees the text states); false: the pooled text alone
   token_pos_bands: 0       # paper: 0 (V0^n alone); > 0 adds each token's rest position as Fourier features (models/sgtt.py)
-  text_pool: layer_norm    # pooled text: layer_norm (mean of normalised states) | sentence (L2-normalised mean of raw states)
-  text_rank: 0             # > 0: the pooled text through a linear bottleneck of that many directions (models/sgtt.py)
 
 # exported VAE bundle (python -m amm_lightning.export ...); its hash is recorded and checked
 vae_bundle: ${paths.export_dir}/vae_curriculum

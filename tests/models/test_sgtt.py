@@ -164,39 +164,6 @@ def test_text_tokens_off_leaves_the_pooled_text_alone():
         SGTT.from_preset("tiny", text_dim=D_TEXT, text_tokens=False)
 
 
-def test_sentence_pooling_and_the_text_bottleneck():
-    # text_pool="sentence": the pooled text is the L2-normalised mean of the raw states (x sqrt(D)),
-    # so rescaling one token changes it where per-token LayerNorm pooling does not; text_rank: the
-    # pooled text reaches the network only through that many directions (a zero bottleneck: no text).
-    zs, ts, ss, xs = _sample(2, 6, 3, seed=7)
-    louder = xs.clone()
-    louder[:, 1] *= 4.0  # one token 4x: the same per-token normalised states, another raw mean
-    gaps = {}
-    for pool in ("layer_norm", "sentence"):
-        net = _net(text_pooled=True, text_tokens=False, text_pool=pool)
-        with torch.no_grad():
-            gaps[pool] = (net(zs, ts, ss, xs) - net(zs, ts, ss, louder)).abs().max().item()
-            assert torch.allclose(net(zs, ts, ss, xs), net(zs, ts, ss, 3.0 * xs), atol=1e-5)  # scale-free
-    assert gaps["layer_norm"] < 1e-4 < 1e-3 < gaps["sentence"], gaps
-
-    net = _net(text_pooled=True, text_tokens=False, text_pool="sentence", text_rank=3)
-    mask = torch.tensor([[True, True, False]])
-    with torch.no_grad():
-        mean = xs[:, :2].mean(1)
-        want = net.pool_down(torch.nn.functional.normalize(mean, dim=-1) * D_TEXT ** 0.5)  # (1, 3)
-        got = net._pool_text(xs, net.text_norm(xs), mask)
-        assert got.shape == (1, 3) and torch.allclose(got, want, atol=1e-5)
-        other = torch.randn(xs.shape, generator=torch.Generator().manual_seed(8))
-        assert (net(zs, ts, ss, xs) - net(zs, ts, ss, other)).abs().max() > 1e-3
-        net.pool_down.weight.zero_()
-        assert torch.allclose(net(zs, ts, ss, xs), net(zs, ts, ss, other), atol=1e-6)
-    for bad, match in [(dict(text_pooled=True, text_pool="max"), "text_pool"),
-                       (dict(text_pooled=True, text_rank=-1), "text_rank"),
-                       (dict(text_rank=4), "text_pooled"), (dict(text_pool="sentence"), "text_pooled")]:
-        with pytest.raises(ValueError, match=match):
-            SGTT.from_preset("tiny", text_dim=D_TEXT, **bad)
-
-
 def test_token_positions_reach_the_output_and_padding_stays_out():
     # token_pos_bands > 0: each token's rest position joins V0^n. The output depends on the
     # positions, a padded batch (NaN positions on padding) equals each sample alone, it trains
