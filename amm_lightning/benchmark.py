@@ -66,10 +66,9 @@ class BenchmarkError(ValueError):
 
 
 def training_captions() -> set[str]:
-    """Every caption data_prep.synthetic can write (templates x object names x endings), lower case."""
-    from amm_lightning.evaluation.text_use import caption_words
-
-    return set(caption_words())
+    """Every caption data_prep.synthetic can write (all templates x object names), lower case."""
+    return {t.format(obj=o).lower() for temps in CAPTIONS.values() for t in temps
+            for names in OBJECT_NAMES.values() for o in names}
 
 
 def prompt_for(word: str, obj: str, training_caption: bool = False) -> str:

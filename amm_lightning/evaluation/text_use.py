@@ -19,16 +19,15 @@ from collections import defaultdict
 
 import numpy as np
 
-from data_prep.synthetic import CAPTION_FILLERS, CAPTIONS, MESH_OBJECT_NAMES, OBJECT_NAMES
+from data_prep.synthetic import CAPTIONS, MESH_OBJECT_NAMES, OBJECT_NAMES
 
 TIMESTEPS = (0.3, 0.6, 0.9)
 
 
 def caption_words() -> dict[str, str]:
-    """Every procedural caption (lower case, with and without each ending) -> its motion word."""
+    """Every procedural caption (lower case) -> its motion word."""
     objs = {o for names in OBJECT_NAMES.values() for o in names} | set(MESH_OBJECT_NAMES)
-    return {(t.format(obj=o) + e).lower(): w for w, temps in CAPTIONS.items() for t in temps for o in objs
-            for e in ("",) + CAPTION_FILLERS}
+    return {t.format(obj=o).lower(): w for w, temps in CAPTIONS.items() for t in temps for o in objs}
 
 
 def read_latent_samples(folder: str, limit: int) -> list:

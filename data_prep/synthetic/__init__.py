@@ -56,19 +56,6 @@ CAPTIONS = {
              "a {obj} flapping"),
 }
 
-# Motion-neutral endings a caption may get (manner, tempo, scene; about half the captions stay
-# bare): a caption in the wild says more than its motion, and an SGTT trained on bare templates
-# reads an added phrase as another motion (bench/text_velocity_read.py). None of these phrases
-# or their words are in the benchmark's paraphrases.
-CAPTION_FILLERS = (" slowly", " quickly", " gently", " with energy", " in a loop", " for a few seconds",
-                   " on a white background", " in the middle of the room", " under soft light",
-                   ", shown from the side", ", a short clip", ", rendered in 3D", " while the camera stays still")
-
-
-def caption_filler(draw: int) -> str:
-    """The ending of a clip's caption from its ``filler`` draw: "" half of the time."""
-    i = int(draw) % (2 * len(CAPTION_FILLERS))
-    return CAPTION_FILLERS[i] if i < len(CAPTION_FILLERS) else ""
 
 # --------------------------------------------------------------------------- shapes
 
@@ -301,7 +288,6 @@ def _clip_draws(rng: np.random.Generator) -> dict:
         "scale": float(np.exp(rng.uniform(-1.0, 1.0))),
         # drawn last, so the draws above stay what they were before it existed
         "stretch": rng.uniform(-1.0, 1.0, size=3).tolist(),
-        "filler": int(rng.integers(1 << 30)),  # after stretch, for the same reason
     }
 
 
@@ -412,7 +398,7 @@ def make_clip(seed: int, index: int, fps: float = 30.0, mesh: str | None = None,
     rot = clip_rotation(s["rotation"], orientation)
     frames = frames @ rot.T * s["scale"] + np.array([0.3, -0.2, 0.1]) * s["scale"]
     templates = CAPTIONS[s["motion"]]
-    caption = templates[s["caption"] % len(templates)].format(obj=obj) + caption_filler(s["filler"])
+    caption = templates[s["caption"] % len(templates)].format(obj=obj)
     return AnimatedMesh(frames.astype(np.float32), f.astype(np.int64), float(fps),
                         f"{s['shape']}_{s['motion']}", name,
                         "CC0-1.0 (procedural, amm_lightning data_prep.synthetic)", caption,

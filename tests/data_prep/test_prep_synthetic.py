@@ -4,8 +4,7 @@ import numpy as np
 import pytest
 
 from data_prep.process import PrepConfig, clean_clip, iter_windows
-from data_prep.synthetic import (CAPTION_FILLERS, CAPTIONS, MOTIONS, SHAPES, animate, clip_spec, make_clip,
-                                 make_shape)
+from data_prep.synthetic import MOTIONS, SHAPES, animate, make_clip, make_shape
 
 
 def test_reproducible_and_varied():
@@ -17,29 +16,6 @@ def test_reproducible_and_varied():
     assert min(sizes) < 100 and max(sizes) > 1000
     assert len({c.caption for c in clips}) > 40
     assert len({c.clip for c in clips}) > 25
-
-
-def test_captions_end_bare_or_with_a_motion_neutral_phrase():
-    # a caption is its word's template + one of CAPTION_FILLERS or nothing (about half each); the
-    # text-use check and the benchmark's caption list know every such caption and its word
-    from amm_lightning.benchmark import PARAPHRASES, training_captions
-    from amm_lightning.evaluation.text_use import caption_words
-
-    words = caption_words()
-    endings = []
-    for i in range(80):
-        spec, cap = clip_spec(0, i), make_clip(0, i).caption
-        assert words[cap.lower()] == spec["motion"], cap
-        stem = [t for t in CAPTIONS[spec["motion"]] if cap.startswith(t.split("{obj}")[0])]
-        assert stem, cap
-        endings.append(next((e for e in CAPTION_FILLERS if cap.endswith(e)), ""))
-    bare = endings.count("")
-    assert 20 <= bare <= 60 and len(set(endings)) >= 8, (bare, set(endings))
-    fillers = " ".join(CAPTION_FILLERS).lower().replace(",", " ").split()
-    para_words = {w for p in PARAPHRASES.values() for w in p.format(obj="").lower().replace(",", " ").split()}
-    assert not para_words & (set(fillers) - {"the", "a", "in", "of", "on", "for", "from", "while"}), \
-        para_words & set(fillers)
-    assert not {p.format(obj="alien").lower() for p in PARAPHRASES.values()} & training_captions()
 
 
 def test_every_shape_and_motion_gives_windows():
