@@ -223,10 +223,9 @@ def text_retrieval_accuracy(encoder, objs: list[str]) -> float:
     return float(np.mean(hits))
 
 
-def vae_reconstruction(vae, frames: np.ndarray, faces: np.ndarray, device="cpu") -> np.ndarray:
-    """The VAE's reconstruction (posterior means) of a motion (T, N, 3), encoded in the
-    rest-pose coordinates the SGTT's latents use, mapped back: the best any SGTT on this VAE
-    can do, whatever it learns from the text."""
+def motion_batch(frames: np.ndarray, faces: np.ndarray, device="cpu") -> tuple[dict, np.ndarray, np.ndarray, float]:
+    """A motion (T, N, 3) as a VAE batch of one in the rest-pose coordinates the SGTT's latents
+    use: (batch, normalised frames (T, N, 3), center, scale); x = v * scale + center maps back."""
     import torch
 
     from amm_lightning.animate import normalise_rest
@@ -239,6 +238,16 @@ def vae_reconstruction(vae, frames: np.ndarray, faces: np.ndarray, device="cpu")
                           normals=vertex_normals_np(v[0], faces), caption="", center=np.asarray(center, np.float32),
                           scale=float(scale), num_chunks=-(-len(v) // CHUNK))
     b = {k: (x.to(device) if torch.is_tensor(x) else x) for k, x in collate_samples([sample]).items()}
+    return b, v, center, scale
+
+
+def vae_reconstruction(vae, frames: np.ndarray, faces: np.ndarray, device="cpu") -> np.ndarray:
+    """The VAE's reconstruction (posterior means) of a motion (T, N, 3), encoded in the
+    rest-pose coordinates the SGTT's latents use, mapped back: the best any SGTT on this VAE
+    can do, whatever it learns from the text."""
+    import torch
+
+    b, v, center, scale = motion_batch(frames, faces, device)
     with torch.no_grad(), torch.autocast(device_type=torch.device(device).type, enabled=False):
         out = vae(b["vertices"], b["vertex_mask"], b["edge_index"], normals=b["normals"], frame_mask=b["frame_mask"],
                   faces=b["faces"], sample_posterior=False)

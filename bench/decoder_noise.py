@@ -29,10 +29,7 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2)
     args = p.parse_args()
     from amm_lightning import benchmark as bm
-    from amm_lightning.animate import normalise_rest
     from amm_lightning.bundles import load_sgtt_bundle
-    from amm_lightning.data.collate import LoaderSample, collate_samples
-    from amm_lightning.geometry import one_ring_edges, vertex_normals_np
 
     torch.set_num_threads(args.threads)
     bundle = load_sgtt_bundle(args.bundle)
@@ -44,13 +41,7 @@ def main() -> None:
     for m in meshes:
         for word in args.words.split(","):
             frames = bm.ground_truth(m, word, args.frames)
-            _, center, scale = normalise_rest(frames[0])
-            v = ((frames - center) / scale).astype(np.float32)
-            s = LoaderSample(key="gt", vertices=v, faces=m["faces"], edges=one_ring_edges(m["faces"], v.shape[1]),
-                             normals=vertex_normals_np(v[0], m["faces"]), caption="",
-                             center=np.asarray(center, np.float32), scale=float(scale),
-                             num_chunks=-(-args.frames // 16))
-            b = collate_samples([s])
+            b, v, center, scale = bm.motion_batch(frames, m["faces"])
             with torch.no_grad():
                 enc = vae.encode(b["vertices"], b["vertex_mask"], b["edge_index"], normals=b["normals"],
                                  frame_mask=b["frame_mask"], faces=b["faces"])

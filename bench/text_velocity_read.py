@@ -33,7 +33,7 @@ def main() -> None:
     args = p.parse_args()
     from amm_lightning.benchmark import PARAPHRASES
     from amm_lightning.bundles.sgtt import load_sgtt_bundle
-    from amm_lightning.evaluation.text_use import caption_words, read_latent_samples
+    from amm_lightning.evaluation.text_use import caption_words, read_latent_samples, standardised_inputs
     from data_prep.synthetic import CAPTIONS, MOTIONS
 
     torch.set_num_threads(args.threads)
@@ -55,17 +55,10 @@ def main() -> None:
     word = torch.tensor([i for i, _, _ in sents])
     tmpl = torch.tensor([k for _, k, _ in sents])
 
-    def stat(name):
-        return (torch.tensor(np.asarray(stats[name]["mean"], np.float32)),
-                torch.tensor(np.asarray(stats[name]["std"], np.float32)))
-
-    (m_t, s_t), (m_v, s_v) = stat("traj"), stat("vertex")
     g = torch.Generator().manual_seed(0)
     loto, para, strength = [], np.zeros((len(MOTIONS), len(MOTIONS)), int), []
     for s in samples:
-        z = (torch.tensor(s.mu)[None] - m_t) / s_t  # (1, C, n, 32)
-        shape = (torch.tensor(s.shape_latent)[None] - m_v) / s_v  # (1, n, 32)
-        pos = None if s.token_pos is None else torch.tensor(s.token_pos)[None]
+        z, shape, pos = standardised_inputs(s, stats)  # (1, C, n, 32), (1, n, 32), (1, n, 3) | None
         for t in args.timesteps:
             eps = torch.randn(z.shape, generator=g)
             tt = torch.full((1,), float(t))

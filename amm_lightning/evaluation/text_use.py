@@ -54,6 +54,22 @@ def read_latent_samples(folder: str, limit: int) -> list:
     return out
 
 
+def standardised_inputs(sample, stats: dict, device: str = "cpu"):
+    """A LatentSample as the SGTT sees it: (z (1, C, n, D), shape latent (1, n, D), both standardised
+    with ``stats`` (bundle.latent_stats), token positions (1, n, 3) or None)."""
+    import torch
+
+    def stat(name):
+        return (torch.as_tensor(np.asarray(stats[name]["mean"], np.float32), device=device),
+                torch.as_tensor(np.asarray(stats[name]["std"], np.float32), device=device))
+
+    (m_t, s_t), (m_v, s_v) = stat("traj"), stat("vertex")
+    z = (torch.as_tensor(sample.mu, device=device)[None] - m_t) / s_t
+    shape = (torch.as_tensor(sample.shape_latent, device=device)[None] - m_v) / s_v
+    pos = None if sample.token_pos is None else torch.as_tensor(sample.token_pos, device=device)[None]
+    return z, shape, pos
+
+
 def text_use(bundle, folder: str, max_samples: int = 64, timesteps=TIMESTEPS, seed: int = 0,
              device: str = "cpu") -> dict:
     """{"samples": k, "loss": {t: {"own", "other_word", "null"}}, "mean": {...}} (see module doc)."""
@@ -69,11 +85,6 @@ def text_use(bundle, folder: str, max_samples: int = 64, timesteps=TIMESTEPS, se
     null = enc.null(1)
     null_tokens, null_mask = null.tokens.float().to(device), null.mask.bool().to(device)
 
-    def stat(name):
-        return (torch.as_tensor(np.asarray(stats[name]["mean"], np.float32), device=device),
-                torch.as_tensor(np.asarray(stats[name]["std"], np.float32), device=device))
-
-    (m_t, s_t), (m_v, s_v) = stat("traj"), stat("vertex")
     rng, g = np.random.default_rng(seed), torch.Generator().manual_seed(seed)
     by_word = defaultdict(list)
     for i, s in enumerate(samples):
@@ -85,9 +96,7 @@ def text_use(bundle, folder: str, max_samples: int = 64, timesteps=TIMESTEPS, se
         if not others:
             continue
         other = samples[others[int(rng.integers(len(others)))]]
-        z = (torch.as_tensor(s.mu, device=device)[None] - m_t) / s_t  # (1, C, n, D)
-        shape = (torch.as_tensor(s.shape_latent, device=device)[None] - m_v) / s_v  # (1, n, D)
-        pos = None if s.token_pos is None else torch.as_tensor(s.token_pos, device=device)[None]  # (1, n, 3)
+        z, shape, pos = standardised_inputs(s, stats, device)  # (1, C, n, D), (1, n, D), (1, n, 3) | None
         texts = {"own": (torch.as_tensor(s.text, device=device)[None], None),
                  "other_word": (torch.as_tensor(other.text, device=device)[None], None),
                  "null": (null_tokens, null_mask)}
