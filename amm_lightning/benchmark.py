@@ -58,6 +58,20 @@ PARAPHRASES = {
     "walk": "the {obj} strides on the spot without moving forward",
     "flap": "the {obj} beats its sides like a flying bird",
 }
+# a second held-out set (--prompt-set check), written later, so a change judged on the first one can be
+# checked on prompts it was not judged on; no training caption shares its key words either
+PARAPHRASES_CHECK = {
+    "jump": "the {obj} bobs into the air and drops back down",
+    "spin": "the {obj} twirls about its centre line",
+    "sway": "the {obj} totters from one side to the other",
+    "bend": "the {obj} stoops low and comes back up",
+    "twist": "the {obj} wrenches its two ends in opposite ways",
+    "wave": "a rolling swell moves through the {obj}",
+    "pulse": "the {obj} puffs up and goes small again",
+    "walk": "the {obj} plods along in place",
+    "flap": "the {obj} moves its sides like a bat's wings",
+}
+PROMPT_SETS = {"paraphrases": PARAPHRASES, "check": PARAPHRASES_CHECK}
 METRIC_KEYS = ("amd", "rho_abn2", "lre", "sir", "sir_faces")
 
 
@@ -71,9 +85,9 @@ def training_captions() -> set[str]:
             for names in OBJECT_NAMES.values() for o in names}
 
 
-def prompt_for(word: str, obj: str, training_caption: bool = False) -> str:
-    """The held-out paraphrase, or (diagnostic) the word's first training caption template."""
-    return (CAPTIONS[word][0] if training_caption else PARAPHRASES[word]).format(obj=obj)
+def prompt_for(word: str, obj: str, training_caption: bool = False, prompt_set: str = "paraphrases") -> str:
+    """The held-out paraphrase of PROMPT_SETS[prompt_set], or (diagnostic) the word's first training caption."""
+    return (CAPTIONS[word][0] if training_caption else PROMPT_SETS[prompt_set][word]).format(obj=obj)
 
 
 # ------------------------------------------------------------------------------- meshes
@@ -197,7 +211,7 @@ def lift_and_turn(frames: np.ndarray, rest: np.ndarray) -> tuple[float, float]:
     return lift, turn
 
 
-def text_retrieval_accuracy(encoder, objs: list[str]) -> float:
+def text_retrieval_accuracy(encoder, objs: list[str], prompt_set: str = "paraphrases") -> float:
     """The text side's ceiling: the share of paraphrased prompts whose nearest training caption
     (cosine of the encoder's mean-pooled token states) is a caption of the same word."""
     import torch
@@ -218,7 +232,7 @@ def text_retrieval_accuracy(encoder, objs: list[str]) -> float:
     cap_e = pooled(caps)
     hits = []
     for obj in objs:
-        sim = pooled([prompt_for(w, obj) for w in MOTIONS]) @ cap_e.T
+        sim = pooled([prompt_for(w, obj, prompt_set=prompt_set) for w in MOTIONS]) @ cap_e.T
         hits += [cap_words[int(j)] == w for w, j in zip(MOTIONS, sim.argmax(1))]
     return float(np.mean(hits))
 
@@ -269,9 +283,11 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
                   guidance: float | None = None, seed: int = 0, out_dir: Path | None = None, meshes: list | None = None,
                   device: str = "cpu", sheets: bool = True, log=print, max_vertices: int | None = None,
                   training_captions: bool = False, latents: str | None = None,
-                  guidance_max_t: float | None = None, training_shapes: bool = False) -> dict:
+                  guidance_max_t: float | None = None, training_shapes: bool = False,
+                  prompt_set: str = "paraphrases") -> dict:
     """Every (mesh, word) generated once and measured -> the JSON-able report. ``latents``: also the text-use
-    check (evaluation/text_use.py). ``guidance`` / ``guidance_max_t`` None: the bundle's."""
+    check (evaluation/text_use.py). ``guidance`` / ``guidance_max_t`` None: the bundle's. ``prompt_set``:
+    which held-out paraphrases (PROMPT_SETS)."""
     import torch
 
     from amm_lightning.animate import animate
@@ -291,7 +307,7 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
         rest = mesh["vertices"]
         gts = {w: ground_truth(mesh, w, frames) for w in words}
         rel_gt = {w: relative(g, rest) for w, g in gts.items()}
-        prompts = [prompt_for(w, mesh["obj"], training_captions) for w in words]
+        prompts = [prompt_for(w, mesh["obj"], training_captions, prompt_set) for w in words]
         gen = animate(bundle.vae.net, bundle.sgtt, encoder, rest.astype(np.float32), mesh["faces"], prompts,
                       frames, latent_stats=stats, steps=steps, guidance=guidance, guidance_max_t=guidance_max_t,
                       seed=seed, device=device).numpy().astype(np.float64)
@@ -323,11 +339,11 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
         log(f"[benchmark] {mesh['name']}: {len(rest)} vertices, {W} words "
             f"({sum(r['pred_family'] == r['word'] for r in rows if r['mesh'] == mesh['name'])}/{W} right, "
             f"{time.time() - t0:.0f}s)")
-    text_acc = text_retrieval_accuracy(encoder, sorted({r["mesh_obj"] for r in rows}))
+    text_acc = text_retrieval_accuracy(encoder, sorted({r["mesh_obj"] for r in rows}), prompt_set)
     report = {"bundle": str(bundle_dir), "words": words, "text_retrieval_accuracy": text_acc, "frames": frames,
               "steps": steps, "guidance": guidance, "guidance_max_t": guidance_max_t, "seed": seed,
               "training_captions": training_captions, "training_shapes": training_shapes,
-              "rows": rows, "confusion": confusion.tolist(),
+              "prompt_set": prompt_set, "rows": rows, "confusion": confusion.tolist(),
               "confusion_rot": confusion_rot.tolist(), "confusion_vae": confusion_vae.tolist(),
               "confusion_family": confusion_fam.tolist(),
               "accuracy_family": float(np.trace(confusion_fam) / max(confusion_fam.sum(), 1)),
@@ -375,7 +391,9 @@ def format_report(report: dict) -> str:
     words, rows = report["words"], report["rows"]
     W = len(words)
     n = sum(map(sum, report["confusion"]))
-    which = "TRAINING captions (diagnostic, not held out)" if report.get("training_captions") else "paraphrased prompts"
+    which = ("TRAINING captions (diagnostic, not held out)" if report.get("training_captions") else
+             "paraphrased prompts" + ("" if report.get("prompt_set", "paraphrases") == "paraphrases"
+                                      else f" (set {report['prompt_set']})"))
     where = "TRAINING shapes (diagnostic)" if report.get("training_shapes") else "held-out meshes"
     lines = [f"text alignment on {len({r['mesh'] for r in rows})} {where} x {W} words, {which}, "
              f"{report['frames']} frames, {report['steps']} steps, CFG {report['guidance']}"
@@ -439,6 +457,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--latents", default=None, metavar="DIR",
                    help="a latent subset the SGTT did not train on (e.g. data/latents/demo/DM_4096v_16f_val): "
                         "also print its flow loss with the own caption / another word's / the null condition")
+    p.add_argument("--prompt-set", choices=sorted(PROMPT_SETS), default="paraphrases",
+                   help="which held-out paraphrases: the benchmark's, or a second set to check a change on")
     p.add_argument("--training-captions", action="store_true",
                    help="diagnostic: prompt with the training caption templates instead of the held-out paraphrases")
     p.add_argument("--training-shapes", action="store_true",
@@ -462,7 +482,8 @@ def main(argv: list[str] | None = None) -> int:
                                args.meshes, args.device, sheets=not args.no_sheets,
                                log=lambda s: print(s, file=sys.stderr), max_vertices=args.max_vertices,
                                training_captions=args.training_captions, latents=args.latents,
-                               guidance_max_t=args.guidance_max_t, training_shapes=args.training_shapes)
+                               guidance_max_t=args.guidance_max_t, training_shapes=args.training_shapes,
+                               prompt_set=args.prompt_set)
     except (BenchmarkError, BundleError, FileNotFoundError) as e:
         print(f"benchmark: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2

@@ -30,6 +30,7 @@ from collections import Counter
 from pathlib import Path
 from typing import Sequence
 
+import numpy as np
 import torch
 
 from amm_lightning.bundles import FrozenVAE, load_frozen_vae
@@ -161,6 +162,13 @@ def _text_states(encoder, captions: list[str]) -> list[torch.Tensor]:
     return [tokens[b][mask[b]] for b in range(len(captions))]
 
 
+def _caption_states(encoder, caption_lists: list[list[str]]) -> list[list[np.ndarray]]:
+    """The text states (L, D) of every phrasing of every sample, each distinct sentence encoded once."""
+    distinct = list(dict.fromkeys(c for caps in caption_lists for c in caps))
+    states = dict(zip(distinct, (t.numpy() for t in _text_states(encoder, distinct))))
+    return [[states[c] for c in caps] for caps in caption_lists]
+
+
 def encode_shards(bundle: str | Path, shards: Sequence[str], out_dir: str | Path, data_dir: str | None = None,
                   batch_size: int = 8, device: str = "cpu", text_encoder: str | None = None,
                   max_vertices: int | None = None, num_workers: int = 0, shard_samples: int = 1000,
@@ -213,6 +221,8 @@ def encode_shards(bundle: str | Path, shards: Sequence[str], out_dir: str | Path
                         "token_idx": True}  # folders written before token_idx.npy are re-encoded
             if clip_start_only:  # only when set, so folders encoded before the option stay up to date
                 settings["clip_start_only"] = True
+            if encoder_id is not None:  # text folders written before texts.npy (every phrasing) are re-encoded
+                settings["every_caption"] = True
             current = _current_folder(out_root / name, settings)
             if current is not None and not force:
                 log(f"{out_root / name}: up to date (same VAE bundle, sources and options), kept")
@@ -250,7 +260,8 @@ def _encode_folder(vae: FrozenVAE, encoder, urls: list[str], writer: LatentFolde
         skipped += int(batch.get("skipped", 0))
         dev = {k: (v.to(device) if torch.is_tensor(v) else v) for k, v in batch.items()}
         lat = {k: v.cpu() for k, v in encode_mesh_batch(vae.net, dev).items()}
-        texts = _text_states(encoder, batch["captions"]) if encoder is not None else None
+        caption_lists = batch.get("caption_lists") or [[c] for c in batch["captions"]]
+        texts = _caption_states(encoder, caption_lists) if encoder is not None else None
         for b, key in enumerate(batch["keys"]):
             nv = int(batch["num_vertices"][b])
             k = int(lat["token_mask"][b].sum())
@@ -258,6 +269,7 @@ def _encode_folder(vae: FrozenVAE, encoder, urls: list[str], writer: LatentFolde
             faces = batch["faces"][b]
             meta = {
                 "key": key, "caption": batch["captions"][b], "num_chunks": c, "num_tokens": k,
+                **({"captions": caption_lists[b]} if len(caption_lists[b]) > 1 else {}),
                 "num_frames": int(batch["frame_mask"][b].sum()), "num_vertices": nv,
                 "start": int(batch["starts"][b]),
                 "center": [float(x) for x in batch["center"][b]], "scale": float(batch["scale"][b]),
@@ -266,7 +278,8 @@ def _encode_folder(vae: FrozenVAE, encoder, urls: list[str], writer: LatentFolde
                 key, lat["shape_latent"][b, :k].numpy(), lat["mu"][b, :c, :k].numpy(),
                 lat["logvar"][b, :c, :k].numpy(), batch["vertices"][b, 0, :nv].numpy(),
                 faces[(faces >= 0).all(-1)].numpy(), meta,
-                None if texts is None else texts[b].numpy(), lat["token_idx"][b, :k].numpy())
+                None if texts is None else texts[b][0], lat["token_idx"][b, :k].numpy(),
+                None if texts is None or len(texts[b]) < 2 else texts[b])
             writer.write(raw, c, k)
         if progress:
             print(f"\r[encode_latents] {writer.name}: {sum(writer.shard_samples)} samples "
@@ -294,7 +307,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--batch-size", type=int, default=8, help="samples per batch")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, ...")
     p.add_argument("--text-encoder", default=None,
-                   help="also cache this frozen text encoder's states of each caption (e.g. minilm)")
+                   help="also cache this frozen text encoder's states of each caption (of every phrasing, for "
+                        "a clip that has several) (e.g. minilm)")
     p.add_argument("--max-vertices", type=int, default=None, help="skip larger meshes (None: keep all)")
     p.add_argument("--num-workers", type=int, default=0, help="loader worker processes")
     p.add_argument("--shard-samples", type=int, default=1000, help="samples per output shard")

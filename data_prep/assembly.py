@@ -50,12 +50,14 @@ def read_span(path: Path, span: Span) -> np.ndarray:
 
 def sample_meta(r: SourceRecord, s: StagedWindow, clip: StagedClip, identity: str, split: str,
                 captions: CaptionIndex) -> dict:
-    """meta.json of one sample, less "subset" (schema.META_FIELDS plus statistics)."""
+    """meta.json of one sample, less "subset" (schema.META_FIELDS plus statistics; "captions"
+    when the clip has more than one phrasing)."""
+    caps = captions.lookup_all(r.source, identity, clip.clip, (clip.caption, *clip.captions))
     return {
         "source": r.source, "source_id": identity, "clip": clip.clip, "start": s.start,
         "reversed": s.reversed, "fps": clip.fps, "T": s.T, "N": clip.N, "M": clip.M,
         "num_chunks": schema.num_chunks(s.T),
-        "caption": captions.lookup(r.source, identity, clip.clip, clip.caption),
+        "caption": caps[0], **({"captions": list(caps)} if len(caps) > 1 else {}),
         "center": s.center, "scale": s.scale, "licence": clip.licence,
         "synthetic": bool(clip.synthetic), "split": split,
         "max_step": s.max_step, "max_from_first": s.max_from_first, "clip_frames": clip.frames,

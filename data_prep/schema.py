@@ -68,6 +68,9 @@ META_FIELDS: dict[str, type | tuple[type, ...]] = {
     "subset": str,  # e.g. DM_4096v_16f_train
 }
 
+# optional: every phrasing of the clip's motion (two or more; the first is "caption")
+OPTIONAL_CAPTIONS = "captions"
+
 _SUBSET_RE = re.compile(r"^DM_(\d+)v_(\d+)f_(train|val|test)$")
 
 
@@ -220,6 +223,11 @@ def validate(where: str, vertices: np.ndarray, faces: np.ndarray, meta: dict[str
                           f"match arrays {T}/{N}/{faces.shape[0]}")
     if meta["num_chunks"] != num_chunks(T):
         raise SampleError(f"{where}: meta num_chunks {meta['num_chunks']} != ceil(T/16)")
+    caps = meta.get(OPTIONAL_CAPTIONS, [meta["caption"]])
+    if not isinstance(caps, list) or not caps or not all(isinstance(c, str) for c in caps) \
+            or caps[0] != meta["caption"]:
+        raise SampleError(f"{where}: meta.json field {OPTIONAL_CAPTIONS!r} must be a list of strings whose "
+                          f"first is the caption, got {caps!r:.120}")
 
 
 MANIFEST_NAME = "manifest.json"

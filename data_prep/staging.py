@@ -25,7 +25,7 @@ from data_prep.writer import write_json_atomic
 
 CACHE_DIR = "_work"
 # bump when the staging code changes what a source turns into (invalidates caches)
-STAGE_VERSION = 2
+STAGE_VERSION = 3  # 3: a clip keeps every phrasing of its motion (StagedClip.captions)
 
 Span = list  # [offset, length] of one npy array in a source's blob
 
@@ -62,6 +62,7 @@ class StagedClip:
     caption: str
     synthetic: bool
     faces: Span  # (M, 3) int32
+    captions: list[str] = field(default_factory=list)  # further phrasings (AnimatedMesh.captions)
 
 
 @dataclass
@@ -204,7 +205,7 @@ def stage_source(spec: SourceSpec, cfg: PrepConfig, cache_dir: Path) -> SourceRe
             frames_in=clip.frames_in, N=int(clip.vertices.shape[1]), M=int(len(clip.faces)),
             N_in=clip.vertices_in, M_in=clip.faces_in, licence=mesh.licence,
             caption=mesh.caption, synthetic=mesh.synthetic,
-            faces=put(clip.faces.astype(np.int32))))
+            faces=put(clip.faces.astype(np.int32)), captions=list(mesh.captions)))
     rec.seconds = round(time.perf_counter() - t_start, 4)
     cache_dir.mkdir(parents=True, exist_ok=True)
     if blob:

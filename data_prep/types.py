@@ -51,6 +51,7 @@ class AnimatedMesh:
     source: str = ""  # path of the file it came from
     licence: str = ""  # licence / attribution text when the file carries it
     caption: str = ""  # caption stored in the file itself (DyMesh .bin, npz), if any
+    captions: tuple[str, ...] = ()  # more phrasings of the same motion (procedural clips), after caption
     synthetic: bool = False
     extra: dict = field(default_factory=dict)  # reader-specific facts (e.g. raw vertex count)
 

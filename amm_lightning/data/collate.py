@@ -32,6 +32,7 @@ class LoaderSample:
     scale: float
     num_chunks: int
     start: int = 0  # first frame of the window in its source clip (data_prep's meta start + crop)
+    captions: tuple[str, ...] = ()  # every phrasing of the clip (meta "captions"), when it has several
 
     @property
     def num_vertices(self) -> int:
@@ -86,6 +87,7 @@ def collate_samples(samples: list[LoaderSample], skipped: int = 0) -> dict:
         "center": torch.from_numpy(np.stack([s.center for s in samples]).astype(np.float32)),
         "scale": torch.tensor([s.scale for s in samples], dtype=torch.float32),
         "captions": [s.caption for s in samples],
+        "caption_lists": [list(s.captions) or [s.caption] for s in samples],
         "keys": [s.key for s in samples],
         "starts": torch.tensor([s.start for s in samples], dtype=torch.int64),
         "skipped": torch.tensor(int(skipped), dtype=torch.int64),

@@ -123,6 +123,8 @@ class LatentStream(MeshStream):
                 else:
                     counter.filter("window does not start at frame 0 of its clip (clip_start_only)")
                 continue
+            if s.train and s.draw_captions and sample.num_captions > 1:  # another phrasing of the clip per visit
+                sample = sample.with_caption(int(rng.integers(sample.num_captions)))
             yield sample
 
     # MeshStream's iteration (endless persistent training stream, evaluation split) with
@@ -230,7 +232,8 @@ class SGTTDataModule(MeshDataModule):
     def train_stream(self, global_step: int, epoch: int = 0, accumulate: int = 1,
                      rank: int | None = None, world_size: int | None = None) -> MeshStream:
         stream = super().train_stream(global_step, epoch, accumulate, rank, world_size)
-        return stream if self.source == "raw" else self._latent_stream(stream.spec)
+        spec = replace(stream.spec, draw_captions=True)  # each visit of a clip: one of its phrasings
+        return MeshStream(spec) if self.source == "raw" else self._latent_stream(spec)
 
     def eval_stream(self, split: str, stage_index: int | None = None, rank: int | None = None,
                     world_size: int | None = None) -> MeshStream | None:

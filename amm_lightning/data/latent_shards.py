@@ -19,6 +19,11 @@ Tar members per sample (arrays as .npy without pickle, as data_prep/schema.py do
                                              token_pos = rest[token_idx] (SGTT token_pos_bands)
     <key>.text.npy          (L, D) float16   optional: frozen text encoder states of the
                                              caption (valid tokens only)
+    <key>.texts.npy         (K, L, D) float16  optional, with text_lengths.npy (K,) int32: the
+                                             states of every caption of the clip (meta
+                                             "captions", K >= 2; row 0 is the caption's),
+                                             zero-padded to the longest; a training stream
+                                             draws one per visit (LatentSample.with_caption)
     <key>.meta.json         key, caption, num_chunks, num_tokens, num_frames, num_vertices,
                             center, scale
 
@@ -31,7 +36,7 @@ normalised): the trainer normalises them with the VAE bundle's latent statistics
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -49,6 +54,8 @@ REST_KEY = "rest.npy"
 FACES_KEY = "faces.npy"
 TEXT_KEY = "text.npy"
 TOKEN_IDX_KEY = "token_idx.npy"
+TEXTS_KEY = "texts.npy"
+TEXT_LENGTHS_KEY = "text_lengths.npy"
 META_KEY = "meta.json"
 REQUIRED_MEMBERS = (SHAPE_KEY, MU_KEY, LOGVAR_KEY, REST_KEY, FACES_KEY, META_KEY)
 META_FIELDS = ("caption", "num_chunks", "num_tokens", "num_frames", "num_vertices", "center", "scale")
@@ -91,6 +98,8 @@ class LatentSample:
     meta: dict[str, Any]
     text: np.ndarray | None = None  # (L, D_text) float32
     token_idx: np.ndarray | None = None  # (n,) int64, rows of rest
+    texts: np.ndarray | None = None  # (K, L, D_text) float32: every caption's states, zero-padded
+    text_lengths: np.ndarray | None = None  # (K,) int64 valid tokens per row of texts
 
     @property
     def num_tokens(self) -> int:
@@ -109,16 +118,40 @@ class LatentSample:
     def caption(self) -> str:
         return str(self.meta.get("caption", ""))
 
+    @property
+    def num_captions(self) -> int:
+        """How many captions the sample has cached states of (1 without texts.npy)."""
+        return 1 if self.texts is None else int(self.texts.shape[0])
+
+    def with_caption(self, i: int) -> "LatentSample":
+        """The same sample conditioned on its i-th caption (meta "captions"[i], texts[i]):
+        the draw a training stream makes, so each visit of a clip may read another phrasing."""
+        if self.texts is None or self.text_lengths is None:
+            raise IndexError(f"{self.key}: no cached states of more than one caption")
+        meta = {**self.meta, "caption": str(self.meta["captions"][i])}
+        text = self.texts[i, :int(self.text_lengths[i])]
+        return replace(self, meta=meta, text=text)
+
 
 def encode_latent_sample(key: str, shape_latent: np.ndarray, mu: np.ndarray, logvar: np.ndarray,
                          rest: np.ndarray, faces: np.ndarray, meta: dict[str, Any],
-                         text: np.ndarray | None = None, token_idx: np.ndarray | None = None) -> dict[str, Any]:
-    """The dict webdataset's TarWriter takes (member name -> bytes). Validates first."""
+                         text: np.ndarray | None = None, token_idx: np.ndarray | None = None,
+                         texts: list[np.ndarray] | None = None) -> dict[str, Any]:
+    """The dict webdataset's TarWriter takes (member name -> bytes). Validates first.
+    ``texts``: the states (L_k, D) of every caption in meta["captions"] (two or more; the
+    first is ``text``'s caption), stored padded as texts.npy + text_lengths.npy."""
+    padded, lengths = None, None
+    if texts is not None and len(texts) > 1:
+        lengths = np.array([len(t) for t in texts], np.int64)
+        padded = np.zeros((len(texts), int(lengths.max()), np.asarray(texts[0]).shape[-1]), np.float32)
+        for i, t in enumerate(texts):
+            padded[i, :len(t)] = np.asarray(t, np.float32)
     sample = LatentSample(key, np.asarray(shape_latent, np.float32), np.asarray(mu, np.float32),
                           np.asarray(logvar, np.float32), np.asarray(rest, np.float32),
                           np.asarray(faces).astype(np.int64), dict(meta),
                           None if text is None else np.asarray(text, np.float32),
-                          None if token_idx is None else np.asarray(token_idx).astype(np.int64))
+                          None if token_idx is None else np.asarray(token_idx).astype(np.int64),
+                          padded, lengths)
     validate_latent_sample(key, sample)
     raw = {
         "__key__": key,
@@ -133,6 +166,9 @@ def encode_latent_sample(key: str, shape_latent: np.ndarray, mu: np.ndarray, log
         raw[TEXT_KEY] = npy_bytes(sample.text.astype(np.float16))
     if sample.token_idx is not None:
         raw[TOKEN_IDX_KEY] = npy_bytes(sample.token_idx.astype(np.int32))
+    if sample.texts is not None:
+        raw[TEXTS_KEY] = npy_bytes(sample.texts.astype(np.float16))
+        raw[TEXT_LENGTHS_KEY] = npy_bytes(sample.text_lengths.astype(np.int32))
     return raw
 
 
@@ -155,6 +191,8 @@ def decode_latent_sample(raw: dict[str, Any]) -> LatentSample:
             meta=json.loads(raw[META_KEY].decode("utf-8")),
             text=npy_load(raw[TEXT_KEY]).astype(np.float32) if TEXT_KEY in raw else None,
             token_idx=npy_load(raw[TOKEN_IDX_KEY]).astype(np.int64) if TOKEN_IDX_KEY in raw else None,
+            texts=npy_load(raw[TEXTS_KEY]).astype(np.float32) if TEXTS_KEY in raw else None,
+            text_lengths=npy_load(raw[TEXT_LENGTHS_KEY]).astype(np.int64) if TEXT_LENGTHS_KEY in raw else None,
         )
     except Exception as e:  # corrupt member
         raise LatentShardError(f"{where}: unreadable member ({type(e).__name__}: {e})") from e
@@ -188,12 +226,30 @@ def validate_latent_sample(where: str, s: LatentSample) -> None:
         raise LatentShardError(f"{where}: text must be finite (L >= 1, D), got {s.text.shape}")
     if not isinstance(s.meta, dict):
         raise LatentShardError(f"{where}: meta.json is not an object")
+    if (s.texts is None) != (s.text_lengths is None):
+        raise LatentShardError(f"{where}: {TEXTS_KEY} and {TEXT_LENGTHS_KEY} come together")
+    if s.texts is not None:
+        _validate_texts(where, s)
     lacking = [f for f in META_FIELDS if f not in s.meta]
     if lacking:
         raise LatentShardError(f"{where}: meta.json lacks {lacking}")
     if (int(s.meta["num_chunks"]), int(s.meta["num_tokens"])) != (s.mu.shape[0], n):
         raise LatentShardError(f"{where}: meta num_chunks/num_tokens {s.meta['num_chunks']}/"
                                f"{s.meta['num_tokens']} do not match arrays {s.mu.shape[0]}/{n}")
+
+
+def _validate_texts(where: str, s: LatentSample) -> None:
+    """texts.npy (K, L, D) against text_lengths.npy (K,), meta "captions" (K) and text.npy."""
+    caps = s.meta.get("captions")
+    K = s.texts.shape[0] if s.texts.ndim == 3 else -1
+    if K < 2 or s.text_lengths.shape != (K,) or not isinstance(caps, list) or len(caps) != K:
+        raise LatentShardError(f"{where}: texts must be (K >= 2, L, D) with K text_lengths and K meta captions, "
+                               f"got {s.texts.shape}, {s.text_lengths.shape}, "
+                               f"{len(caps) if isinstance(caps, list) else caps!r} captions")
+    if s.text_lengths.min() < 1 or s.text_lengths.max() > s.texts.shape[1] or not np.isfinite(s.texts).all():
+        raise LatentShardError(f"{where}: text_lengths must be in [1, {s.texts.shape[1]}] and texts finite")
+    if s.text is not None and s.text.shape[1] != s.texts.shape[2]:
+        raise LatentShardError(f"{where}: texts width {s.texts.shape[2]} != text width {s.text.shape[1]}")
 
 
 # ------------------------------------------------------------------------ manifests

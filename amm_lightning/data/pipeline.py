@@ -229,6 +229,9 @@ class StreamSpec:
     heading_augment: float = 0.0
     # only windows at frame 0 of their clip (meta "start" 0), cropped at 0: motions from the rest pose (generator)
     clip_start_only: bool = False
+    # training, the generator's streams: a clip with several phrasings (meta "captions") is read under a
+    # random one per visit (off for the VAE, which reads no caption: its draws stay what they were)
+    draw_captions: bool = False
 
 
 NORMALISE_MODES = ("prep", "rest")
@@ -336,6 +339,10 @@ class MeshStream(IterableDataset):
             vertices, center, scale = augment_clip(vertices, center, scale, rng, s.heading_augment, s.motion_augment)
         if s.normalise == "rest":
             vertices, center, scale = rest_normalise(vertices, center, scale)
+        captions = tuple(str(c) for c in meta.get(schema.OPTIONAL_CAPTIONS) or ())
+        caption = str(meta.get("caption", ""))
+        if s.train and s.draw_captions and len(captions) > 1:  # another phrasing of the clip per visit
+            caption = captions[int(rng.integers(len(captions)))]
         if self.topologies is None:
             self.topologies = TopologyCache(s.topology_cache)
         topo = self.topologies.get(topology_key, sample.faces, vertices.shape[1])
@@ -345,7 +352,8 @@ class MeshStream(IterableDataset):
             faces=topo.faces,
             edges=topo.edges,
             normals=topo.normals(vertices[0]) if s.compute_normals else None,
-            caption=str(meta.get("caption", "")),
+            caption=caption,
+            captions=captions,
             start=int(meta["start"]) + start,
             center=center.astype(np.float32),
             scale=float(scale),

@@ -399,10 +399,12 @@ def make_clip(seed: int, index: int, fps: float = 30.0, mesh: str | None = None,
     frames = frames @ rot.T * s["scale"] + np.array([0.3, -0.2, 0.1]) * s["scale"]
     templates = CAPTIONS[s["motion"]]
     caption = templates[s["caption"] % len(templates)].format(obj=obj)
+    # every other phrasing of the motion too: a generator's stream draws one per visit
+    others = tuple(t.format(obj=obj) for t in templates if t.format(obj=obj) != caption)
     return AnimatedMesh(frames.astype(np.float32), f.astype(np.int64), float(fps),
                         f"{s['shape']}_{s['motion']}", name,
                         "CC0-1.0 (procedural, amm_lightning data_prep.synthetic)", caption,
-                        synthetic=True, extra={"spec": s})
+                        captions=others, synthetic=True, extra={"spec": s})
 
 
 def mesh_synthetic_sources(meshes, clips_per_mesh: int, seed: int = 0) -> list[SourceSpec]:

@@ -54,7 +54,8 @@ def bad_dir(tmp_path_factory, real_data_dir):
     np.savez(d / "good.npz", vertices=v, faces=f)
     write_anime(d / "fine.anime", *moving_mesh(seed=1))
     lines = [{"source": "good", "caption": "a tangled ribbon writhes"},
-             {"source": "robot.glb", "clip": "Robot_Walking", "caption": "a robot walks forward"}]
+             {"source": "robot.glb", "clip": "Robot_Walking", "caption": "a robot walks forward"},
+             {"source": "fine", "captions": ["a ribbon coils", "a ribbon winds itself up"]}]
     (d / "captions.jsonl").write_text("\n".join(json.dumps(x) for x in lines) + "\n")
     return d
 
@@ -153,11 +154,16 @@ def test_splits_are_by_source_and_val_is_not_empty(prepared):
 
 def test_captions_from_sidecar_and_fallback(prepared):
     out, summary = prepared
-    captions = {}
+    captions, phrasings = {}, {}
     for name in summary["subsets"]:
         if name.startswith("DM_50000v_16f"):
             for s in read_subset(out, name)[1]:
                 captions[(s.meta["source"], s.meta["clip"])] = s.meta["caption"]
+                phrasings[(s.meta["source"], s.meta["clip"])] = s.meta.get("captions")
+    # a "captions" list: every phrasing kept, the first is the caption; one caption: no list
+    assert phrasings[("fine.anime", "")] == ["a ribbon coils", "a ribbon winds itself up"]
+    assert captions[("fine.anime", "")] == "a ribbon coils"
+    assert phrasings[("good.npz", "")] is None
     assert captions[("good.npz", "")] == "a tangled ribbon writhes"
     assert captions[("robot.glb", "Robot_Walking")] == "a robot walks forward"
     assert captions[("robot.glb", "Robot_Running")] == "a robot running"

@@ -17,12 +17,15 @@ from data_prep.synthetic import CAPTIONS, MOTIONS, animate as synth_motion, clip
 def test_prompts_are_paraphrases_not_in_the_training_captions():
     captions = bm.training_captions()
     assert len(captions) > 100
-    assert set(bm.PARAPHRASES) == set(MOTIONS)
-    for mesh in bm.held_out_meshes(None) + [{"obj": o} for o in bm.STATIC_MESHES]:
-        for w in MOTIONS:
-            assert bm.prompt_for(w, mesh["obj"]).lower() not in captions
     templates = {t for temps in CAPTIONS.values() for t in temps}
-    assert not templates & set(bm.PARAPHRASES.values())
+    for name, prompts in bm.PROMPT_SETS.items():
+        assert set(prompts) == set(MOTIONS), name
+        for mesh in bm.held_out_meshes(None) + [{"obj": o} for o in bm.STATIC_MESHES]:
+            for w in MOTIONS:
+                assert bm.prompt_for(w, mesh["obj"], prompt_set=name).lower() not in captions
+        assert not templates & set(prompts.values()), name
+    # the two sets are different sentences for every word
+    assert all(bm.PARAPHRASES[w] != bm.PARAPHRASES_CHECK[w] for w in MOTIONS)
 
 
 def test_held_out_shapes_are_never_drawn_by_the_clip_generator():
@@ -81,9 +84,11 @@ def test_cli_end_to_end_on_a_tiny_bundle(tiny_vae_bundle, tmp_path, capsys):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         assert bm.main(["--bundle", str(bundle), "--training-shapes", "--meshes", "sphere8", "--frames", "20",
-                        "--steps", "1", "--no-sheets", "--out", str(tmp_path / "t")]) == 0
-    assert "1 TRAINING shapes (diagnostic) x 9 words" in capsys.readouterr().out
-    assert json.loads((tmp_path / "t" / "benchmark.json").read_text())["training_shapes"] is True
+                        "--steps", "1", "--no-sheets", "--out", str(tmp_path / "t"), "--prompt-set", "check"]) == 0
+    assert "1 TRAINING shapes (diagnostic) x 9 words, paraphrased prompts (set check)" in capsys.readouterr().out
+    report = json.loads((tmp_path / "t" / "benchmark.json").read_text())
+    assert report["training_shapes"] is True and report["prompt_set"] == "check"
+    assert {r["prompt"] for r in report["rows"]} == {bm.prompt_for(w, "ball", prompt_set="check") for w in MOTIONS}
 
 
 def test_motion_family_recognises_a_word_at_another_tempo_and_phase():

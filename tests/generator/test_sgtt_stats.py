@@ -176,6 +176,8 @@ def test_sgtt_tiny_alone_trains_in_rest_coordinates_and_prep_is_refused(gen_data
     module = _module(tiny_vae_bundle, text_encoder="minilm")
     prep = MeshDataModule(data_dir=str(gen_data_root / "demo"), stages=[{"name": "s", "frames": 16,
                           "train": "DM_4096v_16f_train"}], batch_size=2, num_workers=0)
+    # the generator reads one phrasing of a clip per visit; the VAE's stream draws none
+    assert dm.train_stream(0).spec.draw_captions and not prep.train_stream(0).spec.draw_captions
 
     class T:
         datamodule = prep
