@@ -282,12 +282,11 @@ def motion_metrics(frames: np.ndarray, faces: np.ndarray, rest: np.ndarray) -> d
 def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames: int = 32, steps: int = 32,
                   guidance: float | None = None, seed: int = 0, out_dir: Path | None = None, meshes: list | None = None,
                   device: str = "cpu", sheets: bool = True, log=print, max_vertices: int | None = None,
-                  training_captions: bool = False, latents: str | None = None,
-                  guidance_max_t: float | None = None, training_shapes: bool = False,
-                  prompt_set: str = "paraphrases") -> dict:
+                  training_captions: bool = False, latents: str | None = None, guidance_max_t: float | None = None,
+                  training_shapes: bool = False, prompt_set: str = "paraphrases") -> dict:
     """Every (mesh, word) generated once and measured -> the JSON-able report. ``latents``: also the text-use
     check (evaluation/text_use.py). ``guidance`` / ``guidance_max_t`` None: the bundle's. ``prompt_set``:
-    which held-out paraphrases (PROMPT_SETS)."""
+    a key of PROMPT_SETS."""
     import torch
 
     from amm_lightning.animate import animate
@@ -299,8 +298,7 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
     guidance, guidance_max_t = map(float, resolve_guidance(bundle.sampling, guidance, guidance_max_t))
     words = list(MOTIONS)
     W = len(words)
-    confusion, confusion_rot, confusion_vae, confusion_fam, confusion_fam_vae = (np.zeros((W, W), int)
-                                                                                for _ in range(5))
+    confusion, confusion_rot, confusion_vae, confusion_fam, confusion_fam_vae = np.zeros((5, W, W), int)
     rows, t0 = [], time.time()
     torch.manual_seed(seed)
     for mesh in held_out_meshes(static_dir, meshes, max_vertices, log, training_shapes):

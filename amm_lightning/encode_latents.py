@@ -176,7 +176,7 @@ def encode_shards(bundle: str | Path, shards: Sequence[str], out_dir: str | Path
                   force: bool = False, log=None, clip_start_only: bool = False) -> list[dict]:
     """Stream ``shards`` (any spec resolve_shards takes) through the frozen VAE once.
     ``normalise``: "rest" (default) re-scales each clip by its rest pose first, as animate()
-    normalises a mesh at sampling (pipeline.rest_normalise; the stored rest pose, center and
+    normalises a mesh at sampling (geometry.rest_normalise; the stored rest pose, center and
     scale are the re-scaled ones), "prep" keeps data_prep's coordinates.
     ``clip_start_only``: encode only the windows that begin at frame 0 of their clip (what a
     generator trained with data.clip_start_only reads; every latent records its window start).

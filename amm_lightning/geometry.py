@@ -76,8 +76,20 @@ def rest_pose_frame(rest: np.ndarray) -> tuple[np.ndarray, float]:
     """(center (3,) float64, scale) of a rest pose (N, 3): its centroid and twice its largest
     coordinate offset, so (v - center) / scale spans [-0.5, 0.5] on its widest axis. The
     rule sampling uses on the one mesh it has (animate.normalise_rest) and the generator's
-    data uses on each clip's first frame (data.pipeline.rest_normalise). scale is 0 for a
+    data uses on each clip's first frame (rest_normalise). scale is 0 for a
     rest pose of zero extent."""
     v = np.asarray(rest, dtype=np.float64)
     center = v.mean(axis=0)
     return center, 2.0 * float(np.abs(v - center).max())
+
+
+def rest_normalise(vertices: np.ndarray, center: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """(T, N, 3) clip in data_prep coordinates (original = v * scale + center) -> the clip
+    centred on its first frame's centroid and scaled so that frame spans 1 (max |v - c| =
+    0.5, rest_pose_frame: the rule animate() applies at sampling), with the composed (center, scale) that still map
+    back to the original coordinates. A first frame of zero extent is left as it is."""
+    v = vertices.astype(np.float64)
+    c, ext = rest_pose_frame(v[0])
+    if not ext > 0:
+        return vertices, center, scale
+    return ((v - c) / ext).astype(np.float32), center + scale * c, scale * ext

@@ -146,9 +146,9 @@ def clip_batch(clip: np.ndarray, faces: np.ndarray, key: str = "ladder", normali
     """A ground-truth clip (T, N, 3) -> the collated batch of one sample, normalised as
     data_prep normalises a window ("prep": the coordinates a VAE trains in by default) or,
     with "rest", re-scaled by its first frame as sampling normalises the static mesh it is
-    given (data.pipeline.rest_normalise: the coordinates the VAE decodes generated motion in)."""
+    given (geometry.rest_normalise: the coordinates the VAE decodes generated motion in)."""
     from amm_lightning.data.collate import LoaderSample, collate_samples
-    from amm_lightning.data.pipeline import rest_normalise
+    from amm_lightning.geometry import rest_normalise
     from data_prep.process import normalise as prep_normalise
     from data_prep.schema import num_chunks
 

@@ -35,7 +35,7 @@ from amm_lightning.data.collate import LoaderSample, collate_samples
 from amm_lightning.data.mesh_features import TopologyCache
 from amm_lightning.data.sources import open_url, plan_split, select_every
 from amm_lightning.data.tar_reader import iter_regular_members
-from amm_lightning.geometry import rest_pose_frame
+from amm_lightning.geometry import rest_normalise
 
 
 class BadSampleWarning(UserWarning):
@@ -235,18 +235,6 @@ class StreamSpec:
 
 
 NORMALISE_MODES = ("prep", "rest")
-
-
-def rest_normalise(vertices: np.ndarray, center: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray, float]:
-    """(T, N, 3) clip in data_prep coordinates (original = v * scale + center) -> the clip
-    centred on its first frame's centroid and scaled so that frame spans 1 (max |v - c| =
-    0.5, geometry.rest_pose_frame: the rule animate() applies at sampling), with the composed (center, scale) that still map
-    back to the original coordinates. A first frame of zero extent is left as it is."""
-    v = vertices.astype(np.float64)
-    c, ext = rest_pose_frame(v[0])
-    if not ext > 0:
-        return vertices, center, scale
-    return ((v - c) / ext).astype(np.float32), center + scale * c, scale * ext
 
 
 class MeshStream(IterableDataset):

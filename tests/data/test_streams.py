@@ -228,7 +228,7 @@ def test_rest_normalise_scales_by_the_first_frame_and_maps_back(shard_root):
     """normalise="rest" (the generator's data): every clip's first frame is centred on its
     centroid with max |v| = 0.5, later frames may leave the cube, and (center, scale) still
     map each vertex back to the same original position as data_prep's coordinates do."""
-    from amm_lightning.data.pipeline import rest_normalise
+    from amm_lightning.geometry import rest_normalise
 
     def stream(mode):
         urls = resolve_shards("DM_4096v_32f_val", str(shard_root))
