@@ -156,16 +156,13 @@ def _current_folder(target: Path, settings: dict) -> dict | None:
     return manifest
 
 
-def _text_states(encoder, captions: list[str]) -> list[torch.Tensor]:
-    states = encoder(captions)
-    tokens, mask = states.tokens.float().cpu(), states.mask.bool().cpu()
-    return [tokens[b][mask[b]] for b in range(len(captions))]
-
-
 def _caption_states(encoder, caption_lists: list[list[str]]) -> list[list[np.ndarray]]:
-    """The text states (L, D) of every phrasing of every sample, each distinct sentence encoded once."""
+    """The text states (L, D) of every phrasing of every sample (valid tokens only), each
+    distinct sentence encoded once."""
     distinct = list(dict.fromkeys(c for caps in caption_lists for c in caps))
-    states = dict(zip(distinct, (t.numpy() for t in _text_states(encoder, distinct))))
+    out = encoder(distinct)
+    tokens, mask = out.tokens.float().cpu(), out.mask.bool().cpu()
+    states = {c: tokens[i][mask[i]].numpy() for i, c in enumerate(distinct)}
     return [[states[c] for c in caps] for caps in caption_lists]
 
 
@@ -260,7 +257,7 @@ def _encode_folder(vae: FrozenVAE, encoder, urls: list[str], writer: LatentFolde
         skipped += int(batch.get("skipped", 0))
         dev = {k: (v.to(device) if torch.is_tensor(v) else v) for k, v in batch.items()}
         lat = {k: v.cpu() for k, v in encode_mesh_batch(vae.net, dev).items()}
-        caption_lists = batch.get("caption_lists") or [[c] for c in batch["captions"]]
+        caption_lists = batch["caption_lists"]  # first of each: the caption
         texts = _caption_states(encoder, caption_lists) if encoder is not None else None
         for b, key in enumerate(batch["keys"]):
             nv = int(batch["num_vertices"][b])

@@ -54,3 +54,17 @@ def test_finite_but_implausible_values_are_rejected(peak):
 def test_non_finite_values_are_rejected(bad):
     with pytest.raises(schema.SampleError, match="NaN or Inf"):
         schema.validate("w", *sample(window(bad)))
+
+
+@pytest.mark.parametrize("captions", [["c", "another phrasing"], ["c"]])
+def test_a_list_of_phrasings_that_starts_with_the_caption_passes(captions):
+    v, f, meta = sample(window(0.3))
+    schema.validate("w", v, f, {**meta, "captions": captions})
+    assert schema.decode_sample(raw(v, f, {**meta, "captions": captions})).meta["captions"] == captions
+
+
+@pytest.mark.parametrize("captions", [["other first", "c"], [], "c", ["c", 3]])
+def test_bad_phrasings_in_a_shard_are_one_error_naming_the_sample(captions):
+    v, f, meta = sample(window(0.3))
+    with pytest.raises(schema.SampleError, match=r"^\?:k: meta.json field 'captions' must be a list of strings"):
+        schema.decode_sample(raw(v, f, {**meta, "captions": captions}))
