@@ -32,8 +32,11 @@ $(BIN)/.installed: pyproject.toml constraints.txt
 
 venv: $(BIN)/.installed
 
+# two pytest workers (pytest-xdist), one thread each (tests/conftest.py), a test file per worker at a
+# time (its session fixtures are built once); TEST_WORKERS=0 runs the suite in one process
+TEST_WORKERS ?= 2
 test: venv
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q $(if $(filter-out 0,$(TEST_WORKERS)),-n $(TEST_WORKERS) --dist loadfile) --durations=25
 
 # real sample files (when present) + procedural clips, 16/32-frame windows, <= 4096 vertices
 $(DEMO_DATA)/.done: | venv

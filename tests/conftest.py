@@ -3,6 +3,12 @@ from pathlib import Path
 
 import pytest
 
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # `make test` runs two pytest workers on a 2-core machine: one thread each (and in every
+    # process a test starts), so the workers do not wait on each other's torch threads
+    os.environ["OMP_NUM_THREADS"] = "1"
+    os.environ["MKL_NUM_THREADS"] = "1"
+
 REPO = Path(__file__).resolve().parents[1]
 
 
