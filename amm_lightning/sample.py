@@ -309,16 +309,6 @@ def _say(args, msg: str) -> None:
         print(msg, flush=True)
 
 
-def _quiet_transformers() -> None:
-    """transformers' own "Loading weights" bar is noise on every run (ours shows the steps)."""
-    try:
-        from transformers.utils import logging as hf_logging
-
-        hf_logging.disable_progress_bar()
-    except ImportError:
-        pass
-
-
 def _load(args, checked: dict, timings: dict):
     """Mesh, then the Animator (bundle), then the memory check of the whole request."""
     from amm_lightning.animator import Animator
@@ -330,7 +320,6 @@ def _load(args, checked: dict, timings: dict):
                f"({mesh.info['raw_vertices']} in the file, {mesh.info['parts']} part(s))")
     timings["load_mesh"] = time.perf_counter() - t
     t = time.perf_counter()
-    _quiet_transformers()
     animator = Animator.from_bundle(args.bundle, checked["device"], args.vae_bundle, args.memory_limit)
     timings["load_bundle"] = time.perf_counter() - t
     results = len(checked["prompts"]) * args.num_samples

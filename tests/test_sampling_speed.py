@@ -1,6 +1,8 @@
 """What keeps sampling fast without changing its results: the sampling path does not import the
-training stack (Lightning, torchmetrics, Hydra: ~2 s of a 5 s run), and a still preview panel
-is rendered once yet gives the same images as rendering every frame."""
+training stack (Lightning, torchmetrics, Hydra: ~2 s of a 5 s run), nor transformers or
+torch._dynamo (~1 s and ~1.6 s: the bundle's size check builds networks on the meta device,
+models/buffers.py), and a still preview panel is rendered once yet gives the same images as
+rendering every frame."""
 
 from __future__ import annotations
 
@@ -12,13 +14,14 @@ import sys
 import numpy as np
 
 TRAINING_STACK = ("lightning", "torchmetrics", "hydra", "pytorch_lightning")
+HEAVY = (*TRAINING_STACK, "transformers", "torch._dynamo")
 
 
-def test_loading_a_sampling_bundle_imports_no_training_stack(tiny_sampling_bundle, repo_root):
+def test_loading_a_sampling_bundle_imports_no_training_stack_transformers_or_dynamo(tiny_sampling_bundle, repo_root):
     code = ("import json, sys\n"
             "from amm_lightning.animator import Animator\n"
             f"a = Animator.from_bundle({str(tiny_sampling_bundle)!r})\n"
-            f"print(json.dumps([m for m in {TRAINING_STACK!r} if m in sys.modules]))\n")
+            f"print(json.dumps([m for m in {HEAVY!r} if m in sys.modules]))\n")
     env = dict(os.environ, PYTHONPATH=str(repo_root))
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
                          cwd=repo_root, timeout=120)

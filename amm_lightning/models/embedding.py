@@ -8,6 +8,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .buffers import host_arange, to_default_device
+
 
 class FourierEmbed(nn.Module):
     """x (..., D) -> (..., D * (1 + 2 * num_bands)): [x, sin(f 2^k pi x), cos(f 2^k pi x)],
@@ -16,7 +18,8 @@ class FourierEmbed(nn.Module):
     def __init__(self, in_dim: int, num_bands: int, base: float = 1.0):
         super().__init__()
         self.in_dim, self.num_bands = in_dim, num_bands
-        self.register_buffer("freqs", float(base) * (2.0 ** torch.arange(num_bands)) * math.pi, persistent=False)
+        freqs = float(base) * (2.0 ** host_arange(num_bands)) * math.pi  # on the CPU: models/buffers.py
+        self.register_buffer("freqs", to_default_device(freqs), persistent=False)
         self.out_dim = in_dim * (1 + 2 * num_bands)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

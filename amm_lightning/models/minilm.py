@@ -20,9 +20,14 @@ import torch.nn.functional as F
 class _Embeddings(nn.Module):
     def __init__(self, c: dict):
         super().__init__()
-        self.word_embeddings = nn.Embedding(c["vocab_size"], c["hidden_size"], padding_idx=c.get("pad_token_id", 0))
-        self.position_embeddings = nn.Embedding(c["max_position_embeddings"], c["hidden_size"])
-        self.token_type_embeddings = nn.Embedding(c["type_vocab_size"], c["hidden_size"])
+        # uninitialised tables (from_folder assigns the weights): nn.Embedding's own init (normal_, the
+        # padding row zeroed by indexing) on the meta device imports torch._dynamo (models/buffers.py)
+        H = c["hidden_size"]
+        self.word_embeddings = nn.Embedding(c["vocab_size"], H, padding_idx=c.get("pad_token_id", 0),
+                                            _weight=torch.empty(c["vocab_size"], H))
+        self.position_embeddings = nn.Embedding(c["max_position_embeddings"], H,
+                                                _weight=torch.empty(c["max_position_embeddings"], H))
+        self.token_type_embeddings = nn.Embedding(c["type_vocab_size"], H, _weight=torch.empty(c["type_vocab_size"], H))
         self.LayerNorm = nn.LayerNorm(c["hidden_size"], eps=c["layer_norm_eps"])
 
     def forward(self, ids: torch.Tensor) -> torch.Tensor:

@@ -34,6 +34,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .buffers import host_arange, to_default_device
 from .attention import MLP, merge_heads, norm_linear, split_heads
 from .topology import TopologyPlan
 
@@ -240,8 +241,8 @@ class PLTAAttention(nn.Module):
             # band can die (a clamp at 0 gives a weight driven negative zero gradient for good)
             self.band_log_weight = nn.Parameter(torch.zeros(l_hop + 1))  # paper: w initialised to ones
         else:
-            self.register_buffer("band_weight", gamma ** torch.arange(l_hop + 1, dtype=torch.float32),
-                                 persistent=False)
+            w = gamma ** host_arange(l_hop + 1, torch.float32)  # on the CPU: models/buffers.py
+            self.register_buffer("band_weight", to_default_device(w), persistent=False)
 
     def band_weights(self) -> torch.Tensor:
         """(L_hop + 1,) w_l: gamma^l, or exp(theta_l) when learnable."""

@@ -175,7 +175,9 @@ class CLIPLocalTextEncoder(TextEncoder):
                                         f"(expected {folder}/text_encoder and {folder}/tokenizer)")
         _offline()
         from transformers import CLIPTextModel, CLIPTokenizer
+        from transformers.utils import logging as hf_logging
 
+        hf_logging.disable_progress_bar()  # its "Loading weights" bar is noise on every run
         model = _load(CLIPTextModel, folder / "text_encoder", "clip_local", use_safetensors=True)
         if not any((folder / "tokenizer" / f).is_file() for f in ("tokenizer.json", "vocab.json")):
             raise FileNotFoundError(f"clip_local text encoder: {folder / 'tokenizer'} has no tokenizer.json or vocab.json")
