@@ -1,4 +1,5 @@
 import os
+import sys
 from pathlib import Path
 
 import pytest
@@ -8,6 +9,8 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
     # process a test starts), so the workers do not wait on each other's torch threads
     os.environ["OMP_NUM_THREADS"] = "1"
     os.environ["MKL_NUM_THREADS"] = "1"
+    if "torch" in sys.modules:  # a plugin imported it before this file: the variables came too late
+        sys.modules["torch"].set_num_threads(1)
 
 REPO = Path(__file__).resolve().parents[1]
 
