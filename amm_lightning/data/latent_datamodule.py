@@ -123,8 +123,9 @@ class LatentStream(MeshStream):
                 else:
                     counter.filter("window does not start at frame 0 of its clip (clip_start_only)")
                 continue
-            if s.train and s.draw_captions and sample.num_captions > 1:  # another phrasing of the clip per visit
-                sample = sample.with_caption(int(rng.integers(sample.num_captions)))
+            drawn = s.caption_draw(sample.num_captions, rng)  # another phrasing of the clip per visit
+            if drawn is not None:
+                sample = sample.with_caption(drawn)
             yield sample
 
     # MeshStream's iteration (endless persistent training stream, evaluation split) with

@@ -233,6 +233,10 @@ class StreamSpec:
     # random one per visit (off for the VAE, which reads no caption: its draws stay what they were)
     draw_captions: bool = False
 
+    def caption_draw(self, n: int, rng: np.random.Generator) -> int | None:
+        """The phrasing (of n) a training visit reads, or None: the caption (raw and latent streams)."""
+        return int(rng.integers(n)) if self.train and self.draw_captions and n > 1 else None
+
 
 NORMALISE_MODES = ("prep", "rest")
 
@@ -328,9 +332,8 @@ class MeshStream(IterableDataset):
         if s.normalise == "rest":
             vertices, center, scale = rest_normalise(vertices, center, scale)
         captions = tuple(str(c) for c in meta.get(schema.OPTIONAL_CAPTIONS) or ())
-        caption = str(meta.get("caption", ""))
-        if s.train and s.draw_captions and len(captions) > 1:  # another phrasing of the clip per visit
-            caption = captions[int(rng.integers(len(captions)))]
+        drawn = s.caption_draw(len(captions), rng)
+        caption = str(meta.get("caption", "")) if drawn is None else captions[drawn]
         if self.topologies is None:
             self.topologies = TopologyCache(s.topology_cache)
         topo = self.topologies.get(topology_key, sample.faces, vertices.shape[1])

@@ -11,11 +11,6 @@ from __future__ import annotations
 import torch
 
 
-def host_arange(n: int, dtype: torch.dtype | None = None) -> torch.Tensor:
-    """torch.arange(n) on the CPU, whatever the default device."""
-    return torch.arange(n, dtype=dtype, device="cpu")
-
-
 def to_default_device(t: torch.Tensor) -> torch.Tensor:
     """t on the current default device (what a constructor's own tensors get)."""
     return t.to(torch.empty(0).device)

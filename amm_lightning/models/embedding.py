@@ -8,7 +8,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .buffers import host_arange, to_default_device
+from .buffers import to_default_device
 
 
 class FourierEmbed(nn.Module):
@@ -18,7 +18,7 @@ class FourierEmbed(nn.Module):
     def __init__(self, in_dim: int, num_bands: int, base: float = 1.0):
         super().__init__()
         self.in_dim, self.num_bands = in_dim, num_bands
-        freqs = float(base) * (2.0 ** host_arange(num_bands)) * math.pi  # on the CPU: models/buffers.py
+        freqs = float(base) * (2.0 ** torch.arange(num_bands, device="cpu")) * math.pi  # on the CPU: models/buffers.py
         self.register_buffer("freqs", to_default_device(freqs), persistent=False)
         self.out_dim = in_dim * (1 + 2 * num_bands)
 

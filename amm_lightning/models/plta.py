@@ -34,7 +34,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .buffers import host_arange, to_default_device
+from .buffers import to_default_device
 from .attention import MLP, merge_heads, norm_linear, split_heads
 from .topology import TopologyPlan
 
@@ -241,7 +241,7 @@ class PLTAAttention(nn.Module):
             # band can die (a clamp at 0 gives a weight driven negative zero gradient for good)
             self.band_log_weight = nn.Parameter(torch.zeros(l_hop + 1))  # paper: w initialised to ones
         else:
-            w = gamma ** host_arange(l_hop + 1, torch.float32)  # on the CPU: models/buffers.py
+            w = gamma ** torch.arange(l_hop + 1, dtype=torch.float32, device="cpu")  # on the CPU: models/buffers.py
             self.register_buffer("band_weight", to_default_device(w), persistent=False)
 
     def band_weights(self) -> torch.Tensor:
