@@ -31,6 +31,10 @@ vector to the timestep embedding, so the text reaches every AdaLN modulation dir
 only through the joint attention: c = t_emb + MLP(masked mean of the normalised text states).
 ``text_tokens=False`` (with text_pooled; default on = the paper) hides the text states from the
 joint attention, so the pooled vector is the text's only path (a measured diagnostic).
+``text_pool`` says what is pooled: "layernorm" (default) averages the per-token LayerNormed states;
+"sentence" averages the raw states and L2-normalises the mean (x sqrt(D): unit RMS per channel), the
+sentence embedding a sentence-transformers encoder such as MiniLM was trained to place paraphrases
+near each other with.
 
 Token positions (``token_pos_bands`` > 0; 0 = the paper): each token's rest position (its FPS
 vertex, token_pos (B, n, 3)) as Fourier features joins V0^n wherever V0^n goes. Why: a rigid
@@ -70,6 +74,7 @@ SGTT_PRESETS: dict[str, dict] = {
 }
 
 SHAPE_GUIDANCE = ("input", "every_block", "both")
+TEXT_POOLS = ("layernorm", "sentence")
 
 
 def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
@@ -268,6 +273,7 @@ class SGTTConfig:
     grad_checkpoint: bool = False
     text_pooled: bool = False
     text_tokens: bool = True
+    text_pool: str = "layernorm"
     token_pos_bands: int = 0
 
     def __post_init__(self):
@@ -277,6 +283,8 @@ class SGTTConfig:
             raise ValueError(f"SGTT: width {self.width} must split into {self.heads} heads of even size (RoPE)")
         if not self.text_tokens and not self.text_pooled:
             raise ValueError("SGTT: text_tokens=False needs text_pooled=True (else the text reaches nothing)")
+        if self.text_pool not in TEXT_POOLS:
+            raise ValueError(f"SGTT: text_pool must be one of {TEXT_POOLS}, got {self.text_pool!r}")
         if isinstance(self.token_pos_bands, bool) or int(self.token_pos_bands) != self.token_pos_bands \
                 or self.token_pos_bands < 0:
             raise ValueError(f"SGTT: token_pos_bands must be a whole number >= 0, got {self.token_pos_bands!r}")
@@ -327,7 +335,7 @@ class SGTT(nn.Module):
             self.shape_embed = nn.Sequential(nn.Linear(shape_in, width), nn.SiLU(), nn.Linear(width, width))
         self.text_norm = nn.LayerNorm(text_dim, elementwise_affine=False, eps=1e-6)  # encoders differ in scale
         self.text_embed = nn.Linear(text_dim, width)
-        self.text_pooled, self.text_tokens = cfg.text_pooled, cfg.text_tokens
+        self.text_pooled, self.text_tokens, self.text_pool = cfg.text_pooled, cfg.text_tokens, cfg.text_pool
         if cfg.text_pooled:
             self.pool_embed = nn.Sequential(nn.Linear(text_dim, width), nn.SiLU(), nn.Linear(width, width))
         self.blocks = nn.ModuleList(SGTTBlock(width, cfg.heads, cfg.mlp_ratio, text_out=i < cfg.depth - 1)
@@ -338,6 +346,15 @@ class SGTT(nn.Module):
     @classmethod
     def from_preset(cls, name: str, **overrides) -> "SGTT":
         return cls(SGTTConfig.from_preset(name, **overrides))
+
+    def pool_text(self, text: torch.Tensor, text_n: torch.Tensor, text_mask: torch.Tensor) -> torch.Tensor:
+        """Masked mean of the text states (B, L, D) -> (B, D); a caption with no real token gives 0."""
+        src = text_n if self.text_pool == "layernorm" else text
+        m = text_mask[:, :, None].to(src.dtype)
+        pooled = (src * m).sum(1) / m.sum(1).clamp(min=1.0)
+        if self.text_pool == "sentence":  # the encoder's sentence embedding, unit RMS per channel
+            pooled = F.normalize(pooled.float(), dim=-1).to(src.dtype) * math.sqrt(src.shape[-1])
+        return pooled
 
     def config(self) -> dict:
         """The constructor keywords (JSON values): ``SGTT(**net.config())`` rebuilds the architecture."""
@@ -412,9 +429,7 @@ class SGTT(nn.Module):
         temb = self.t_embed(t)  # (B, W)
         text_n = self.text_norm(text)  # (B, L, D)
         if self.text_pooled:  # masked mean over the real text tokens -> (B, D) -> (B, W)
-            m = text_mask[:, :, None].to(text_n.dtype)
-            pooled = (text_n * m).sum(1) / m.sum(1).clamp(min=1.0)
-            temb = temb + self.pool_embed(pooled.to(temb.dtype))
+            temb = temb + self.pool_embed(self.pool_text(text, text_n, text_mask).to(temb.dtype))
         cond_x = temb[:, None, None, :]  # (B, 1, 1, W)
         if self.shape_in_blocks:
             cond_x = cond_x + self.shape_embed(shape_latent.to(temb.dtype))[:, None]  # (B, 1, n, W)

@@ -35,9 +35,10 @@ def _sample(C, n, L, seed):
 
 
 @pytest.mark.parametrize("guidance,pooled", [("both", False), ("input", False), ("every_block", False),
-                                             ("both", True)])
+                                             ("both", True), ("both", "sentence")])
 def test_padded_batch_equals_each_sample_alone(guidance, pooled):
-    net = _net(shape_guidance=guidance, text_pooled=pooled)
+    net = _net(shape_guidance=guidance, text_pooled=bool(pooled),
+               text_pool="sentence" if pooled == "sentence" else "layernorm")
     sizes = [(2, 7, 5), (1, 4, 3), (3, 5, 6)]  # (chunks, tokens, text length) per sample
     samples = [_sample(*s, seed=i) for i, s in enumerate(sizes)]
     Cm, nm, Lm = (max(s[i] for s in sizes) for i in range(3))
@@ -162,6 +163,34 @@ def test_text_tokens_off_leaves_the_pooled_text_alone():
     assert gaps[False] < 1e-5 < 1e-3 < gaps[True], gaps
     with pytest.raises(ValueError, match="text_pooled"):
         SGTT.from_preset("tiny", text_dim=D_TEXT, text_tokens=False)
+
+
+def test_sentence_pool_is_the_normalised_mean_of_the_raw_states():
+    # text_pool="sentence": the masked mean of the raw token states, L2-normalised, x sqrt(D) -- against
+    # the formula; padding rows (even NaN) stay out, and an empty caption pools to 0. The "layernorm" pool
+    # averages per-token LayerNormed states, so a caption whose tokens differ only in scale pools alike
+    # there but not here.
+    net = _net(text_pooled=True, text_pool="sentence")
+    g = torch.Generator().manual_seed(7)
+    text = torch.randn(2, 5, D_TEXT, generator=g)
+    mask = torch.tensor([[True, True, True, False, False], [True] * 5])
+    text[0, 3:] = float("nan")
+    text_n = net.text_norm(torch.where(mask[..., None], text, torch.zeros(())))
+    got = net.pool_text(torch.where(mask[..., None], text, torch.zeros(())), text_n, mask)
+    for b, k in ((0, 3), (1, 5)):
+        mean = text[b, :k].mean(0)
+        torch.testing.assert_close(got[b], mean / mean.norm() * D_TEXT ** 0.5)
+    empty = torch.zeros(1, 5, dtype=torch.bool)
+    assert net.pool_text(torch.zeros(1, 5, D_TEXT), torch.zeros(1, 5, D_TEXT), empty).abs().max() == 0
+    scaled = torch.stack([text[1, 0], 10 * text[1, 1]])[None]  # two tokens, one ten times louder
+    two = torch.ones(1, 2, dtype=torch.bool)
+    ln = _net(text_pooled=True)
+    a, b = net.pool_text(scaled, net.text_norm(scaled), two), net.pool_text(text[1:, :2], net.text_norm(text[1:, :2]), two)
+    a_ln = ln.pool_text(scaled, ln.text_norm(scaled), two)
+    b_ln = ln.pool_text(text[1:, :2], ln.text_norm(text[1:, :2]), two)
+    assert (a - b).abs().max() > 1e-2 and (a_ln - b_ln).abs().max() < 1e-4
+    with pytest.raises(ValueError, match="text_pool"):
+        SGTT.from_preset("tiny", text_dim=D_TEXT, text_pool="max")
 
 
 def test_token_positions_reach_the_output_and_padding_stays_out():
