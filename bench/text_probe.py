@@ -3,9 +3,10 @@ from the encoder's pooled states of the procedural training captions to their mo
 on the benchmark's paraphrases (amm_lightning.benchmark.PARAPHRASES, 8 objects x 9 words), next
 to the nearest-training-caption reading the benchmark prints. Pooled = masked mean of the token
 states, as is or per-token LayerNormed first (what the SGTT's pooled path averages), optionally
-L2-normalised.
+L2-normalised. Also a vote over each prompt's k nearest training captions (cosine of the pooled
+states; k = 1 is the nearest caption): what reading a prompt as its training captions would reach.
 
-    python bench/text_probe.py [--encoder minilm]
+    python bench/text_probe.py [--encoder minilm] [--prompt-set check]
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ def main() -> None:
     p.add_argument("--encoder", default="minilm")
     p.add_argument("--steps", type=int, default=500)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--prompt-set", default="paraphrases", help="the benchmark's PROMPT_SETS key")
     args = p.parse_args()
     from amm_lightning.benchmark import prompt_for
     from amm_lightning.evaluation.text_use import caption_words
@@ -32,7 +34,7 @@ def main() -> None:
     word_index = {w: i for i, w in enumerate(MOTIONS)}
     caps = sorted((c, word_index[w]) for c, w in caption_words().items())  # every procedural caption, lower case
     held = ["alien", "ball", "cube", "tube", "ring", "figure", "arm", "flag"]
-    paras = [(prompt_for(w, o), i) for i, w in enumerate(MOTIONS) for o in held]
+    paras = [(prompt_for(w, o, prompt_set=args.prompt_set), i) for i, w in enumerate(MOTIONS) for o in held]
     y, yp = torch.tensor([i for _, i in caps]), torch.tensor([i for _, i in paras])
 
     def pooled(texts: list[str], layer_norm: bool) -> torch.Tensor:
@@ -59,9 +61,20 @@ def main() -> None:
             with torch.no_grad():
                 pred = lin(b).argmax(1)
                 near = y[(F.normalize(b, dim=-1) @ F.normalize(a, dim=-1).T).argmax(1)]
-            per = " ".join(f"{w} {int(((pred == yp) & (yp == i)).sum())}" for i, w in enumerate(MOTIONS))
             print(f"layer_norm {layer_norm!s:5} l2 {l2!s:5}: linear probe {float((pred == yp).float().mean()):.3f} "
-                  f"({per}); nearest caption {float((near == yp).float().mean()):.3f}")
+                  f"({per_word(pred, yp)}); nearest caption {float((near == yp).float().mean()):.3f}")
+        sim = F.normalize(xp, dim=-1) @ F.normalize(xc, dim=-1).T  # (prompts, captions)
+        for k in (1, 5, 20):
+            top = sim.topk(k, dim=1)
+            votes = torch.zeros(len(paras), len(MOTIONS)).scatter_add_(1, y[top.indices], torch.softmax(top.values / 0.05, 1))
+            pred = votes.argmax(1)
+            print(f"layer_norm {layer_norm!s:5}: vote of the {k:2d} nearest captions {float((pred == yp).float().mean()):.3f} "
+                  f"({per_word(pred, yp)})")
+
+
+def per_word(pred: torch.Tensor, truth: torch.Tensor) -> str:
+    from data_prep.synthetic import MOTIONS
+    return " ".join(f"{w} {int(((pred == truth) & (truth == i)).sum())}" for i, w in enumerate(MOTIONS))
 
 
 if __name__ == "__main__":
