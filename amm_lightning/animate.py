@@ -163,9 +163,8 @@ def animate(vae, sgtt, text_encoder, vertices, faces, prompts: str | Sequence[st
         if callback is not None:
             callback(i, steps, float(t), x)
 
-    shared = getattr(getattr(sgtt, "cfg", None), "noise_shared", 0.0)  # a bare callable: the paper's N(0, I)
     noise = sample_noise((P * S, C, n, D), seed=None if generator is not None else seed,
-                         generator=generator, device=device, shared=shared)
+                         generator=generator, device=device)
     z = sample_ode(velocity, noise, steps=steps, method=sampler, callback=on_step)  # (P*S, C, n, D)
     m_t, s_t = stats["traj"]
     z = z.float() * s_t + m_t

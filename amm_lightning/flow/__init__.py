@@ -11,12 +11,12 @@ network predicts the velocity v = Z - eps (so dZ_t/dt = -v).
 
 from .cfg import cfg_dropout, guided_velocity, pad_text
 from .path import flow_loss, interpolate, latent_mask, velocity_target
-from .solvers import SOLVERS, mix_shared, sample_noise, sample_ode, time_grid
+from .solvers import SOLVERS, sample_noise, sample_ode, time_grid
 from .timesteps import SCHEDULES, logit_tan_cdf, sample_timesteps
 
 __all__ = [
     "cfg_dropout", "guided_velocity", "pad_text",
     "flow_loss", "interpolate", "latent_mask", "velocity_target",
-    "SOLVERS", "mix_shared", "sample_noise", "sample_ode", "time_grid",
+    "SOLVERS", "sample_noise", "sample_ode", "time_grid",
     "SCHEDULES", "logit_tan_cdf", "sample_timesteps",
 ]

@@ -14,8 +14,6 @@ works (48 frames = 3 chunks although training saw 1, 2, 4).
 
 from __future__ import annotations
 
-import math
-
 from typing import Callable
 
 import torch
@@ -33,30 +31,14 @@ def time_grid(steps: int, t_start: float = 1.0, t_end: float = 0.0) -> torch.Ten
 
 
 def sample_noise(shape, seed: int | None = None, generator: torch.Generator | None = None,
-                 device=None, dtype=torch.float32, shared: float = 0.0) -> torch.Tensor:
+                 device=None, dtype=torch.float32) -> torch.Tensor:
     """Standard normal noise of ``shape``. With a seed (or a CPU generator) it is drawn on the CPU
-    and moved, so the same seed gives the same noise on every device. ``shared`` > 0: latent noise
-    (B, C, n, D) with that share of its variance common to every chunk and token of a sample
-    (``mix_shared``; drawn after the independent part, so shared = 0 gives the same numbers)."""
+    and moved, so the same seed gives the same noise on every device."""
     if generator is None and seed is not None:
         generator = torch.Generator().manual_seed(int(seed))
     gen_device = generator.device if generator is not None else (device or "cpu")
-    x = torch.randn(tuple(shape), generator=generator, device=gen_device, dtype=torch.float32)
-    if shared > 0:
-        common = torch.randn((shape[0],) + (1,) * (len(shape) - 2) + (shape[-1],), generator=generator,
-                             device=gen_device, dtype=torch.float32)
-        x = mix_shared(x, common, shared)
-    return x.to(device=device or gen_device, dtype=dtype)
-
-
-def mix_shared(eps: torch.Tensor, common: torch.Tensor, shared: float) -> torch.Tensor:
-    """sqrt(1 - shared) eps + sqrt(shared) common: still N(0, 1) per entry, with correlation
-    ``shared`` between the entries that ``common`` (broadcast, e.g. (B, 1, 1, D)) spans. Why:
-    a rigid spin needs every token to pick the same turn; a common component of the prior gives
-    the flow one draw they all see (PYoCo's mixed noise across video frames, here across tokens)."""
-    if not 0.0 <= shared < 1.0:
-        raise ValueError(f"shared noise must be in [0, 1), got {shared}")
-    return math.sqrt(1.0 - shared) * eps + math.sqrt(shared) * common
+    return torch.randn(tuple(shape), generator=generator, device=gen_device, dtype=torch.float32).to(
+        device=device or gen_device, dtype=dtype)
 
 
 @torch.no_grad()

@@ -43,11 +43,6 @@ turn moves a token by (R_t - I) p, a function of its position p; V0^n carries p 
 With positions the demo's SGTT makes the turns, twists and bends of its training shapes (32 frames:
 45-49 of 63 right against 32-35; docs/BENCHMARKS.md).
 
-The flow's prior (``noise_shared``, 0 = the paper's N(0, I)): the share of the noise's variance that
-is common to all chunks and tokens of a sample (flow/solvers.py: mix_shared). It does not change
-the network; training (modules/sgtt_module.py) and sampling (animate.py) read it from here, so a
-bundle samples from the prior it was trained on.
-
 Padding: token_mask (B, n), chunk_mask (B, C), text_mask (B, L), bool, True = real. Attention
 uses key-padding masks; a sequence whose keys are all padding attends to everything instead
 (finite garbage, never NaN) and padded positions are zeroed after every block, so a padded
@@ -280,7 +275,6 @@ class SGTTConfig:
     text_tokens: bool = True
     text_pool: str = "layernorm"
     token_pos_bands: int = 0
-    noise_shared: float = 0.0
 
     def __post_init__(self):
         if self.shape_guidance not in SHAPE_GUIDANCE:
@@ -289,9 +283,6 @@ class SGTTConfig:
             raise ValueError(f"SGTT: width {self.width} must split into {self.heads} heads of even size (RoPE)")
         if not self.text_tokens and not self.text_pooled:
             raise ValueError("SGTT: text_tokens=False needs text_pooled=True (else the text reaches nothing)")
-        if not 0.0 <= float(self.noise_shared) < 1.0:
-            raise ValueError(f"SGTT: noise_shared must be in [0, 1), got {self.noise_shared!r}")
-        self.noise_shared = float(self.noise_shared)
         if self.text_pool not in TEXT_POOLS:
             raise ValueError(f"SGTT: text_pool must be one of {TEXT_POOLS}, got {self.text_pool!r}")
         if isinstance(self.token_pos_bands, bool) or int(self.token_pos_bands) != self.token_pos_bands \

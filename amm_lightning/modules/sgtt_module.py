@@ -40,7 +40,7 @@ from torch import nn
 
 from amm_lightning.bundles import (ConditioningMismatchError, FrozenVAE, build_text_encoder_from_config,
                                    check_conditioning, load_frozen_vae, select_modelled, text_encoder_id)
-from amm_lightning.flow import (cfg_dropout, flow_loss, interpolate, latent_mask, mix_shared, sample_timesteps,
+from amm_lightning.flow import (cfg_dropout, flow_loss, interpolate, latent_mask, sample_timesteps,
                                 velocity_target)
 from amm_lightning.models.vae_batch import encode_mesh_batch
 from amm_lightning.modules.base import HPARAMS_IGNORE, BaseLitModule
@@ -301,8 +301,7 @@ class SGTTLitModule(BaseLitModule):
                     t: torch.Tensor | None = None, dropout: float | None = None,
                     sample: bool | None = None, reduction: str = "mean") -> dict[str, torch.Tensor]:
         """The rectified-flow loss of one batch. Random draws, in this order, from
-        ``generator`` (None: the global RNG): posterior noise, t, eps (and its shared part where
-        ``net.noise_shared`` > 0), text noise (training with
+        ``generator`` (None: the global RNG): posterior noise, t, eps, text noise (training with
         ``text_noise`` > 0 only), CFG dropout."""
         lat = self.latents_of(batch, generator, sample)
         z = lat["z"]
@@ -311,9 +310,6 @@ class SGTTLitModule(BaseLitModule):
             t = sample_timesteps(B, self.timestep_schedule, generator=generator, device=z.device)
         t = torch.as_tensor(t, dtype=torch.float32, device=z.device).expand(B)
         eps = _randn(z.shape, generator, z.device)
-        shared = self.net.cfg.noise_shared
-        if shared > 0:  # the prior's common part: one draw per sample and channel (B, 1, 1, D)
-            eps = mix_shared(eps, _randn((B, 1, 1, z.shape[-1]), generator, z.device), shared)
         z_t = interpolate(z, eps, t)
         target = velocity_target(z, eps)
         text, text_mask = self.text_of(batch)

@@ -18,7 +18,6 @@ net:
   text_pooled: false       # paper: off; true adds the pooled text to every modulation (SD3; models/sgtt.py)
   text_tokens: true        # paper: on (the joint attention sees the text states); false: the pooled text alone
   text_pool: layernorm     # what the pooled path averages: layernorm (per-token LayerNorm) | sentence (L2-normalised raw mean)
-  noise_shared: 0.0        # paper: 0 (N(0, I)); > 0: that share of the noise common to a sample's tokens (models/sgtt.py)
   token_pos_bands: 0       # paper: 0 (V0^n alone); > 0 adds each token's rest position as Fourier features (models/sgtt.py)
 
 # exported VAE bundle (python -m amm_lightning.export ...); its hash is recorded and checked

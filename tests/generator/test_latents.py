@@ -218,27 +218,3 @@ def test_text_noise_is_training_only_and_leaves_padding(gen_data_root, tiny_vae_
     assert abs(float(loss(noisy, True)) - float(loss(plain, True))) > 1e-5  # training: noise
     with pytest.raises(ValueError, match="text_noise"):
         _module(tiny_vae_bundle, text_noise=-1.0)
-
-
-def test_shared_noise_prior_reaches_the_training_inputs(gen_data_root, tiny_vae_bundle, latent_root):
-    """net.noise_shared: at t = 1 the network's input is the noise itself; with a shared part the
-    tokens of a sample agree (their spread about the sample's mean is 1 - shared of the variance),
-    without it they do not."""
-    cached = _latent_samples(latent_root / "latents" / "demo" / "DM_4096v_16f_val")
-    batch = collate_latents(list(cached.values())[:4])
-    spread = {}
-    for shared in (0.0, 0.9):
-        m = _module(tiny_vae_bundle, net_kw={"noise_shared": shared})
-        seen, forward = {}, m.net.forward
-
-        def recording(z_t, *a, forward=forward, seen=seen, **kw):
-            seen["z"] = z_t
-            return forward(z_t, *a, **kw)
-
-        m.net.forward = recording
-        with torch.no_grad():
-            m.flow_losses(batch, generator=torch.Generator().manual_seed(3), t=torch.ones(4), dropout=0.0)
-        z, real = seen["z"], batch["token_mask"][:, None, :, None].expand_as(seen["z"])
-        dev = (z - z.mean(dim=(1, 2), keepdim=True))[real]
-        spread[shared] = float(dev.pow(2).mean())
-    assert 0.8 < spread[0.0] < 1.2 and 0.05 < spread[0.9] < 0.15, spread
