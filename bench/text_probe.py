@@ -66,10 +66,11 @@ def main() -> None:
         sim = F.normalize(xp, dim=-1) @ F.normalize(xc, dim=-1).T  # (prompts, captions)
         for k in (1, 5, 20):
             top = sim.topk(k, dim=1)
-            votes = torch.zeros(len(paras), len(MOTIONS)).scatter_add_(1, y[top.indices], torch.softmax(top.values / 0.05, 1))
+            weights = torch.softmax(top.values / 0.05, 1)  # (prompts, k): the nearest count most
+            votes = torch.zeros(len(paras), len(MOTIONS)).scatter_add_(1, y[top.indices], weights)
             pred = votes.argmax(1)
-            print(f"layer_norm {layer_norm!s:5}: vote of the {k:2d} nearest captions {float((pred == yp).float().mean()):.3f} "
-                  f"({per_word(pred, yp)})")
+            print(f"layer_norm {layer_norm!s:5}: vote of the {k:2d} nearest captions "
+                  f"{float((pred == yp).float().mean()):.3f} ({per_word(pred, yp)})")
 
 
 def per_word(pred: torch.Tensor, truth: torch.Tensor) -> str:

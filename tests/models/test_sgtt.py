@@ -185,9 +185,12 @@ def test_sentence_pool_is_the_normalised_mean_of_the_raw_states():
     scaled = torch.stack([text[1, 0], 10 * text[1, 1]])[None]  # two tokens, one ten times louder
     two = torch.ones(1, 2, dtype=torch.bool)
     ln = _net(text_pooled=True)
-    a, b = net.pool_text(scaled, net.text_norm(scaled), two), net.pool_text(text[1:, :2], net.text_norm(text[1:, :2]), two)
-    a_ln = ln.pool_text(scaled, ln.text_norm(scaled), two)
-    b_ln = ln.pool_text(text[1:, :2], ln.text_norm(text[1:, :2]), two)
+    plain = text[1:, :2]
+
+    def pools(m):  # (the louder caption's pool, the plain one's)
+        return m.pool_text(scaled, m.text_norm(scaled), two), m.pool_text(plain, m.text_norm(plain), two)
+
+    (a, b), (a_ln, b_ln) = pools(net), pools(ln)
     assert (a - b).abs().max() > 1e-2 and (a_ln - b_ln).abs().max() < 1e-4
     with pytest.raises(ValueError, match="text_pool"):
         SGTT.from_preset("tiny", text_dim=D_TEXT, text_pool="max")
