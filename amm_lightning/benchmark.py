@@ -214,7 +214,7 @@ def lift_and_turn(frames: np.ndarray, rest: np.ndarray) -> tuple[float, float]:
 def text_retrieval_accuracy(encoder, objs: list[str], prompt_set: str = "paraphrases") -> float:
     """The text side's ceiling: the share of paraphrased prompts whose nearest training caption
     (cosine of the encoder's mean-pooled token states) is a caption of the same word."""
-    import torch
+    from amm_lightning.models.text_encoder import sentence_embedding
 
     caps, cap_words = [], []
     for w in MOTIONS:
@@ -225,9 +225,7 @@ def text_retrieval_accuracy(encoder, objs: list[str], prompt_set: str = "paraphr
 
     def pooled(texts):
         st = encoder(texts)
-        m = st.mask.float()[..., None]
-        e = (st.tokens.float() * m).sum(1) / m.sum(1).clamp(min=1)
-        return torch.nn.functional.normalize(e, dim=-1)
+        return sentence_embedding(st.tokens, st.mask)
 
     cap_e = pooled(caps)
     hits = []

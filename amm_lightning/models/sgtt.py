@@ -63,6 +63,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint
 
+from amm_lightning.models.text_encoder import sentence_embedding
+
 from .attention import MLP
 from .embedding import FourierEmbed
 
@@ -349,12 +351,10 @@ class SGTT(nn.Module):
 
     def pool_text(self, text: torch.Tensor, text_n: torch.Tensor, text_mask: torch.Tensor) -> torch.Tensor:
         """Masked mean of the text states (B, L, D) -> (B, D); a caption with no real token gives 0."""
-        src = text_n if self.text_pool == "layernorm" else text
-        m = text_mask[:, :, None].to(src.dtype)
-        pooled = (src * m).sum(1) / m.sum(1).clamp(min=1.0)
         if self.text_pool == "sentence":  # the encoder's sentence embedding, unit RMS per channel
-            pooled = F.normalize(pooled.float(), dim=-1).to(src.dtype) * math.sqrt(src.shape[-1])
-        return pooled
+            return sentence_embedding(text, text_mask).to(text.dtype) * math.sqrt(text.shape[-1])
+        m = text_mask[:, :, None].to(text_n.dtype)
+        return (text_n * m).sum(1) / m.sum(1).clamp(min=1.0)
 
     def config(self) -> dict:
         """The constructor keywords (JSON values): ``SGTT(**net.config())`` rebuilds the architecture."""

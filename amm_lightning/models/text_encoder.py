@@ -47,6 +47,14 @@ class TextStates:
         return self.tokens.shape[0]
 
 
+def sentence_embedding(tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """The L2-normalised masked mean of token states (B, L, D) -> (B, D) float32: the sentence
+    embedding MiniLM (sentence-transformers) was trained with. A caption with no real token gives 0."""
+    m = mask[..., None].float()
+    mean = (tokens.float() * m).sum(1) / m.sum(1).clamp(min=1.0)
+    return torch.nn.functional.normalize(mean, dim=-1)
+
+
 def state_dict_hash(module: nn.Module) -> str:
     """sha256 over (key, dtype, shape, raw bytes) of every state-dict tensor, keys sorted."""
     h = hashlib.sha256()
