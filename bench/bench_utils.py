@@ -36,10 +36,10 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def gemm_gflops(reps: int = 10) -> float:
-    """Calibration printed next to timings: the fp32 2048^3 GEMM rate at the current thread
-    count (the VM's CPUs may be shared, so figures are only comparable at similar rates)."""
-    a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
+def gemm_gflops(reps: int = 10, dtype: torch.dtype = torch.float32) -> float:
+    """Calibration printed next to timings: the 2048^3 GEMM rate at the current thread count, fp32
+    unless told (the VM's CPUs may be shared, so figures are only comparable at similar rates)."""
+    a, b = torch.randn(2048, 2048, dtype=dtype), torch.randn(2048, 2048, dtype=dtype)
     a @ b
     t0 = time.perf_counter()
     for _ in range(reps):

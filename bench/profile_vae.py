@@ -83,7 +83,7 @@ def build(preset: str, n: int, batch: int, frames: int, seed: int = 0, overrides
     return net, b, plan
 
 
-def make_step(net, b, plan, seed: int = 0):
+def make_step(net, b, plan, seed: int = 0, dtype: str = "fp32"):
     from amm_lightning.modules.losses import gaussian_kl
 
     opt = torch.optim.AdamW(net.parameters(), lr=2e-4)
@@ -91,7 +91,8 @@ def make_step(net, b, plan, seed: int = 0):
 
     def forward():
         torch.manual_seed(int(torch.randint(0, 2 ** 31, (1,), generator=gen)))  # posterior noise
-        out = net(b["vertices"], b["vertex_mask"], b["edge_index"], normals=b["normals"], plan=plan)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=dtype == "bf16"):  # Lightning's bf16-mixed
+            out = net(b["vertices"], b["vertex_mask"], b["edge_index"], normals=b["normals"], plan=plan)
         kl = gaussian_kl(out.mu, out.logvar, out.token_mask, out.chunk_mask, reduction="mean")
         return (out.vertices_rec.float() - b["vertices"]).norm(dim=-1).mean() + 1e-6 * kl.mean()
 
@@ -281,13 +282,13 @@ def count_flops(net, forward) -> dict[str, tuple[float, float]]:
 
 def report(preset: str, args, peak: float) -> None:
     net, b, plan = build(preset, args.n, args.batch, args.frames, overrides=args.set)
-    forward, optimise = make_step(net, b, plan)
+    forward, optimise = make_step(net, b, plan, dtype=args.dtype)
     plain = plain_step_seconds(forward, optimise, args.steps)
     prof = profile_parts(net, forward, optimise)
     flops = count_flops(net, forward)
     parts, totals = prof["parts"], prof["totals"]
     print(f"\npreset {preset}: {sum(p.numel() for p in net.parameters()) / 1e6:.2f} M parameters, N={args.n} "
-          f"B={args.batch} T={args.frames} fp32, PLTA {plan.mode}; plain step {plain:.3f} s (min of "
+          f"B={args.batch} T={args.frames} {args.dtype}, PLTA {plan.mode}; plain step {plain:.3f} s (min of "
           f"{args.steps}), profiled: forward {totals.get('step::forward', 0):.3f} s, backward "
           f"{totals.get('step::backward', 0):.3f} s, optimiser {totals.get('part::optimiser', 0):.3f} s")
     head = ["part", "fwd s", "bwd s", "total", "share", "gemm s", "other s", "GFLOP", "GFLOP/s", "% peak"]
@@ -345,6 +346,8 @@ def main(argv=None) -> None:
     p.add_argument("--batch", type=int, default=2)
     p.add_argument("--frames", type=int, default=16)
     p.add_argument("--steps", type=int, default=2, help="plain steps timed after a warm-up")
+    p.add_argument("--dtype", default="fp32", choices=["fp32", "bf16"],
+                   help="bf16: the forward under torch.autocast(cpu, bfloat16), as trainer.precision=bf16-mixed")
     p.add_argument("--compile", action="store_true", help="also measure torch.compile (inductor)")
     p.add_argument("--no-profile", action="store_true", help="only the --compile measurement")
     p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
@@ -356,8 +359,8 @@ def main(argv=None) -> None:
 
     up = lambda: subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()  # noqa: E731
     print(f"load: {up()}; torch threads {torch.get_num_threads()}")
-    peak = gemm_gflops()
-    print(f"GEMM peak (fp32 2048^3 matmul, this thread count): {peak:.1f} GFLOP/s")
+    peak = gemm_gflops(dtype=torch.bfloat16 if args.dtype == "bf16" else torch.float32)
+    print(f"GEMM peak ({args.dtype} 2048^3 matmul, this thread count): {peak:.1f} GFLOP/s")
     for preset in args.preset:
         if not args.no_profile:
             report(preset, args, peak)

@@ -95,5 +95,8 @@ def mls_matrix(idx: torch.Tensor, phi: torch.Tensor, num_tokens: int) -> torch.T
 def mls_apply(values: torch.Tensor, matrix: torch.Tensor, num_vertices: int) -> torch.Tensor:
     """values (B, n, S) per token, ``mls_matrix`` -> (B, N, S) in the values' dtype."""
     B, n, S = values.shape
-    out = torch.sparse.mm(matrix, values.reshape(B * n, S).float())  # (B N, S)
+    # fp32 outside autocast: under bf16 autocast the sparse product's backward would meet a
+    # bf16 gradient against its fp32 matrix (RuntimeError in SparseAddmmBackward0)
+    with torch.autocast(values.device.type, enabled=False):
+        out = torch.sparse.mm(matrix, values.reshape(B * n, S).float())  # (B N, S)
     return out.view(B, num_vertices, S).to(values.dtype)

@@ -89,9 +89,17 @@ def test_normals_from_faces_and_frame_mask(real_meshes):
         assert torch.isfinite(_kl(c)).all()
 
 
-@pytest.mark.parametrize("impl", ["dense", "sparse"])
-def test_bf16_autocast(mixed_batch, impl):
-    net = randomize_zero_init(DyMeshVAEFlex("tiny", plta_impl=impl, plta_block=64))
+# the decoder options vae_demo trains with (conf/experiment/vae_demo.yaml) go through bf16 too:
+# the MLS head's sparse product once failed in backward under autocast
+BF16_CASES = {"dense": dict(plta_impl="dense"), "sparse": dict(plta_impl="sparse"),
+              "demo_decoder": dict(plta_impl="sparse", mls_head=True, chunk_role=True, traj_bands=2,
+                                   traj_freq=0.25, logvar_init=-6.0),
+              "global_affine": dict(plta_impl="sparse", mls_head=True, global_affine=True)}
+
+
+@pytest.mark.parametrize("case", list(BF16_CASES))
+def test_bf16_autocast(mixed_batch, case):
+    net = randomize_zero_init(DyMeshVAEFlex("tiny", plta_block=64, **BF16_CASES[case]))
     with torch.autocast("cpu", dtype=torch.bfloat16):
         out = run(net, mixed_batch)
         loss = out.traj_rec.float().square().mean() + _kl(out).mean()
