@@ -30,7 +30,13 @@ def mls_weights(rest: torch.Tensor, token_pos: torch.Tensor, token_mask: torch.T
                 ridge: float = RIDGE) -> tuple[torch.Tensor, torch.Tensor]:
     """rest (B, N, 3), token_pos (B, n, 3), token_mask (B, n) -> idx (B, N, k') token indices
     and phi (B, N, k') MLS coefficients (fp32), k' = min(k, n). Padded tokens get weight 0;
-    a sample needs one real token."""
+    a sample needs one real token. Always fp32, whatever the surrounding autocast: the 3 x 3
+    covariances rounded to bf16 come out singular."""
+    with torch.autocast(rest.device.type, enabled=False):
+        return _mls_weights_fp32(rest, token_pos, token_mask, k, ridge)
+
+
+def _mls_weights_fp32(rest, token_pos, token_mask, k, ridge):
     # padded rows may hold anything: they must not turn the sparse matrix NaN (0 x NaN = NaN)
     rest, token_pos = rest.float().nan_to_num(0.0, 0.0, 0.0), token_pos.float().nan_to_num(0.0, 0.0, 0.0)
     B, N, _ = rest.shape

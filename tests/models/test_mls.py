@@ -38,6 +38,21 @@ def test_affine_fields_are_reproduced_exactly_on_a_curved_surface():
     assert torch.allclose(phi.sum(-1), torch.ones(1, 600), atol=1e-4)  # partition of unity
 
 
+def test_weights_and_product_stay_fp32_under_bf16_autocast():
+    """bf16-mixed training: the weights must equal the fp32 ones (the 3 x 3 covariances in bf16
+    came out singular: a LinAlgError mid-training), and the product's backward must run."""
+    rest = _sphere(600)[None]
+    tok, mask = rest[:, :150], torch.ones(1, 150, dtype=torch.bool)
+    idx, phi = mls_weights(rest, tok, mask, k=12)
+    values = torch.randn(1, 150, 6, requires_grad=True)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        idx_b, phi_b = mls_weights(rest, tok, mask, k=12)
+        out = interp(values.to(torch.bfloat16), idx_b, phi_b)
+    assert phi_b.dtype == torch.float32 and torch.equal(idx_b, idx) and torch.equal(phi_b, phi)
+    out.float().square().sum().backward()
+    assert values.grad is not None and torch.isfinite(values.grad).all()
+
+
 def test_padded_tokens_get_no_weight_and_flat_neighbourhoods_stay_finite():
     g = torch.Generator().manual_seed(1)
     plane = torch.cat([torch.rand(1, 200, 2, generator=g), torch.zeros(1, 200, 1)], -1)  # z = 0
