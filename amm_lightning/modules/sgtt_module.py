@@ -73,15 +73,6 @@ def noisy_text(text: torch.Tensor, mask: torch.Tensor, scale: float,
     return text + (scale * rms * noise * mask[..., None]).to(text.dtype)
 
 
-def drop_text_tokens(mask: torch.Tensor, p: float, generator: torch.Generator | None = None) -> torch.Tensor:
-    """Word dropout on the text mask (B, L): each real token is hidden with probability p (from
-    the joint attention and the pooled mean); a caption that would lose every token keeps all."""
-    gen_device = generator.device if generator is not None else mask.device
-    keep = torch.rand(tuple(mask.shape), generator=generator, device=gen_device).to(mask.device) >= p
-    kept = mask & keep
-    return torch.where(kept.any(-1, keepdim=True), kept, mask)
-
-
 class SGTTLitModule(BaseLitModule):
     """Trains an SGTT (models/sgtt.py) on the latents of a frozen DyMeshVAE-Flex bundle.
 
@@ -94,9 +85,6 @@ class SGTTLitModule(BaseLitModule):
             added to the caption's text states (not the null condition's): conditioning
             augmentation (StackGAN's idea), so a prompt near but not at a training caption
             lands where the SGTT was trained. 0: off (the paper).
-        text_token_drop: in training only, the probability that each real token of a caption is
-            hidden (word dropout, ``drop_text_tokens``): a paraphrase keeps some of a caption's
-            words and adds others, so the SGTT learns to follow any subset. 0: off (the paper).
         timestep_schedule: "logit_tan" (paper) | "uniform" | "logit_normal".
         latent_sample: "posterior" (Z = mu + sigma eps) or "mean" (Z = mu) in training.
         val_timesteps / val_seed: the fixed validation timesteps and noise seed.
@@ -120,7 +108,6 @@ class SGTTLitModule(BaseLitModule):
         text_encoder: Any = "minilm",
         cfg_dropout: float = 0.1,
         text_noise: float = 0.0,
-        text_token_drop: float = 0.0,
         timestep_schedule: str = "logit_tan",
         latent_sample: str = "posterior",
         val_timesteps: Sequence[float] = DEFAULT_VAL_TIMESTEPS,
@@ -149,9 +136,6 @@ class SGTTLitModule(BaseLitModule):
         if not 0.0 <= float(text_noise) <= 10.0:
             raise ValueError(f"model.text_noise must be in [0, 10] (x the token states' RMS), got {text_noise}")
         self.text_noise = float(text_noise)
-        if not 0.0 <= float(text_token_drop) < 1.0:
-            raise ValueError(f"model.text_token_drop must be in [0, 1), got {text_token_drop}")
-        self.text_token_drop = float(text_token_drop)
         self.timestep_schedule = str(timestep_schedule)
         self.latent_sample = latent_sample
         self.val_timesteps = tuple(float(t) for t in val_timesteps)
@@ -318,7 +302,7 @@ class SGTTLitModule(BaseLitModule):
                     sample: bool | None = None, reduction: str = "mean") -> dict[str, torch.Tensor]:
         """The rectified-flow loss of one batch. Random draws, in this order, from
         ``generator`` (None: the global RNG): posterior noise, t, eps, text noise (training with
-        ``text_noise`` > 0 only), token dropout (``text_token_drop`` > 0 only), CFG dropout."""
+        ``text_noise`` > 0 only), CFG dropout."""
         lat = self.latents_of(batch, generator, sample)
         z = lat["z"]
         B = z.shape[0]
@@ -331,8 +315,6 @@ class SGTTLitModule(BaseLitModule):
         text, text_mask = self.text_of(batch)
         if self.training and self.text_noise > 0:
             text = noisy_text(text, text_mask, self.text_noise, generator)
-        if self.training and self.text_token_drop > 0:
-            text_mask = drop_text_tokens(text_mask, self.text_token_drop, generator)
         null, null_mask = self.null_text(1)
         p = self.cfg_dropout_p if dropout is None else float(dropout)
         text, text_mask, dropped = cfg_dropout(text, text_mask, null, null_mask, p, generator)

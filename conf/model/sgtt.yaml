@@ -25,7 +25,6 @@ vae_bundle: ${paths.export_dir}/vae_curriculum
 text_encoder:
   name: minilm             # minilm | clip_local (+ path: folder) | precomputed
 cfg_dropout: 0.1
-text_token_drop: 0.0     # training: each caption token hidden with this probability (word dropout; paper: none)
 text_noise: 0.0          # training: caption states + this x RMS x N(0,1) (conditioning augmentation; paper: none)
 timestep_schedule: logit_tan
 latent_sample: posterior   # Z = mu + sigma * eps (what the latent statistics describe); "mean": Z = mu

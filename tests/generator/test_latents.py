@@ -192,35 +192,6 @@ def test_module_refuses_guidance_its_bundle_could_not_load(tiny_vae_bundle):
             _module(tiny_vae_bundle, **bad)
 
 
-def test_text_token_drop_hides_real_tokens_only_and_in_training(gen_data_root, tiny_vae_bundle, latent_root):
-    """model.text_token_drop: each real caption token is hidden at the given rate, padding stays
-    hidden, a caption never loses all its tokens, and validation sees the whole caption."""
-    from amm_lightning.modules.sgtt_module import drop_text_tokens
-
-    mask = torch.zeros(400, 12, dtype=torch.bool)
-    mask[:, :8] = True
-    out = drop_text_tokens(mask, 0.3, torch.Generator().manual_seed(0))
-    assert not out[:, 8:].any()  # padding never turns real
-    assert 0.27 < 1 - float(out[:, :8].float().mean()) < 0.33  # the rate, over 3,200 tokens
-    one = torch.tensor([[True] + [False] * 11] * 64)  # one real token: kept whatever the draw
-    assert torch.equal(drop_text_tokens(one, 0.9, torch.Generator().manual_seed(1)), one)
-    assert torch.equal(drop_text_tokens(mask, 0.0), mask)
-
-    cached = _latent_samples(latent_root / "latents" / "demo" / "DM_4096v_16f_val")
-    batch = collate_latents(list(cached.values())[:4])
-    plain, dropped = _module(tiny_vae_bundle), _module(tiny_vae_bundle, text_token_drop=0.5)
-
-    def loss(m, train):
-        m.train(train)
-        with torch.no_grad():
-            return m.flow_losses(batch, generator=torch.Generator().manual_seed(3), dropout=0.0)["loss"]
-
-    torch.testing.assert_close(loss(dropped, False), loss(plain, False))  # validation: whole captions
-    assert abs(float(loss(dropped, True)) - float(loss(plain, True))) > 1e-6  # training: tokens hidden
-    with pytest.raises(ValueError, match="text_token_drop"):
-        _module(tiny_vae_bundle, text_token_drop=1.0)
-
-
 def test_text_noise_is_training_only_and_leaves_padding(gen_data_root, tiny_vae_bundle, latent_root):
     """model.text_noise: the caption's real token states get noise of the given multiple of
     their RMS in training; validation (eval mode) and the padding see none; 0 is the paper."""
