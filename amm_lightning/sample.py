@@ -475,5 +475,17 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def cli() -> int:
+    """The console entry (``amm-sample``, ``python -m``): ``main`` and then ``gc.freeze()``.
+    Python's last garbage collection at exit walks every object torch's import made (0.6 s of
+    the alien's ~5 s here); frozen, it skips them. Only where the process ends next: the objects
+    frozen are never collected, so library and test callers use ``main``."""
+    import gc
+
+    code = main()
+    gc.freeze()
+    return code
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(cli())

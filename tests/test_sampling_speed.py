@@ -39,6 +39,23 @@ def test_the_check_sees_lightning_when_it_is_imported(repo_root):
     assert "lightning" in json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def test_the_console_entry_returns_mains_code_and_freezes_the_heap_at_exit(repo_root, tmp_path):
+    """amm-sample / python -m run ``cli``: main's exit code, then gc.freeze() so that Python's
+    last collection skips torch's import graph; ``main`` itself (library, tests) freezes nothing."""
+    import tomllib
+
+    scripts = tomllib.loads((repo_root / "pyproject.toml").read_text())["project"]["scripts"]
+    assert scripts["amm-sample"] == "amm_lightning.sample:cli"
+    code = ("import gc, sys\nfrom amm_lightning import sample\n"
+            f"sys.argv = ['amm-sample', '--bundle', {str(tmp_path / 'missing')!r}, '--mesh', 'm.obj', '--prompt', 'x',"
+            f" '--out', {str(tmp_path / 'o.glb')!r}]\n"
+            "print('main', sample.main(sys.argv[1:]), gc.get_freeze_count() > 0)\n"
+            "print('cli', sample.cli(), gc.get_freeze_count() > 0)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env=dict(os.environ, PYTHONPATH=str(repo_root)), cwd=repo_root, timeout=120)
+    assert out.stdout.split("\n")[:2] == ["main 2 False", "cli 2 True"], out.stdout + out.stderr[-2000:]
+
+
 def test_still_frames_render_once_with_the_same_images():
     import trimesh
 
