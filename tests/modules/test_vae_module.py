@@ -69,10 +69,13 @@ def test_nonfinite_gradients_are_zeroed_before_the_step():
     assert m.nonfinite_steps == 1
 
 
-@pytest.mark.parametrize("precision", ["32-true", "bf16-mixed"])
-def test_fit_logs_metrics_per_frame_count_and_saves_ema(tmp_path, precision):
+# demo: the decoder options vae_demo trains with (MLS head, chunk role), which once failed under bf16-mixed
+@pytest.mark.parametrize("precision,demo", [("32-true", False), ("bf16-mixed", False), ("bf16-mixed", True)])
+def test_fit_logs_metrics_per_frame_count_and_saves_ema(tmp_path, precision, demo):
     one_chunk, two_chunks = padded_batch((16, 11)), padded_batch((32, 20))
-    m = make_module(ema_decay=0.9)
+    net = DyMeshVAEFlex(preset="tiny", width=32, num_heads=2, dec_blocks=2,
+                        **(dict(mls_head=True, chunk_role=True, traj_bands=2, traj_freq=0.25) if demo else {}))
+    m = make_module(ema_decay=0.9, net=net)
     ckpt = pl.callbacks.ModelCheckpoint(dirpath=tmp_path / "ckpt", save_last=True)
     trainer = make_trainer(tmp_path, precision=precision, callbacks=[ckpt], max_steps=6)
     trainer.fit(m, datamodule=ListDataModule([one_chunk, two_chunks], [one_chunk, two_chunks]))

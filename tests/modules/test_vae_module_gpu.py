@@ -18,9 +18,12 @@ from module_test_utils import ListDataModule, padded_batch
 pytestmark = pytest.mark.gpu
 
 
-def _module(**kw) -> VAELitModule:
+DEMO_DECODER = dict(mls_head=True, chunk_role=True, traj_bands=2, traj_freq=0.25)  # vae_demo's options
+
+
+def _module(net_kw: dict | None = None, **kw) -> VAELitModule:
     torch.manual_seed(0)
-    net = DyMeshVAEFlex(preset="tiny", width=32, num_heads=2, dec_blocks=2)
+    net = DyMeshVAEFlex(preset="tiny", width=32, num_heads=2, dec_blocks=2, **(net_kw or {}))
     return VAELitModule(net, functools.partial(torch.optim.AdamW, lr=1e-3),
                         functools.partial(warmup_cosine, warmup_steps=2, total_steps=None), **kw)
 
@@ -31,9 +34,9 @@ def _trainer(tmp_path, **kw) -> pl.Trainer:
                       enable_checkpointing=False, gradient_clip_val=1.0, **kw)
 
 
-@pytest.mark.parametrize("precision", ["bf16-mixed", "32-true"])
-def test_cuda_fit_on_padded_batches_is_finite(tmp_path, precision):
-    m = _module(ema_decay=0.9)
+@pytest.mark.parametrize("precision,net_kw", [("bf16-mixed", None), ("32-true", None), ("bf16-mixed", DEMO_DECODER)])
+def test_cuda_fit_on_padded_batches_is_finite(tmp_path, precision, net_kw):
+    m = _module(net_kw, ema_decay=0.9)
     batches = [padded_batch((16, 11)), padded_batch((32, 20))]
     trainer = _trainer(tmp_path, precision=precision, max_steps=4)
     trainer.fit(m, datamodule=ListDataModule(batches))
