@@ -7,7 +7,12 @@
 #                            the paper conditions through the joint attention only). 300 steps,
 #                            batch 4, paper form: own 1.047 vs another word's 1.051 (the text
 #                            is not used); pooled, batch 16: +26% at 300 steps, +80% at 1000
-#   data.batch_size ......... 16 (sgtt_tiny: 4)
+#   data.batch_size ......... 8 (sgtt_tiny: 4; 16 until 2026-12-25)
+#   model.net.width ......... 128 (sgtt_tiny: 64). Width 128 at batch 8 costs what width 64 at batch 16
+#                            did (417-435 s for 1000 steps); three SGTT seeds (42, 1, 7) on the demo's
+#                            latents: paraphrases 31 / 23 / 26 of 72 (width 64, batch 16: 22 / 21 / 26),
+#                            check set 16 / 15 / 18 (19 / 16 / 11), training phrasing 61 / 56 / 60
+#                            (54 / 56 / 50), rho_abn^2 0.0062 / 0.0045 / 0.0021 (0.0047 / 0.0071 / 0.0041)
 #   data.clip_start_only .... only windows that start at frame 0 of their clip (motions from the
 #                            rest pose, as a sampler animates a static mesh; the demo's latents are
 #                            encoded that way too: encode_latents --clip-start-only). A window from
@@ -43,10 +48,11 @@ defaults:
 
 task_name: sgtt_demo
 data:
-  batch_size: 16
+  batch_size: 8
   clip_start_only: true
 model:
   net:
+    width: 128
     text_pooled: true
     token_pos_bands: 4
   sample_guidance: 4.0
