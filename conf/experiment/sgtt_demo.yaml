@@ -9,10 +9,11 @@
 #                            is not used); pooled, batch 16: +26% at 300 steps, +80% at 1000
 #   data.batch_size ......... 8 (sgtt_tiny: 4; 16 until 2026-12-25)
 #   model.net.width ......... 128 (sgtt_tiny: 64). Width 128 at batch 8 costs what width 64 at batch 16
-#                            did (417-435 s for 1000 steps); three SGTT seeds (42, 1, 7) on the demo's
-#                            latents: paraphrases 31 / 23 / 26 of 72 (width 64, batch 16: 22 / 21 / 26),
-#                            check set 16 / 15 / 18 (19 / 16 / 11), training phrasing 61 / 56 / 60
-#                            (54 / 56 / 50), rho_abn^2 0.0062 / 0.0045 / 0.0021 (0.0047 / 0.0071 / 0.0041)
+#                            did (417-435 s for 1000 steps); four SGTT seeds (42, 1, 7, 3) on the demo's
+#                            latents: paraphrases 31 / 23 / 26 / 23 of 72 (width 64, batch 16: 22 / 21 /
+#                            26 / 26), check set 16 / 15 / 18 / 19 (19 / 16 / 11 / 18), training phrasing
+#                            61 / 56 / 60 / 54 (54 / 56 / 50 / 51), rho_abn^2 on the paraphrases 0.0062 /
+#                            0.0045 / 0.0021 / 0.0038 (0.0047 / 0.0071 / 0.0041 / 0.0068)
 #   data.clip_start_only .... only windows that start at frame 0 of their clip (motions from the
 #                            rest pose, as a sampler animates a static mesh; the demo's latents are
 #                            encoded that way too: encode_latents --clip-start-only). A window from
