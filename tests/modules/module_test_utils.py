@@ -17,6 +17,8 @@ from amm_lightning.data.collate import LoaderSample, collate_samples
 from amm_lightning.geometry import one_ring_edges, vertex_normals_np
 
 CHUNK = 16
+# the decoder options +experiment=vae_demo trains with (MLS head, chunk role, slow trajectory bands)
+DEMO_DECODER = dict(mls_head=True, chunk_role=True, traj_bands=2, traj_freq=0.25)
 
 
 def rotation_z(angle: float) -> np.ndarray:

@@ -15,11 +15,11 @@ from amm_lightning.modules.callbacks import LatentStatsCallback
 from amm_lightning.modules.optim import warmup_cosine
 from amm_lightning.modules.vae_module import EMA_CHECKPOINT_KEY, VAELitModule
 from amm_lightning.models.dymesh_vae import DyMeshVAEFlex
-from module_test_utils import ListDataModule, StandInVAE, padded_batch
+from module_test_utils import DEMO_DECODER, ListDataModule, StandInVAE, padded_batch
 
 
-def tiny_net() -> DyMeshVAEFlex:
-    return DyMeshVAEFlex(preset="tiny", width=32, num_heads=2, dec_blocks=2)
+def tiny_net(**kw) -> DyMeshVAEFlex:
+    return DyMeshVAEFlex(preset="tiny", width=32, num_heads=2, dec_blocks=2, **kw)
 
 
 def make_module(**kw) -> VAELitModule:
@@ -73,9 +73,7 @@ def test_nonfinite_gradients_are_zeroed_before_the_step():
 @pytest.mark.parametrize("precision,demo", [("32-true", False), ("bf16-mixed", False), ("bf16-mixed", True)])
 def test_fit_logs_metrics_per_frame_count_and_saves_ema(tmp_path, precision, demo):
     one_chunk, two_chunks = padded_batch((16, 11)), padded_batch((32, 20))
-    net = DyMeshVAEFlex(preset="tiny", width=32, num_heads=2, dec_blocks=2,
-                        **(dict(mls_head=True, chunk_role=True, traj_bands=2, traj_freq=0.25) if demo else {}))
-    m = make_module(ema_decay=0.9, net=net)
+    m = make_module(ema_decay=0.9, net=tiny_net(**(DEMO_DECODER if demo else {})))
     ckpt = pl.callbacks.ModelCheckpoint(dirpath=tmp_path / "ckpt", save_last=True)
     trainer = make_trainer(tmp_path, precision=precision, callbacks=[ckpt], max_steps=6)
     trainer.fit(m, datamodule=ListDataModule([one_chunk, two_chunks], [one_chunk, two_chunks]))

@@ -13,12 +13,9 @@ import torch
 from amm_lightning.models.dymesh_vae import DyMeshVAEFlex
 from amm_lightning.modules.optim import warmup_cosine
 from amm_lightning.modules.vae_module import VAELitModule
-from module_test_utils import ListDataModule, padded_batch
+from module_test_utils import DEMO_DECODER, ListDataModule, padded_batch
 
 pytestmark = pytest.mark.gpu
-
-
-DEMO_DECODER = dict(mls_head=True, chunk_role=True, traj_bands=2, traj_freq=0.25)  # vae_demo's options
 
 
 def _module(net_kw: dict | None = None, **kw) -> VAELitModule:
