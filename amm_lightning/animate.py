@@ -109,7 +109,7 @@ def animate(vae, sgtt, text_encoder, vertices, faces, prompts: str | Sequence[st
             latent_stats: dict, steps: int = 64, guidance: float = DEFAULT_GUIDANCE,
             guidance_max_t: float = DEFAULT_GUIDANCE_MAX_T,
             sampler: str = "euler", seed: int = 0, num_samples: int = 1, device: Any = "cpu",
-            anchor_first_frame: bool = True,
+            anchor_first_frame: bool = True, rigidity: float = 0.0,
             generator: torch.Generator | None = None, callback: Callable | None = None,
             decode_callback: Callable | None = None, check_finite: bool = False) -> torch.Tensor:
     """Animate one mesh with each prompt ``num_samples`` times.
@@ -122,8 +122,12 @@ def animate(vae, sgtt, text_encoder, vertices, faces, prompts: str | Sequence[st
     each decoded sample. ``check_finite``: NonFiniteError when the networks produce NaN/Inf
     (checked after the shape encoding, after the first ODE step, and after each decode; off
     for the training runs' periodic sampling, whose metrics then show NaN). ``guidance_max_t``:
-    classifier-free guidance only where t <= it (flow/cfg.py; 1 = every step, the paper)."""
+    classifier-free guidance only where t <= it (flow/cfg.py; 1 = every step, the paper).
+    ``rigidity`` > 0: each decoded animation moved to the nearest locally rigid deformation of the
+    rest mesh (amm_lightning/arap.py; 0 = the decoder's output, the paper)."""
     prompts, num_frames, S = _check_request(prompts, num_frames, num_samples)
+    if not (isinstance(rigidity, (int, float)) and np.isfinite(rigidity) and rigidity >= 0):
+        raise ValueError(f"rigidity must be a finite number >= 0 (0: no ARAP projection), got {rigidity!r}")
     P = len(prompts)
     device = torch.device(device)
     v, f = _check_mesh(vertices, faces)
@@ -168,15 +172,34 @@ def animate(vae, sgtt, text_encoder, vertices, faces, prompts: str | Sequence[st
     z = sample_ode(velocity, noise, steps=steps, method=sampler, callback=on_step)  # (P*S, C, n, D)
     m_t, s_t = stats["traj"]
     z = z.float() * s_t + m_t
-    out = torch.empty(P * S, num_frames, v.shape[0], 3, dtype=torch.float32)
-    for i in range(P * S):  # one decode at a time bounds memory on large meshes
+    return _decode_all(vae, shape, z, num_frames, rest, f, center, scale, rigidity=rigidity,
+                       anchor_first_frame=anchor_first_frame, check_finite=check_finite,
+                       decode_callback=decode_callback)
+
+
+def _decode_all(vae, shape, z: torch.Tensor, num_frames: int, rest: torch.Tensor, faces: np.ndarray, center,
+                scale: float, rigidity: float, anchor_first_frame: bool, check_finite: bool,
+                decode_callback: Callable | None) -> torch.Tensor:
+    """Latents (K, C, n, D), de-standardised -> (K, T, N, 3) float32 on the CPU in the input's
+    coordinates; ``rest`` (N, 3): the rest pose in the unit cube the VAE reads."""
+    K, device = z.shape[0], rest.device
+    out = torch.empty(K, num_frames, rest.shape[0], 3, dtype=torch.float32)
+    if rigidity:
+        from amm_lightning.arap import ArapProjection  # scipy's sparse solver: only when asked for
+
+        project = ArapProjection(rest.cpu().numpy(), faces, rigidity)
+    else:
+        project = None
+    for i in range(K):  # one decode at a time bounds memory on large meshes
         with torch.autocast(device_type=device.type, enabled=False):
             traj = vae.decode(shape, z[i:i + 1], num_frames)[0].float()  # (T, N, 3)
         if check_finite and not torch.isfinite(traj).all():
             raise NonFiniteError(f"the VAE decoded NaN/Inf for sample {i} (non-finite VAE weights?)")
         if anchor_first_frame:
             traj = traj - traj[:1]
+        if project is not None:
+            traj = torch.from_numpy(project((rest[None] + traj).cpu().numpy())).to(device) - rest[None]
         out[i] = ((rest[None] + traj).double() * scale + torch.as_tensor(center, device=device)).float().cpu()
         if decode_callback is not None:
-            decode_callback(i, P * S)
+            decode_callback(i, K)
     return out

@@ -25,7 +25,7 @@ import torch
 from amm_lightning.sampling import (DEFAULT_MEMORY_LIMIT_GIB, DEFAULT_STEPS, MAX_PREVIEW_SIZE, MIN_PREVIEW_SIZE,
                                     PromptTruncatedWarning, SampleError, animation_bytes, as_static_mesh,
                                     check_cost, check_number, check_request, output_paths, preview_bytes,
-                                    resolve_device, resolve_guidance, sampling_defaults)
+                                    resolve_device, resolve_guidance, resolve_rigidity, sampling_defaults)
 
 
 def _one_line(e: BaseException) -> str:
@@ -186,12 +186,15 @@ class Animator:
                  guidance: float | None = None, seed: int = 0, generator: torch.Generator | None = None,
                  guidance_max_t: float | None = None,
                  num_samples: int = 1, sampler: str = "euler", callback: Callable | None = None,
-                 progress: bool = False, decode_callback: Callable | None = None) -> Animation:
+                 progress: bool = False, decode_callback: Callable | None = None,
+                 rigidity: float | None = None) -> Animation:
         """Animate ``mesh`` (a file path, trimesh.Trimesh, or (vertices, faces)) with each
         prompt ``num_samples`` times. ``callback(step, num_steps, t, latents)`` after each ODE
         step; ``progress=True`` shows a progress bar. Deterministic for a seed / generator.
         ``guidance`` (CFG scale) and ``guidance_max_t`` (guidance only for t <= it; t = 1: noise;
-        1.0 = every step, the paper): None takes the bundle's defaults (``self.sampling``)."""
+        1.0 = every step, the paper): None takes the bundle's defaults (``self.sampling``).
+        ``rigidity``: the ARAP projection of each decoded animation (amm_lightning/arap.py; 0: the
+        decoder's output, the paper); None: the bundle's (``self.sampling["rigidity"]``)."""
         from amm_lightning.animate import NonFiniteError, animate
 
         prompts = [prompts] if isinstance(prompts, str) else list(prompts)
@@ -199,6 +202,7 @@ class Animator:
             raise SampleError("every prompt must be a non-empty string")
         prompts = [p.strip() for p in prompts]
         guidance, guidance_max_t = resolve_guidance(self.sampling, guidance, guidance_max_t)
+        rigidity = resolve_rigidity(self.sampling, rigidity)
         check_request(num_frames, num_steps, guidance, num_samples, seed, guidance_max_t=guidance_max_t)
         mesh = as_static_mesh(mesh)
         check_cost(self.estimate(mesh, int(num_frames), len(prompts) * int(num_samples)), self.memory_limit_gib,
@@ -216,7 +220,7 @@ class Animator:
                           int(num_frames), latent_stats=self.latent_stats, steps=int(num_steps),
                           guidance=float(guidance), guidance_max_t=float(guidance_max_t), sampler=sampler,
                           seed=int(seed), generator=generator,
-                          num_samples=int(num_samples), device=self.device,
+                          num_samples=int(num_samples), device=self.device, rigidity=rigidity,
                           callback=bar if bar is not None else callback, decode_callback=on_decode,
                           check_finite=True)
         except NonFiniteError as e:

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from amm_lightning.sampling import resolve_guidance
+from amm_lightning.sampling import resolve_guidance, resolve_rigidity
 from data_prep.synthetic import CAPTIONS, MOTIONS, OBJECT_NAMES, animate as synth_motion, make_shape
 
 FPS, AMP, FREQ = 30.0, 0.8, 1.0  # the middle of data_prep.synthetic's amplitude / frequency draws
@@ -281,10 +281,11 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
                   guidance: float | None = None, seed: int = 0, out_dir: Path | None = None, meshes: list | None = None,
                   device: str = "cpu", sheets: bool = True, log=print, max_vertices: int | None = None,
                   training_captions: bool = False, latents: str | None = None, guidance_max_t: float | None = None,
-                  training_shapes: bool = False, prompt_set: str = "paraphrases") -> dict:
+                  training_shapes: bool = False, prompt_set: str = "paraphrases", rigidity: float | None = None) -> dict:
     """Every (mesh, word) generated once and measured -> the JSON-able report. ``latents``: also the text-use
     check (evaluation/text_use.py). ``guidance`` / ``guidance_max_t`` None: the bundle's. ``prompt_set``:
-    a key of PROMPT_SETS."""
+    a key of PROMPT_SETS. ``rigidity``: the ARAP projection of the decoded motions (amm_lightning/arap.py;
+    0: none; None: the bundle's); when on, the raw decoder output's metrics are reported beside."""
     import torch
 
     from amm_lightning.animate import animate
@@ -294,6 +295,7 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
     encoder = bundle.text_encoder(device)
     stats = bundle.latent_stats
     guidance, guidance_max_t = map(float, resolve_guidance(bundle.sampling, guidance, guidance_max_t))
+    rigidity = resolve_rigidity(bundle.sampling, rigidity)
     words = list(MOTIONS)
     W = len(words)
     confusion, confusion_rot, confusion_vae, confusion_fam, confusion_fam_vae = np.zeros((5, W, W), int)
@@ -304,9 +306,10 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
         gts = {w: ground_truth(mesh, w, frames) for w in words}
         rel_gt = {w: relative(g, rest) for w, g in gts.items()}
         prompts = [prompt_for(w, mesh["obj"], training_captions, prompt_set) for w in words]
-        gen = animate(bundle.vae.net, bundle.sgtt, encoder, rest.astype(np.float32), mesh["faces"], prompts,
+        raw = animate(bundle.vae.net, bundle.sgtt, encoder, rest.astype(np.float32), mesh["faces"], prompts,
                       frames, latent_stats=stats, steps=steps, guidance=guidance, guidance_max_t=guidance_max_t,
                       seed=seed, device=device).numpy().astype(np.float64)
+        project, gen = _projected(raw, rest, mesh["faces"], rigidity)
         recs = [vae_reconstruction(bundle.vae.net, gts[w], mesh["faces"], device) for w in words]
         rels = [relative(x, rest) for x in list(gen) + recs]  # generated, then the VAE's reconstructions
         fam = family_distances(mesh, np.stack(rels), words, frames)  # (2W, W)
@@ -324,6 +327,7 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
                          "pred": words[pred], "pred_family": words[pred_fam],
                          "pred_rot": words[pred_rot], "d_own": d[i], "d_nearest": min(d),
                          "generated": motion_metrics(gen[i], mesh["faces"], rest),
+                         **({"generated_raw": motion_metrics(raw[i], mesh["faces"], rest)} if project else {}),
                          "ground_truth": motion_metrics(gts[w], mesh["faces"], rest),
                          "vae_reconstruction": motion_metrics(rec, mesh["faces"], rest),
                          "continuity": boundary_continuity(rel), "continuity_gt": boundary_continuity(rel_gt[w]),
@@ -335,19 +339,13 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
         log(f"[benchmark] {mesh['name']}: {len(rest)} vertices, {W} words "
             f"({sum(r['pred_family'] == r['word'] for r in rows if r['mesh'] == mesh['name'])}/{W} right, "
             f"{time.time() - t0:.0f}s)")
-    text_acc = text_retrieval_accuracy(encoder, sorted({r["mesh_obj"] for r in rows}), prompt_set)
-    report = {"bundle": str(bundle_dir), "words": words, "text_retrieval_accuracy": text_acc, "frames": frames,
-              "steps": steps, "guidance": guidance, "guidance_max_t": guidance_max_t, "seed": seed,
-              "training_captions": training_captions, "training_shapes": training_shapes,
-              "prompt_set": prompt_set, "rows": rows, "confusion": confusion.tolist(),
-              "confusion_rot": confusion_rot.tolist(), "confusion_vae": confusion_vae.tolist(),
-              "confusion_family": confusion_fam.tolist(),
-              "accuracy_family": float(np.trace(confusion_fam) / max(confusion_fam.sum(), 1)),
-              "accuracy_family_vae": float(np.trace(confusion_fam_vae) / max(confusion_fam_vae.sum(), 1)),
-              "accuracy_vae": float(np.trace(confusion_vae) / max(confusion_vae.sum(), 1)),
-              "accuracy": float(np.trace(confusion) / max(confusion.sum(), 1)),
-              "accuracy_rot": float(np.trace(confusion_rot) / max(confusion_rot.sum(), 1)),
-              "chance": 1.0 / W, "seconds": time.time() - t0}
+    report = {"bundle": str(bundle_dir), "words": words,
+              "text_retrieval_accuracy": text_retrieval_accuracy(encoder, sorted({r["mesh_obj"] for r in rows}),
+                                                                 prompt_set),
+              "frames": frames, "steps": steps, "guidance": guidance, "guidance_max_t": guidance_max_t, "seed": seed,
+              "training_captions": training_captions, "training_shapes": training_shapes, "prompt_set": prompt_set,
+              "rigidity": rigidity, "rows": rows, "seconds": time.time() - t0,
+              **_accuracies(confusion, confusion_rot, confusion_vae, confusion_fam, confusion_fam_vae)}
     if latents:
         from amm_lightning.evaluation.text_use import text_use_or_skip
 
@@ -355,8 +353,31 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
     if out_dir is not None:
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         (Path(out_dir) / "benchmark.json").write_text(json.dumps(report, indent=1))
+        from amm_lightning.benchmark_report import format_report
+
         (Path(out_dir) / "benchmark.txt").write_text(format_report(report) + "\n")
     return report
+
+
+def _projected(raw: np.ndarray, rest: np.ndarray, faces: np.ndarray, rigidity: float) -> tuple[bool, np.ndarray]:
+    """What animate(rigidity=...) returns (tests/generator/test_animate.py), the raw output kept beside."""
+    if not rigidity:
+        return False, raw
+    from amm_lightning.arap import ArapProjection
+
+    project = ArapProjection(rest, faces, rigidity)
+    return True, np.stack([project(x) for x in raw]).astype(np.float64)
+
+
+def _accuracies(confusion, confusion_rot, confusion_vae, confusion_fam, confusion_fam_vae) -> dict:
+    def acc(c):
+        return float(np.trace(c) / max(c.sum(), 1))
+
+    return {"confusion": confusion.tolist(), "confusion_rot": confusion_rot.tolist(),
+            "confusion_vae": confusion_vae.tolist(), "confusion_family": confusion_fam.tolist(),
+            "accuracy_family": acc(confusion_fam), "accuracy_family_vae": acc(confusion_fam_vae),
+            "accuracy_vae": acc(confusion_vae), "accuracy": acc(confusion), "accuracy_rot": acc(confusion_rot),
+            "chance": 1.0 / len(confusion)}
 
 
 def write_sheet(path: Path, gt: np.ndarray, gen: np.ndarray, faces: np.ndarray, prompt: str, size: int = 112) -> None:
@@ -374,62 +395,6 @@ def write_sheet(path: Path, gt: np.ndarray, gen: np.ndarray, faces: np.ndarray, 
 
 
 # ------------------------------------------------------------------------------- report
-
-def _mean(rows: list[dict], key: str, sub: str | None = None) -> float:
-    vals = [r[key][sub] if sub else r[key] for r in rows]
-    vals = [v for v in vals if v == v]  # drop NaN (no chunk boundary)
-    return float(np.mean(vals)) if vals else float("nan")
-
-
-def format_report(report: dict) -> str:
-    from amm_lightning.modules.generation_metrics import PAPER_REFERENCE
-
-    words, rows = report["words"], report["rows"]
-    W = len(words)
-    n = sum(map(sum, report["confusion"]))
-    which = ("TRAINING captions (diagnostic, not held out)" if report.get("training_captions") else
-             "paraphrased prompts" + ("" if report.get("prompt_set", "paraphrases") == "paraphrases"
-                                      else f" (set {report['prompt_set']})"))
-    where = "TRAINING shapes (diagnostic)" if report.get("training_shapes") else "held-out meshes"
-    lines = [f"text alignment on {len({r['mesh'] for r in rows})} {where} x {W} words, {which}, "
-             f"{report['frames']} frames, {report['steps']} steps, CFG {report['guidance']}"
-             f" (t <= {report.get('guidance_max_t', 1.0):g})",
-             f"accuracy {report['accuracy_family']:.3f} ({int(round(report['accuracy_family'] * n))}/{n}; chance "
-             f"{report['chance']:.3f}): nearest word's motion family ({len(FAMILY_AMPS)} amplitudes x "
-             f"{len(FAMILY_FREQS)} frequencies x {len(FAMILY_PHASES)} starting phases); VAE reconstruction of the "
-             f"ground truth (the ceiling) {report['accuracy_family_vae']:.3f}",
-             f"  one instance per word (amplitude {AMP}, frequency {FREQ}, phase 0): {report['accuracy']:.3f}, up to "
-             f"a global rotation {report['accuracy_rot']:.3f}, VAE ceiling {report['accuracy_vae']:.3f}; prompt's "
-             f"nearest training caption of the same word {report['text_retrieval_accuracy']:.3f}",
-             "confusion (rows: prompted word, columns: nearest motion family):",
-             " " * 7 + "".join(f"{w[:5]:>6}" for w in words)]
-    for i, w in enumerate(words):
-        lines.append(f"{w:<7}" + "".join(f"{c:>6}" for c in report["confusion_family"][i]))
-    lines.append(f"{'metric':<13}{'generated':>10}{'ground truth':>13}{'VAE rec.':>10}{'static':>7}{'paper':>9}")
-    for key in METRIC_KEYS:
-        # paper values only where ours is computed the same way (sir_faces is ours only)
-        ref = PAPER_REFERENCE.get(key) if key != "sir_faces" else None
-        lines.append(f"{key:<13}{_mean(rows, 'generated', key):>10.4g}{_mean(rows, 'ground_truth', key):>13.4g}"
-                     f"{_mean(rows, 'vae_reconstruction', key):>10.4g}{0.0:>7.3g}"
-                     + (f"{ref:>9.4g}" if ref is not None else f"{'-':>9}"))
-    for name, sub, what in (("chunk return", "return", "disp. at t=16,32.. / mean"),
-                            ("chunk step", "step", "step into t=16,32.. / mean")):
-        lines.append(f"{name:<13}{_mean(rows, 'continuity', sub):>10.3f}{_mean(rows, 'continuity_gt', sub):>13.3f}"
-                     f"{_mean(rows, 'continuity_vae', sub):>10.3f}{'-':>7}{'-':>9}   ({what})")
-    lines.append(f"{'distance':<13}{_mean(rows, 'd_own'):>10.4f}{0.0:>13.3g}{_mean(rows, 'd_vae'):>10.4f}"
-                 f"{'-':>7}{'-':>9}   (to the prompted word's ground truth)")
-    for mesh in sorted({r["mesh"] for r in rows} & set(STATIC_MESHES)):
-        for w in ("jump", "spin"):
-            r = next((r for r in rows if r["mesh"] == mesh and r["word"] == w), None)
-            if r:
-                lines.append(f"{mesh} '{r['prompt']}': centre lift {r['lift']:.1%} of height (gt {r['lift_gt']:.1%}), "
-                             f"turn {r['turn_deg']:.0f} deg (gt {r['turn_deg_gt']:.0f})")
-    if report.get("text_use"):
-        from amm_lightning.evaluation.text_use import format_text_use
-
-        lines.append(format_text_use(report["text_use"]))
-    return "\n".join(lines)
-
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m amm_lightning.benchmark", description=__doc__.split("\n\n")[0])
@@ -459,6 +424,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="diagnostic: prompt with the training caption templates instead of the held-out paraphrases")
     p.add_argument("--training-shapes", action="store_true",
                    help="diagnostic: the procedural shapes at resolutions the clip generator draws (no static meshes)")
+    p.add_argument("--rigidity", type=float, default=None,
+                   help="ARAP projection of each decoded motion (amm_lightning/arap.py; 0: none, the decoder's "
+                        "output; default: the bundle's, as amm-sample); when on, the raw output's metrics are printed too")
     args = p.parse_args(argv)
     from amm_lightning.bundles import BundleError
 
@@ -467,6 +435,8 @@ def main(argv: list[str] | None = None) -> int:
             raise BenchmarkError(f"--frames and --steps must be >= 1, got {args.frames}, {args.steps}")
         if args.guidance_max_t is not None and not 0.0 <= args.guidance_max_t <= 1.0:
             raise BenchmarkError(f"--guidance-max-t must be in [0, 1] (t = 1: noise), got {args.guidance_max_t}")
+        if args.rigidity is not None and (not np.isfinite(args.rigidity) or args.rigidity < 0):
+            raise BenchmarkError(f"--rigidity must be a finite number >= 0, got {args.rigidity}")
         static = None
         if not args.no_static:
             static = Path(args.static_dir or "../shared/data/real/static")
@@ -479,10 +449,12 @@ def main(argv: list[str] | None = None) -> int:
                                log=lambda s: print(s, file=sys.stderr), max_vertices=args.max_vertices,
                                training_captions=args.training_captions, latents=args.latents,
                                guidance_max_t=args.guidance_max_t, training_shapes=args.training_shapes,
-                               prompt_set=args.prompt_set)
+                               prompt_set=args.prompt_set, rigidity=args.rigidity)
     except (BenchmarkError, BundleError, FileNotFoundError) as e:
         print(f"benchmark: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
+    from amm_lightning.benchmark_report import format_report
+
     print(format_report(report))
     print(f"(sheets and JSON: {out})")
     return 0

@@ -52,9 +52,9 @@ from typing import Any
 import numpy as np
 
 from amm_lightning.sampling import (DEFAULT_GUIDANCE, DEFAULT_MEMORY_LIMIT_GIB, DEFAULT_STEPS, MAX_FPS,
-                                    MAX_GUIDANCE, MAX_PREVIEW_SIZE, MAX_SEED, MAX_STEPS, MIN_PREVIEW_SIZE,
+                                    MAX_GUIDANCE, MAX_PREVIEW_SIZE, MAX_RIGIDITY, MAX_SEED, MAX_STEPS, MIN_PREVIEW_SIZE,
                                     PromptTruncatedWarning, SampleError, check_cost, check_number, preview_bytes,
-                                    resolve_device, resolve_guidance)
+                                    resolve_device, resolve_guidance, resolve_rigidity)
 
 PROG = "amm-sample"
 FORMATS = ("glb", "npz", "obj")
@@ -98,6 +98,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="guidance only for flow times t <= this (t = 1: noise, 0: the result; 1 = every step, as "
                         "the paper; default: the bundle's, else 1): no guidance on the noisiest steps keeps "
                         "meshes whole")
+    p.add_argument("--rigidity", type=float, default=None,
+                   help=f"move each decoded frame to the nearest locally rigid deformation of the input mesh "
+                        f"(ARAP, amm_lightning/arap.py; 0: the decoder's output, as the paper; 0 to "
+                        f"{MAX_RIGIDITY:g}; default: the bundle's, else 0): keeps torn edges and crumpled faces "
+                        f"out, and resists swelling too")
     p.add_argument("--steps", type=int, default=DEFAULT_STEPS,
                    help=f"ODE steps (paper: 64; {DEFAULT_STEPS} Euler steps match its quality at a quarter "
                         f"of the time, bench/solver_table.py; at most {MAX_STEPS})")
@@ -185,6 +190,8 @@ def check_args(args: argparse.Namespace) -> dict[str, Any]:
         check_number("--guidance", args.guidance, 0.0, MAX_GUIDANCE)
     if args.guidance_max_t is not None:
         check_number("--guidance-max-t", args.guidance_max_t, 0.0, 1.0)
+    if args.rigidity is not None:
+        check_number("--rigidity", args.rigidity, 0.0, MAX_RIGIDITY)
     check_number("--seed", args.seed, 0, MAX_SEED, integer=True)
     check_number("--fps", args.fps, 1e-3, MAX_FPS)
     check_number("--memory-limit", args.memory_limit, 1e-3, 1e6)
@@ -389,6 +396,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     mesh, animator = _load(args, checked, timings)
     # the bundle's default guidance where the flags are not given (recorded in the summary)
     args.guidance, args.guidance_max_t = resolve_guidance(animator.sampling, args.guidance, args.guidance_max_t)
+    args.rigidity = resolve_rigidity(animator.sampling, args.rigidity)
 
     stages = StageTimer()
     stages.wrap(animator.vae, "encode_shape", "encode")
@@ -401,7 +409,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         warnings.simplefilter("ignore", PromptTruncatedWarning)  # said above, as a warning line
         anim = animator(mesh, prompts, num_frames=num_frames, num_steps=args.steps, guidance=args.guidance,
                         guidance_max_t=args.guidance_max_t, seed=args.seed, num_samples=args.num_samples,
-                        sampler=args.sampler, progress=progress)
+                        sampler=args.sampler, progress=progress, rigidity=args.rigidity)
     timings["animate"] = time.perf_counter() - t
     timings.update({f"animate.{k}": v for k, v in stages.seconds.items()})
     _say(args, f"animated: {len(prompts)} prompt(s) x {args.num_samples} sample(s), {num_frames} frames, "
@@ -427,7 +435,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 def _summary(args, fmt: str, results: list[dict], timings: dict, written) -> dict[str, Any]:
     summary = {"mesh": str(args.mesh), "bundle": str(args.bundle), "format": fmt,
                "steps": args.steps, "guidance": args.guidance, "guidance_max_t": args.guidance_max_t,
-               "sampler": args.sampler,
+               "sampler": args.sampler, "rigidity": args.rigidity,
                "fps": args.fps, "results": results, "timings_s": timings}
     if not args.no_metrics:
         from amm_lightning.modules.generation_metrics import (PAPER_REFERENCE, format_table,

@@ -30,6 +30,10 @@ DEFAULT_STEPS = 16
 # bundles without the record
 DEFAULT_GUIDANCE = 3.0
 DEFAULT_GUIDANCE_MAX_T = 1.0
+# the ARAP projection of each decoded animation (amm_lightning/arap.py): 0 = the decoder's output
+# (the paper); a bundle records its own (model.sample_rigidity), this is for bundles without it
+DEFAULT_RIGIDITY = 0.0
+MAX_RIGIDITY = 1e4
 MAX_FPS = 1000.0
 MAX_SEED = 2 ** 63 - 1
 MIN_PREVIEW_SIZE = 16  # room for the panel labels
@@ -72,16 +76,16 @@ def check_number(name: str, value: Any, lo: float, hi: float, integer: bool = Fa
 
 
 def sampling_defaults(record: Any, where: str = "bundle") -> dict[str, float]:
-    """A bundle's recorded sampling defaults ({"guidance", "guidance_max_t"}, either may be
+    """A bundle's recorded sampling defaults ({"guidance", "guidance_max_t", "rigidity"}, any may be
     absent) merged over the global ones; a record that is not numbers in range is refused
     (SampleError naming ``where``): a bundle is untrusted input."""
-    out = {"guidance": DEFAULT_GUIDANCE, "guidance_max_t": DEFAULT_GUIDANCE_MAX_T}
+    out = {"guidance": DEFAULT_GUIDANCE, "guidance_max_t": DEFAULT_GUIDANCE_MAX_T, "rigidity": DEFAULT_RIGIDITY}
     if record is None:
         return out
     if not isinstance(record, dict) or set(record) - set(out):
-        raise SampleError(f"{where}: 'sampling' must be an object with 'guidance' and/or 'guidance_max_t', "
-                          f"got {str(record)[:80]!r}")
-    for key, hi in (("guidance", MAX_GUIDANCE), ("guidance_max_t", 1.0)):
+        raise SampleError(f"{where}: 'sampling' must be an object with some of 'guidance', 'guidance_max_t', "
+                          f"'rigidity', got {str(record)[:80]!r}")
+    for key, hi in (("guidance", MAX_GUIDANCE), ("guidance_max_t", 1.0), ("rigidity", MAX_RIGIDITY)):
         if key in record:
             out[key] = check_number(f"{where}: sampling.{key}", record[key], 0.0, hi)
     return out
@@ -91,6 +95,12 @@ def resolve_guidance(defaults: dict, guidance=None, guidance_max_t=None) -> tupl
     """(guidance, guidance_max_t): the ones given, else ``defaults``' (``sampling_defaults``)."""
     return (defaults["guidance"] if guidance is None else guidance,
             defaults["guidance_max_t"] if guidance_max_t is None else guidance_max_t)
+
+
+def resolve_rigidity(defaults: dict, rigidity=None) -> float:
+    """The ARAP rigidity given, else ``defaults``' (``sampling_defaults``), checked (SampleError)."""
+    value = defaults.get("rigidity", DEFAULT_RIGIDITY) if rigidity is None else rigidity
+    return check_number("rigidity", value, 0.0, MAX_RIGIDITY)
 
 
 def check_request(num_frames, num_steps, guidance, num_samples, seed, fps=30.0, names=None,

@@ -182,17 +182,17 @@ def test_bundle_records_its_default_guidance(tiny_sampling_bundle, ball, tmp_pat
     from amm_lightning.bundles import (BundleError, build_text_encoder_from_config, bundle_hash, complete_sgtt_bundle,
                                        text_encoder_id)
 
-    assert Animator.from_bundle(tiny_sampling_bundle).sampling == {"guidance": 3.0, "guidance_max_t": 1.0}
+    assert Animator.from_bundle(tiny_sampling_bundle).sampling == {"guidance": 3.0, "guidance_max_t": 1.0, "rigidity": 0.0}
     root = tmp_path / "copy"
     shutil.copytree(tiny_sampling_bundle.parent, root)
     sg, vae_src = root / "sgtt", root / "vae_src"
     complete_sgtt_bundle(sg, {"vae_bundle": str(vae_src), "vae_bundle_hash": bundle_hash(vae_src),
                               "text_encoder": text_encoder_id(build_text_encoder_from_config("minilm")),
-                              "sampling": {"guidance": 5.0, "guidance_max_t": 0.8}})
+                              "sampling": {"guidance": 5.0, "guidance_max_t": 0.8, "rigidity": 7.0}})
     cfg = json.loads((sg / "config.json").read_text())
-    assert cfg["sampling"] == {"guidance": 5.0, "guidance_max_t": 0.8}
+    assert cfg["sampling"] == {"guidance": 5.0, "guidance_max_t": 0.8, "rigidity": 7.0}
     anim = Animator.from_bundle(sg)
-    assert anim.sampling == {"guidance": 5.0, "guidance_max_t": 0.8}
+    assert anim.sampling == {"guidance": 5.0, "guidance_max_t": 0.8, "rigidity": 7.0}
     import amm_lightning.animate as animate_mod
 
     seen = []
@@ -203,11 +203,25 @@ def test_bundle_records_its_default_guidance(tiny_sampling_bundle, ball, tmp_pat
         return real(*a, scale=scale, max_t=max_t, **kw)
 
     monkeypatch.setattr(animate_mod, "guided_velocity", spy)
+    import amm_lightning.arap as arap_mod
+
+    rigid = []
+    real_proj = arap_mod.ArapProjection
+
+    def spy_proj(rest, faces, rigidity, *a, **kw):
+        rigid.append(rigidity)
+        return real_proj(rest, faces, rigidity, *a, **kw)
+
+    monkeypatch.setattr(arap_mod, "ArapProjection", spy_proj)
     anim(ball, "a ball", num_frames=16, num_steps=2)
-    anim(ball, "a ball", num_frames=16, num_steps=2, guidance=2.0, guidance_max_t=1.0)
+    anim(ball, "a ball", num_frames=16, num_steps=2, guidance=2.0, guidance_max_t=1.0, rigidity=0.0)
     assert seen == [(5.0, 0.8)] * 2 + [(2.0, 1.0)] * 2
+    assert rigid == [7.0]  # the bundle's rigidity, then none where the call says 0
+    with pytest.raises(sample.SampleError, match="rigidity -2: must be between 0 and 10000"):
+        anim(ball, "a ball", num_frames=16, num_steps=2, rigidity=-2.0)
     for bad, msg in (({"guidance": "loud"}, "sampling.guidance 'loud' is not a number"),
                      ({"guidance_max_t": 2}, "sampling.guidance_max_t 2: must be between 0 and 1"),
+                     ({"rigidity": "stiff"}, "sampling.rigidity 'stiff' is not a number"),
                      ({"cfg": 1.0}, "'sampling' must be an object")):
         (sg / "config.json").write_text(json.dumps({**cfg, "sampling": bad}))
         with pytest.raises(BundleError, match=re.escape(f"{sg / 'config.json'}: ") + ".*" + re.escape(msg)):

@@ -180,3 +180,25 @@ def test_chunk_rule_is_the_models():
     assert CHUNK_FRAMES == CHUNK_STRIDE
     for t in range(1, 130):
         assert chunk_plan(t) == (num_chunks_for(t), num_chunks_for(t) * CHUNK_STRIDE)
+
+
+def test_rigidity_flag_projects_the_output_and_is_recorded(tmp_path, capsys, bundles, sphere_obj):
+    """--rigidity W: the npz is the ARAP projection of the --rigidity 0 output (the bundle without
+    a record defaults to 0, the paper), and the summary records the value used."""
+    from amm_lightning.arap import arap_project
+
+    sgtt_dir, _ = bundles
+    outs = {}
+    for r in (None, "0", "10"):
+        npz = tmp_path / f"r{r}.npz"
+        code, _, err = _run(capsys, _args(sgtt_dir, sphere_obj, npz, "--frames", 16, "--steps", 2,
+                                          *(["--rigidity", r] if r is not None else [])))
+        assert code == 0, err
+        outs[r] = np.load(npz)["vertices"]
+        summary = json.loads((tmp_path / f"r{r}_metrics.json").read_text())
+        assert summary["rigidity"] == (0.0 if r is None else float(r))
+    assert np.array_equal(outs[None], outs["0"])
+    mesh = trimesh.load(sphere_obj, process=False)
+    expect = arap_project(outs["0"], np.asarray(mesh.vertices), np.asarray(mesh.faces), rigidity=10.0)
+    assert np.abs(outs["10"] - expect).max() < 1e-4 * 3.0  # radius 3
+    assert np.abs(outs["10"] - outs["0"]).max() > 1e-5

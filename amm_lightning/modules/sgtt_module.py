@@ -44,7 +44,7 @@ from amm_lightning.flow import (cfg_dropout, flow_loss, interpolate, latent_mask
                                 velocity_target)
 from amm_lightning.models.vae_batch import encode_mesh_batch
 from amm_lightning.modules.base import HPARAMS_IGNORE, BaseLitModule
-from amm_lightning.sampling import DEFAULT_GUIDANCE, DEFAULT_GUIDANCE_MAX_T, sampling_defaults
+from amm_lightning.sampling import DEFAULT_GUIDANCE, DEFAULT_GUIDANCE_MAX_T, DEFAULT_RIGIDITY, sampling_defaults
 
 CONDITIONING_CHECKPOINT_KEY = "sgtt_conditioning"
 STATS_CHECKPOINT_KEY = "sgtt_latent_stats"
@@ -92,6 +92,9 @@ class SGTTLitModule(BaseLitModule):
             rank, sample_steps ODE steps, sample_guidance CFG scale (only for t <= sample_guidance_max_t),
             sample_sampler. sample_guidance / sample_guidance_max_t are also recorded in the
             exported bundle as its default sampling (amm-sample, Animator, the benchmark).
+        sample_rigidity: recorded as the bundle's default ARAP projection of each decoded
+            animation (amm_lightning/arap.py; 0: none, the paper). Validation samples are not
+            projected: they measure the networks' own output.
         preview_size: the first animated sample (rank 0) is also logged as a video + contact
             sheet, VAE decoding of its data latents | generation, to TensorBoard / wandb
             (modules/previews.py), at this many pixels per panel; null or 0: no preview.
@@ -118,6 +121,7 @@ class SGTTLitModule(BaseLitModule):
         sample_guidance: float = DEFAULT_GUIDANCE,
         sample_guidance_max_t: float = DEFAULT_GUIDANCE_MAX_T,
         sample_sampler: str = "euler",
+        sample_rigidity: float = DEFAULT_RIGIDITY,
         preview_size: int | None = 128,
         stats_max_batches: int | None = 256,
         ema_decay: float | None = 0.999,
@@ -144,8 +148,9 @@ class SGTTLitModule(BaseLitModule):
         self.sample_num = int(sample_num)
         self.sample_steps = int(sample_steps)
         # checked by the function that reads the exported record back (a bundle must load)
-        self.sampling = sampling_defaults({"guidance": sample_guidance, "guidance_max_t": sample_guidance_max_t},
-                                          "model.sample_guidance / sample_guidance_max_t")
+        self.sampling = sampling_defaults({"guidance": sample_guidance, "guidance_max_t": sample_guidance_max_t,
+                                           "rigidity": sample_rigidity},
+                                          "model.sample_guidance / sample_guidance_max_t / sample_rigidity")
         self.sample_guidance, self.sample_guidance_max_t = self.sampling["guidance"], self.sampling["guidance_max_t"]
         self.sample_sampler = str(sample_sampler)
         self.preview_size = int(preview_size or 0)

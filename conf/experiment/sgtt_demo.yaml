@@ -40,6 +40,15 @@
 #                            heading clips, s6 VAE), SGTT seeds 42 / 1: training shapes + captions at 32
 #                            frames 45 / 49 of 63 (without: 35 / 32; spin 6 of 7), at 16 frames 54 / 52
 #                            (43 / 38); paraphrases 24 / 24 of 72 (28 / 20: the text limits those)
+#   model.sample_rigidity 10 (the bundle's default sampling; validation samples are not projected):
+#                            each decoded animation moved to the nearest locally rigid deformation of
+#                            the input mesh (amm_lightning/arap.py; the paper has no such step). The
+#                            SGTT's tokens each pick a slightly different motion, which the decoder shows
+#                            as torn edges (the alien's spin). The demo bundle of 2026-12-25, benchmark,
+#                            raw / rigidity 3 / 10: paraphrases 31 / 31 / 30 of 72 at rho_abn^2 0.0062 /
+#                            0.0012 / 0.0003 (SIR 0.0019 / 0.0020 / 0.0020, ground truth 0.0022);
+#                            training phrasing 61 / 59 / 58 at rho_abn^2 0.020 / 0.0029 / 0.0008. The
+#                            spin's sheet is whole; a pulse (a swelling) comes out smaller
 #   trainer.check_val_every_n_epoch 5: a validation (10 batches of flow losses + one sampled
 #                            animation) every 250 steps instead of 50: 20 of them took ~160 s
 #                            of the demo's 15 minutes (the last one still runs: FinalValidation)
@@ -58,6 +67,7 @@ model:
     token_pos_bands: 4
   sample_guidance: 4.0
   sample_guidance_max_t: 0.8
+  sample_rigidity: 10.0
 trainer:
   max_steps: 1000
   check_val_every_n_epoch: 5

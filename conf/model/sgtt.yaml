@@ -60,4 +60,5 @@ sample_steps: 16
 # also the exported bundle's default sampling (amm-sample, Animator, the benchmark)
 sample_guidance: 3.0
 sample_guidance_max_t: 1.0  # guidance only for t <= this (t = 1: noise; 1 = every step, the paper; flow/cfg.py)
+sample_rigidity: 0.0  # the bundle's default ARAP projection of each decoded animation (amm_lightning/arap.py; 0: none, the paper)
 sample_sampler: euler

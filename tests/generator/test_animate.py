@@ -122,3 +122,20 @@ def test_token_positions_reach_the_sgtt_in_the_rest_frame(parts, mesh):
         moved = animate(vae.net, lambda z, t, *a, **kw: sgtt(z, t, *a, **{**kw, "token_pos": kw["token_pos"].flip(1)}),
                         enc, v, f, "a box spins", 16, latent_stats=vae.latent_stats, steps=2)
     assert not torch.allclose(moved, runs[0])
+
+
+def test_rigidity_projects_the_decoded_motion(parts, mesh):
+    """animate(rigidity=W) returns arap_project of what rigidity=0 returns, frame 0 still the input."""
+    from amm_lightning.arap import arap_project
+
+    v, f = mesh
+    raw = _run(parts, mesh, "a box spins around", 16)[0].numpy()
+    assert np.array_equal(_run(parts, mesh, "a box spins around", 16, rigidity=0.0)[0].numpy(), raw)
+    out = _run(parts, mesh, "a box spins around", 16, rigidity=10.0)[0].numpy()
+    extent = float(np.abs(v - v.mean(0)).max())
+    # the projection is scale- and translation-covariant: done in the unit cube or in the input's frame alike
+    assert np.abs(out - arap_project(raw, v, f, rigidity=10.0)).max() < 1e-4 * extent
+    assert np.abs(out[0] - v).max() < 1e-5 * extent
+    assert np.abs(out - raw).max() > 1e-4 * extent  # it did something to the untrained SGTT's motion
+    with pytest.raises(ValueError, match="rigidity"):
+        _run(parts, mesh, "a box spins around", 16, rigidity=-1.0)

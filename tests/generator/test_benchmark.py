@@ -89,6 +89,21 @@ def test_cli_end_to_end_on_a_tiny_bundle(tiny_vae_bundle, tmp_path, capsys):
     report = json.loads((tmp_path / "t" / "benchmark.json").read_text())
     assert report["training_shapes"] is True and report["prompt_set"] == "check"
     assert {r["prompt"] for r in report["rows"]} == {bm.prompt_for(w, "ball", prompt_set="check") for w in MOTIONS}
+    # --rigidity: the measured motions are ARAP-projected, the decoder's own metrics printed beside
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert bm.main(["--bundle", str(bundle), "--training-shapes", "--meshes", "sphere8", "--frames", "20",
+                        "--steps", "1", "--no-sheets", "--out", str(tmp_path / "r"), "--prompt-set", "check",
+                        "--rigidity", "10"]) == 0
+    out = capsys.readouterr().out
+    assert "ARAP rigidity 10" in out and "the decoder's own output: amd" in out
+    rigid = json.loads((tmp_path / "r" / "benchmark.json").read_text())
+    assert rigid["rigidity"] == 10.0 and report["rigidity"] == 0.0 and "generated_raw" not in report["rows"][0]
+    for a, b in zip(report["rows"], rigid["rows"]):  # same seed: the raw motions are the unprojected run's
+        assert b["generated_raw"] == a["generated"]
+    assert any(b["generated"] != b["generated_raw"] for b in rigid["rows"])
+    assert bm.main(["--bundle", str(bundle), "--rigidity", "-1"]) == 2
+    assert "--rigidity must be a finite number >= 0" in capsys.readouterr().err
 
 
 def test_motion_family_recognises_a_word_at_another_tempo_and_phase():

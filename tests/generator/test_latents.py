@@ -184,9 +184,10 @@ def test_latents_are_of_rest_normalised_clips(latent_root, gen_data_root):
 def test_module_refuses_guidance_its_bundle_could_not_load(tiny_vae_bundle):
     """model.sample_guidance / sample_guidance_max_t are checked by the reader of the exported
     record (sampling.sampling_defaults), so a run never exports a bundle that cannot be sampled."""
-    assert _module(tiny_vae_bundle, sample_guidance=5.0, sample_guidance_max_t=0.8).sampling == {
-        "guidance": 5.0, "guidance_max_t": 0.8}
+    assert _module(tiny_vae_bundle, sample_guidance=5.0, sample_guidance_max_t=0.8, sample_rigidity=10.0).sampling == {
+        "guidance": 5.0, "guidance_max_t": 0.8, "rigidity": 10.0}
     for bad, msg in (({"sample_guidance_max_t": 1.5}, "sampling.guidance_max_t 1.5: must be between 0 and 1"),
+                     ({"sample_rigidity": -1.0}, "sampling.rigidity -1: must be between 0 and 10000"),
                      ({"sample_guidance": float("nan")}, "sampling.guidance nan: must be a finite number")):
         with pytest.raises(ValueError, match=msg):
             _module(tiny_vae_bundle, **bad)

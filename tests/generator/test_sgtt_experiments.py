@@ -88,7 +88,7 @@ def test_ddp_two_cpu_processes_then_export(latent_root, tiny_vae_bundle, tmp_pat
     bundle = load_sgtt_bundle(tmp_path / "exports" / "sgtt_tiny")
     assert bundle.vae.hash == bundle_hash(tiny_vae_bundle)
     assert bundle.text_id["name"] == "minilm"
-    assert bundle.sampling == {"guidance": 4.5, "guidance_max_t": 0.7}  # the run's guidance, the bundle's default
+    assert bundle.sampling == {"guidance": 4.5, "guidance_max_t": 0.7, "rigidity": 0.0}  # the run's guidance, the bundle's default
 
 
 def test_sgtt_bundle_with_a_foreign_vae_is_refused(tiny_vae_bundle, tmp_path):
