@@ -164,10 +164,11 @@ class Animator:
                 "attn_elems": min(getattr(getattr(vae, "cfg", None), "attn_max_elems", 1 << 26),
                                   float(num_vertices) ** 2)}
 
-    def estimate(self, mesh, num_frames: int, num_outputs: int) -> dict[str, float]:
+    def estimate(self, mesh, num_frames: int, num_outputs: int, rigidity: float = 0.0) -> dict[str, float]:
         """Bytes per part that animating ``mesh`` would take (see sampling.animation_bytes)."""
         raw = int(mesh.info.get("raw_vertices", len(mesh.vertices)))
-        return animation_bytes(len(mesh.vertices), raw, num_frames, num_outputs, self.dims(len(mesh.vertices)))
+        return animation_bytes(len(mesh.vertices), raw, num_frames, num_outputs, self.dims(len(mesh.vertices)),
+                               rigidity)
 
     def truncated_prompts(self, prompts: Sequence[str]) -> list[tuple[int, int]]:
         """(index, token count) of each prompt longer than the text encoder reads."""
@@ -205,7 +206,7 @@ class Animator:
         rigidity = resolve_rigidity(self.sampling, rigidity)
         check_request(num_frames, num_steps, guidance, num_samples, seed, guidance_max_t=guidance_max_t)
         mesh = as_static_mesh(mesh)
-        check_cost(self.estimate(mesh, int(num_frames), len(prompts) * int(num_samples)), self.memory_limit_gib,
+        check_cost(self.estimate(mesh, int(num_frames), len(prompts) * int(num_samples), rigidity), self.memory_limit_gib,
                    f"animating {len(mesh.vertices)} vertices x {int(num_frames)} frames x "
                    f"{len(prompts) * int(num_samples)} result(s)")
         for i, n in self.truncated_prompts(prompts):

@@ -34,7 +34,13 @@ DEFAULT_ITERS = 6
 LINK_RADIUS = 2.0  # parts closer than this many median edge lengths at rest are linked
 _SQUARINGS = 10  # (N + shift)^(2^10): the top eigenvector's lead over the next raised to the 1024th power
 _WARM_SQUARINGS = 4  # after the first iteration the last rotations are a close start
-_MAX_ENTRIES = 1_000_000  # vertices x frames per block: bounds the 4 x 4 matrices' memory (~130 MB each)
+BLOCK_ENTRIES = 1_000_000  # vertices x frames per block: bounds the 4 x 4 matrices' memory (~130 MB each)
+
+
+def arap_bytes(num_vertices: int, num_frames: int) -> float:
+    """Peak working memory of one projection: ~770 B per (vertex, frame) of a block measured
+    (dragon.glb, 8,160 x 64), rounded up, plus the sparse system per vertex."""
+    return 1000.0 * min(float(num_vertices) * num_frames, BLOCK_ENTRIES) + 2000.0 * num_vertices
 
 
 def _check(frames, rest, faces) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -165,7 +171,7 @@ class ArapProjection:
             return q.astype(np.float32)
         T, N, _ = q.shape
         out = np.empty((T, N, 3), dtype=np.float32)
-        block = max(1, _MAX_ENTRIES // N)
+        block = max(1, BLOCK_ENTRIES // N)
         for t0 in range(0, T, block):  # frames are independent: blocks bound the memory on large meshes
             qb = np.ascontiguousarray(q[t0:t0 + block].transpose(1, 0, 2))  # (N, Tb, 3)
             p, quat = qb.copy(), np.tile([1.0, 0.0, 0.0, 0.0], (N * qb.shape[1], 1))

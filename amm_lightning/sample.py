@@ -330,7 +330,8 @@ def _load(args, checked: dict, timings: dict):
     animator = Animator.from_bundle(args.bundle, checked["device"], args.vae_bundle, args.memory_limit)
     timings["load_bundle"] = time.perf_counter() - t
     results = len(checked["prompts"]) * args.num_samples
-    need = check_cost(animator.estimate(mesh, checked["frames"], results), args.memory_limit,
+    rigidity = resolve_rigidity(animator.sampling, args.rigidity)
+    need = check_cost(animator.estimate(mesh, checked["frames"], results, rigidity), args.memory_limit,
                       f"{args.mesh}: {len(mesh.vertices)} vertices x {checked['frames']} frames x "
                       f"{results} result(s)", "--memory-limit")
     _say(args, f"bundle: {args.bundle} (text encoder {animator.text_encoder.name}); "

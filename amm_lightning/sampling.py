@@ -132,7 +132,7 @@ def preview_bytes(num_frames: int, size: int, panels: int = 2) -> float:
 
 
 def animation_bytes(num_vertices: int, raw_vertices: int, num_frames: int, num_outputs: int,
-                    dims: dict) -> dict[str, float]:
+                    dims: dict, rigidity: float = 0.0) -> dict[str, float]:
     """Peak working memory of animating (bytes per part), from the networks' sizes ``dims``
     (vae_width, tokens, latent_dim, chunk_size, sgtt_width, sgtt_heads, text_len, attn_elems). Upper
     bounds plus a margin (measured peaks: see below)."""
@@ -152,6 +152,10 @@ def animation_bytes(num_vertices: int, raw_vertices: int, num_frames: int, num_o
         "encode": N * dims["vae_width"] * 4 * 8 + dims.get("attn_elems", 0) * 4,
         "write": T * (N * 3 * 8 * 2 + R * 3 * 4 * 4),  # float64 frames, raw frames, GLB targets
     }
+    if rigidity:  # the ARAP projection of one decoded animation at a time (amm_lightning/arap.py)
+        from amm_lightning.arap import arap_bytes
+
+        parts["arap"] = arap_bytes(int(N), int(T))
     # measured peaks were up to 5% above the sum (tiny models, 162-10242 vertices, 64-4096 frames)
     parts["margin"] = 0.25 * sum(parts.values())
     return parts

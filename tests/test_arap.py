@@ -4,6 +4,11 @@ change nothing, bad input is refused by name (animate()'s use of it: tests/gener
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -101,7 +106,7 @@ def test_memory_blocks_change_nothing(monkeypatch):
     rest, f = _box()
     frames = _rigid(rest) + 0.02 * np.random.default_rng(1).normal(size=(12,) + rest.shape)
     whole = arap_project(frames, rest, f, rigidity=10.0)
-    monkeypatch.setattr(arap_mod, "_MAX_ENTRIES", len(rest) * 5)  # blocks of 5 frames
+    monkeypatch.setattr(arap_mod, "BLOCK_ENTRIES", len(rest) * 5)  # blocks of 5 frames
     assert np.allclose(arap_project(frames, rest, f, rigidity=10.0), whole, atol=1e-6)
 
 
@@ -121,3 +126,23 @@ def test_bad_input_is_refused_by_name():
     with pytest.raises(ValueError, match="iters"):
         ArapProjection(rest, f, iters=0)
 
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="reads VmHWM from /proc")
+def test_peak_memory_is_within_the_sampling_estimate():
+    """arap_bytes (what amm-sample's memory check adds for --rigidity) bounds the real peak: a
+    10,242-vertex sphere x 30 frames in a fresh process, VmHWM growth over the projection."""
+    code = (
+        "import numpy as np, trimesh\n"
+        "from amm_lightning.arap import arap_project, arap_bytes\n"
+        "m = trimesh.creation.icosphere(5); rest, f = np.asarray(m.vertices), np.asarray(m.faces)\n"
+        "q = rest[None] + 0.01 * np.random.default_rng(0).normal(size=(30,) + rest.shape)\n"
+        "arap_project(q[:1, :], rest, f)\n"  # warm: imports, first allocations
+        "hwm = lambda: int([l for l in open('/proc/self/status') if l.startswith('VmHWM')][0].split()[1]) * 1024\n"
+        "before = hwm(); arap_project(q, rest, f); print(hwm() - before, arap_bytes(len(rest), 30))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                         env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert out.returncode == 0, out.stderr[-2000:]
+    used, bound = map(float, out.stdout.split())
+    print(f"\npeak growth {used / 2 ** 20:.0f} MiB, estimate {bound / 2 ** 20:.0f} MiB")
+    assert used <= bound
