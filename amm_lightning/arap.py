@@ -32,6 +32,8 @@ from scipy.spatial import cKDTree
 
 DEFAULT_ITERS = 6
 LINK_RADIUS = 2.0  # parts closer than this many median edge lengths at rest are linked
+LINK_NEIGHBOURS = 32  # at most this many links per vertex: bounded even where many parts overlap
+_LINK_CANDIDATES = 64  # nearest vertices searched for them (of any part)
 _SQUARINGS = 10  # (N + shift)^(2^10): the top eigenvector's lead over the next raised to the 1024th power
 _WARM_SQUARINGS = 4  # after the first iteration the last rotations are a close start
 BLOCK_ENTRIES = 1_000_000  # vertices x frames per block: bounds the 4 x 4 matrices' memory (~130 MB each)
@@ -62,8 +64,8 @@ def _check(frames, rest, faces) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def rigidity_graph(rest: np.ndarray, faces: np.ndarray, link: float = LINK_RADIUS) -> np.ndarray:
     """Undirected edges (E, 2), i < j: the mesh's edges plus, where the mesh has separate parts (an
-    arm modelled apart from the body), every pair of vertices of different parts within ``link``
-    median edge lengths at rest, so that touching parts keep together."""
+    arm modelled apart from the body), each vertex's nearest vertices of other parts within ``link``
+    median edge lengths at rest (at most LINK_NEIGHBOURS of them), so that touching parts keep together."""
     N = len(rest)
     e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]) if len(faces) else np.zeros((0, 2), int)
     e = np.unique(np.sort(e, axis=1), axis=0)
@@ -76,8 +78,12 @@ def rigidity_graph(rest: np.ndarray, faces: np.ndarray, link: float = LINK_RADIU
     h = float(np.median(lengths[lengths > 0])) if (lengths > 0).any() else 0.0
     if h == 0.0:
         return e
-    pairs = cKDTree(rest).query_pairs(link * h, output_type="ndarray")
-    cross = pairs[label[pairs[:, 0]] != label[pairs[:, 1]]]
+    k = min(_LINK_CANDIDATES + 1, N)  # + itself
+    _, near = cKDTree(rest).query(rest, k=k, distance_upper_bound=link * h)
+    near = near.reshape(N, k)
+    other = (near < N) & (label[np.minimum(near, N - 1)] != label[:, None])  # N: none within the radius
+    other &= np.cumsum(other, axis=1) <= LINK_NEIGHBOURS  # the nearest few of other parts, per vertex
+    cross = np.stack([np.broadcast_to(np.arange(N)[:, None], near.shape)[other], near[other]], 1)
     return np.unique(np.sort(np.concatenate([e, cross]), axis=1), axis=0)
 
 

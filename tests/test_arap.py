@@ -92,6 +92,12 @@ def test_touching_parts_are_linked_and_distant_ones_not():
         e = rigidity_graph(rest, faces)
         cross = (e[:, 0] < len(a)) & (e[:, 1] >= len(a))
         assert bool(cross.any()) == linked, (gap, int(cross.sum()))
+    # many parts in one place (40 copies of the box): each vertex adds at most LINK_NEIGHBOURS links
+    copies = 40
+    rest = np.concatenate([a] * copies)
+    faces = np.concatenate([fa + k * len(a) for k in range(copies)])
+    links = len(rigidity_graph(rest, faces)) - len(rigidity_graph(rest, faces, link=0))
+    assert 0 < links <= len(rest) * arap_mod.LINK_NEIGHBOURS, links  # all pairs would be ~40 x as many
     # linked: pulling one part away from the other is resisted, the parts' relative offset shrinks
     b, fb = _box(3, (width + 0.5 * h, 0.0, 0.0))
     rest, faces = np.concatenate([a, b]), np.concatenate([fa, fb + len(a)])
