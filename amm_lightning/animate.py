@@ -87,6 +87,16 @@ def mesh_latents(vae, vertices, faces, device="cpu"):
     return shape, batch
 
 
+def _check_rigidity(rigidity) -> float:
+    try:
+        value = float(rigidity)
+    except (TypeError, ValueError):
+        value = float("nan")
+    if isinstance(rigidity, bool) or not (np.isfinite(value) and value >= 0):
+        raise ValueError(f"rigidity must be a finite number >= 0 (0: no ARAP projection), got {rigidity!r}")
+    return value
+
+
 def _check_request(prompts, num_frames, num_samples) -> tuple[list[str], int, int]:
     """-> (prompts as a list, num_frames, num_samples) as ints; ValueError for a bad one."""
     if isinstance(prompts, str):
@@ -126,8 +136,7 @@ def animate(vae, sgtt, text_encoder, vertices, faces, prompts: str | Sequence[st
     ``rigidity`` > 0: each decoded animation moved to the nearest locally rigid deformation of the
     rest mesh (amm_lightning/arap.py; 0 = the decoder's output, the paper)."""
     prompts, num_frames, S = _check_request(prompts, num_frames, num_samples)
-    if not (isinstance(rigidity, (int, float)) and np.isfinite(rigidity) and rigidity >= 0):
-        raise ValueError(f"rigidity must be a finite number >= 0 (0: no ARAP projection), got {rigidity!r}")
+    rigidity = _check_rigidity(rigidity)
     P = len(prompts)
     device = torch.device(device)
     v, f = _check_mesh(vertices, faces)

@@ -31,7 +31,9 @@ import torch
 from scipy.spatial import cKDTree
 
 DEFAULT_ITERS = 6
-LINK_RADIUS = 2.0  # parts closer than this many median edge lengths at rest are linked
+# parts closer than this many median edge lengths at rest are linked; not a whole 2: a regular grid has pairs at
+# exactly 2 edge lengths, which rounding would link or not depending on the mesh's units and position
+LINK_RADIUS = 2.05
 LINK_NEIGHBOURS = 32  # at most this many links per vertex: bounded even where many parts overlap
 _LINK_CANDIDATES = 64  # nearest vertices searched for them (of any part)
 _SQUARINGS = 10  # (N + shift)^(2^10): the top eigenvector's lead over the next raised to the 1024th power

@@ -309,7 +309,7 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
         raw = animate(bundle.vae.net, bundle.sgtt, encoder, rest.astype(np.float32), mesh["faces"], prompts,
                       frames, latent_stats=stats, steps=steps, guidance=guidance, guidance_max_t=guidance_max_t,
                       seed=seed, device=device).numpy().astype(np.float64)
-        project, gen = _projected(raw, rest, mesh["faces"], rigidity)
+        projected, gen = _projected(raw, rest, mesh["faces"], rigidity)
         recs = [vae_reconstruction(bundle.vae.net, gts[w], mesh["faces"], device) for w in words]
         rels = [relative(x, rest) for x in list(gen) + recs]  # generated, then the VAE's reconstructions
         fam = family_distances(mesh, np.stack(rels), words, frames)  # (2W, W)
@@ -327,7 +327,7 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
                          "pred": words[pred], "pred_family": words[pred_fam],
                          "pred_rot": words[pred_rot], "d_own": d[i], "d_nearest": min(d),
                          "generated": motion_metrics(gen[i], mesh["faces"], rest),
-                         **({"generated_raw": motion_metrics(raw[i], mesh["faces"], rest)} if project else {}),
+                         **({"generated_raw": motion_metrics(raw[i], mesh["faces"], rest)} if projected else {}),
                          "ground_truth": motion_metrics(gts[w], mesh["faces"], rest),
                          "vae_reconstruction": motion_metrics(rec, mesh["faces"], rest),
                          "continuity": boundary_continuity(rel), "continuity_gt": boundary_continuity(rel_gt[w]),

@@ -152,3 +152,15 @@ def test_peak_memory_is_within_the_sampling_estimate():
     used, bound = map(float, out.stdout.split())
     print(f"\npeak growth {used / 2 ** 20:.0f} MiB, estimate {bound / 2 ** 20:.0f} MiB")
     assert used <= bound
+
+
+def test_the_mesh_units_and_position_do_not_change_the_result():
+    """The same motion in other units and at another place projects to the same motion: the links
+    between parts (the procedural box is six separate grids) do not depend on rounding at the radius."""
+    rest, f = _box(4)
+    assert len(rigidity_graph(rest, f)) > len(rigidity_graph(rest, f, link=0))  # it has parts, linked
+    q = rest[None] + 0.3 * np.random.default_rng(0).normal(size=(8,) + rest.shape)  # a large, torn motion
+    a = arap_project(q, rest, f, rigidity=10.0)
+    for scale, shift in ((3.0, 10.0), (1e-3, -5e-3), (250.0, 0.0)):
+        b = arap_project(q * scale + shift, rest * scale + shift, f, rigidity=10.0)
+        assert np.abs((b - shift) / scale - a).max() < 1e-4, (scale, shift)

@@ -137,5 +137,8 @@ def test_rigidity_projects_the_decoded_motion(parts, mesh):
     assert np.abs(out - arap_project(raw, v, f, rigidity=10.0)).max() < 1e-4 * extent
     assert np.abs(out[0] - v).max() < 1e-5 * extent
     assert np.abs(out - raw).max() > 1e-4 * extent  # it did something to the untrained SGTT's motion
-    with pytest.raises(ValueError, match="rigidity"):
-        _run(parts, mesh, "a box spins around", 16, rigidity=-1.0)
+    for bad in (-1.0, float("nan"), "stiff", True):
+        with pytest.raises(ValueError, match="rigidity must be a finite number >= 0"):
+            _run(parts, mesh, "a box spins around", 16, rigidity=bad)
+    same = _run(parts, mesh, "a box spins around", 16, rigidity=np.float32(10.0))[0].numpy()  # numpy scalars work
+    assert np.allclose(same, out, atol=1e-6 * extent)
