@@ -414,7 +414,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     timings["animate"] = time.perf_counter() - t
     timings.update({f"animate.{k}": v for k, v in stages.seconds.items()})
     _say(args, f"animated: {len(prompts)} prompt(s) x {args.num_samples} sample(s), {num_frames} frames, "
-               f"{args.steps} {args.sampler} steps in {timings['animate']:.1f} s")
+               f"{args.steps} {args.sampler} steps, guidance {args.guidance:g} (t <= {args.guidance_max_t:g}), "
+               f"ARAP rigidity {args.rigidity:g}{'' if args.rigidity else ' (off)'} in {timings['animate']:.1f} s")
 
     written = WrittenFiles()
     try:

@@ -191,9 +191,10 @@ def test_rigidity_flag_projects_the_output_and_is_recorded(tmp_path, capsys, bun
     outs = {}
     for r in (None, "0", "10"):
         npz = tmp_path / f"r{r}.npz"
-        code, _, err = _run(capsys, _args(sgtt_dir, sphere_obj, npz, "--frames", 16, "--steps", 2,
+        code, stdout, err = _run(capsys, _args(sgtt_dir, sphere_obj, npz, "--frames", 16, "--steps", 2,
                                           *(["--rigidity", r] if r is not None else [])))
         assert code == 0, err
+        assert f"ARAP rigidity {0 if r is None else r}" in stdout
         outs[r] = np.load(npz)["vertices"]
         summary = json.loads((tmp_path / f"r{r}_metrics.json").read_text())
         assert summary["rigidity"] == (0.0 if r is None else float(r))
