@@ -99,10 +99,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "the paper; default: the bundle's, else 1): no guidance on the noisiest steps keeps "
                         "meshes whole")
     p.add_argument("--rigidity", type=float, default=None,
-                   help=f"move each decoded frame to the nearest locally rigid deformation of the input mesh "
-                        f"(ARAP, amm_lightning/arap.py; 0: the decoder's output, as the paper; 0 to "
-                        f"{MAX_RIGIDITY:g}; default: the bundle's, else 0): keeps torn edges and crumpled faces "
-                        f"out, and resists swelling too")
+                   help=f"move each decoded frame to the nearest locally rigid deformation of the input (ARAP, "
+                        f"amm_lightning/arap.py; 0: the decoder's output, as the paper; up to {MAX_RIGIDITY:g}; default: "
+                        f"the bundle's, else 0): keeps torn edges and crumpled faces out, and resists swelling too")
     p.add_argument("--steps", type=int, default=DEFAULT_STEPS,
                    help=f"ODE steps (paper: 64; {DEFAULT_STEPS} Euler steps match its quality at a quarter "
                         f"of the time, bench/solver_table.py; at most {MAX_STEPS})")
