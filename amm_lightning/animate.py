@@ -87,16 +87,6 @@ def mesh_latents(vae, vertices, faces, device="cpu"):
     return shape, batch
 
 
-def _check_rigidity(rigidity) -> float:
-    try:
-        value = float(rigidity)
-    except (TypeError, ValueError):
-        value = float("nan")
-    if isinstance(rigidity, bool) or not (np.isfinite(value) and value >= 0):
-        raise ValueError(f"rigidity must be a finite number >= 0 (0: no ARAP projection), got {rigidity!r}")
-    return value
-
-
 def _check_request(prompts, num_frames, num_samples) -> tuple[list[str], int, int]:
     """-> (prompts as a list, num_frames, num_samples) as ints; ValueError for a bad one."""
     if isinstance(prompts, str):
@@ -136,13 +126,17 @@ def animate(vae, sgtt, text_encoder, vertices, faces, prompts: str | Sequence[st
     ``rigidity`` > 0: each decoded animation moved to the nearest locally rigid deformation of the
     rest mesh (amm_lightning/arap.py; 0 = the decoder's output, the paper)."""
     prompts, num_frames, S = _check_request(prompts, num_frames, num_samples)
-    rigidity = _check_rigidity(rigidity)
     P = len(prompts)
     device = torch.device(device)
     v, f = _check_mesh(vertices, faces)
     stats = {k: (m.to(device), s.to(device)) for k, (m, s) in _as_stats(latent_stats).items()}
 
     v_norm, center, scale = normalise_rest(v)
+    project = None
+    if rigidity != 0:  # built, and a bad value refused, before the ODE; it sees the unit-cube frames
+        from amm_lightning.arap import ArapProjection  # scipy's sparse solver: only when asked for
+
+        project = ArapProjection(v_norm, f, rigidity)
     shape, _ = mesh_latents(vae, v_norm, f, device)  # v0_latent (1, n, D)
     n, D = shape.v0_latent.shape[1:]
     for name, (m, sd) in stats.items():
@@ -181,24 +175,19 @@ def animate(vae, sgtt, text_encoder, vertices, faces, prompts: str | Sequence[st
     z = sample_ode(velocity, noise, steps=steps, method=sampler, callback=on_step)  # (P*S, C, n, D)
     m_t, s_t = stats["traj"]
     z = z.float() * s_t + m_t
-    return _decode_all(vae, shape, z, num_frames, rest, f, center, scale, rigidity=rigidity,
+    return _decode_all(vae, shape, z, num_frames, rest, center, scale, project=project,
                        anchor_first_frame=anchor_first_frame, check_finite=check_finite,
                        decode_callback=decode_callback)
 
 
-def _decode_all(vae, shape, z: torch.Tensor, num_frames: int, rest: torch.Tensor, faces: np.ndarray, center,
-                scale: float, rigidity: float, anchor_first_frame: bool, check_finite: bool,
+def _decode_all(vae, shape, z: torch.Tensor, num_frames: int, rest: torch.Tensor, center, scale: float,
+                project, anchor_first_frame: bool, check_finite: bool,
                 decode_callback: Callable | None) -> torch.Tensor:
     """Latents (K, C, n, D), de-standardised -> (K, T, N, 3) float32 on the CPU in the input's
-    coordinates; ``rest`` (N, 3): the rest pose in the unit cube the VAE reads."""
+    coordinates; ``rest`` (N, 3): the rest pose in the unit cube the VAE reads; ``project``: an
+    ArapProjection of that rest pose, or None."""
     K, device = z.shape[0], rest.device
     out = torch.empty(K, num_frames, rest.shape[0], 3, dtype=torch.float32)
-    if rigidity:
-        from amm_lightning.arap import ArapProjection  # scipy's sparse solver: only when asked for
-
-        project = ArapProjection(rest.cpu().numpy(), faces, rigidity)
-    else:
-        project = None
     for i in range(K):  # one decode at a time bounds memory on large meshes
         with torch.autocast(device_type=device.type, enabled=False):
             traj = vae.decode(shape, z[i:i + 1], num_frames)[0].float()  # (T, N, 3)
@@ -206,9 +195,10 @@ def _decode_all(vae, shape, z: torch.Tensor, num_frames: int, rest: torch.Tensor
             raise NonFiniteError(f"the VAE decoded NaN/Inf for sample {i} (non-finite VAE weights?)")
         if anchor_first_frame:
             traj = traj - traj[:1]
+        pos = rest[None] + traj  # (T, N, 3) in the unit cube
         if project is not None:
-            traj = torch.from_numpy(project((rest[None] + traj).cpu().numpy())).to(device) - rest[None]
-        out[i] = ((rest[None] + traj).double() * scale + torch.as_tensor(center, device=device)).float().cpu()
+            pos = torch.from_numpy(project(pos.cpu().numpy())).to(device)
+        out[i] = (pos.double() * scale + torch.as_tensor(center, device=device)).float().cpu()
         if decode_callback is not None:
             decode_callback(i, K)
     return out

@@ -47,21 +47,29 @@ def arap_bytes(num_vertices: int, num_frames: int) -> float:
     return 1000.0 * min(float(num_vertices) * num_frames, BLOCK_ENTRIES) + 2000.0 * num_vertices
 
 
-def _check(frames, rest, faces) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    q = np.asarray(frames, dtype=np.float64)
+def check_rigidity(rigidity) -> float:
+    """A finite number >= 0 (bools and strings refused) -> float; ValueError naming the value."""
+    try:
+        value = float(rigidity)
+    except (TypeError, ValueError):
+        value = float("nan")
+    if isinstance(rigidity, bool) or not (np.isfinite(value) and value >= 0):
+        raise ValueError(f"rigidity must be a finite number >= 0 (0: no ARAP projection), got {rigidity!r}")
+    return value
+
+
+def _check_mesh(rest, faces) -> tuple[np.ndarray, np.ndarray]:
     r = np.asarray(rest, dtype=np.float64)
     f = np.asarray(faces)
     if r.ndim != 2 or r.shape[1] != 3 or len(r) == 0:
         raise ValueError(f"arap: rest must be (N, 3) with N >= 1, got shape {r.shape}")
-    if q.ndim != 3 or q.shape[1:] != r.shape:
-        raise ValueError(f"arap: frames must be (T, {len(r)}, 3) like the rest pose, got shape {q.shape}")
     if f.ndim != 2 or f.shape[1] != 3 or not np.issubdtype(f.dtype, np.integer):
         raise ValueError(f"arap: faces must be (M, 3) integers, got shape {f.shape}, dtype {f.dtype}")
     if len(f) and (f.min() < 0 or f.max() >= len(r)):
         raise ValueError(f"arap: face indices must be in [0, {len(r)}), got [{f.min()}, {f.max()}]")
-    if not (np.isfinite(q).all() and np.isfinite(r).all()):
-        raise ValueError("arap: frames and rest pose must be finite (NaN/Inf found)")
-    return q, r, f.astype(np.int64)
+    if not np.isfinite(r).all():
+        raise ValueError("arap: the rest pose must be finite (NaN/Inf found)")
+    return r, f.astype(np.int64)
 
 
 def rigidity_graph(rest: np.ndarray, faces: np.ndarray, link: float = LINK_RADIUS) -> np.ndarray:
@@ -161,13 +169,12 @@ class ArapProjection:
     (T, N, 3). See ``arap_project``."""
 
     def __init__(self, rest, faces, rigidity: float = 10.0, iters: int = DEFAULT_ITERS, link: float = LINK_RADIUS):
-        _, self.rest, faces = _check(np.zeros((1,) + np.shape(rest)), rest, faces)
-        if not np.isfinite(rigidity) or rigidity < 0:
-            raise ValueError(f"arap: rigidity must be a finite number >= 0, got {rigidity}")
+        self.rest, faces = _check_mesh(rest, faces)
+        self.rigidity = check_rigidity(rigidity)
         if int(iters) < 1:
             raise ValueError(f"arap: iters must be >= 1, got {iters}")
-        self.iters, self.rigidity = int(iters), float(rigidity)
-        self.system = _System(self.rest, faces, rigidity, link) if rigidity > 0 else None
+        self.iters = int(iters)
+        self.system = _System(self.rest, faces, self.rigidity, link) if self.rigidity > 0 else None
 
     def __call__(self, frames) -> np.ndarray:
         q = np.asarray(frames, dtype=np.float64)
@@ -196,5 +203,4 @@ def arap_project(frames, rest, faces, rigidity: float = 10.0, iters: int = DEFAU
     """frames (T, N, 3) decoded positions, rest (N, 3), faces (M, 3) -> float32 (T, N, 3): each frame
     moved to the nearest locally rigid deformation of the rest pose (module docstring). ``rigidity``:
     the edge term's weight against the data term (0: the input unchanged)."""
-    _check(frames, rest, faces)
     return ArapProjection(rest, faces, rigidity, iters, link)(frames)

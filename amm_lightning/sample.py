@@ -329,8 +329,8 @@ def _load(args, checked: dict, timings: dict):
     animator = Animator.from_bundle(args.bundle, checked["device"], args.vae_bundle, args.memory_limit)
     timings["load_bundle"] = time.perf_counter() - t
     results = len(checked["prompts"]) * args.num_samples
-    rigidity = resolve_rigidity(animator.sampling, args.rigidity)
-    need = check_cost(animator.estimate(mesh, checked["frames"], results, rigidity), args.memory_limit,
+    args.rigidity = resolve_rigidity(animator.sampling, args.rigidity)  # the bundle's where not given
+    need = check_cost(animator.estimate(mesh, checked["frames"], results, args.rigidity), args.memory_limit,
                       f"{args.mesh}: {len(mesh.vertices)} vertices x {checked['frames']} frames x "
                       f"{results} result(s)", "--memory-limit")
     _say(args, f"bundle: {args.bundle} (text encoder {animator.text_encoder.name}); "
@@ -396,7 +396,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     mesh, animator = _load(args, checked, timings)
     # the bundle's default guidance where the flags are not given (recorded in the summary)
     args.guidance, args.guidance_max_t = resolve_guidance(animator.sampling, args.guidance, args.guidance_max_t)
-    args.rigidity = resolve_rigidity(animator.sampling, args.rigidity)
 
     stages = StageTimer()
     stages.wrap(animator.vae, "encode_shape", "encode")
