@@ -34,6 +34,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", default=None,
                    help=f"run config (None: {RUN_CONFIG_NAME} next to the checkpoint or in its run folder)")
     p.add_argument("--no-ema", action="store_true", help="export the raw weights, not the EMA")
+    p.add_argument("--raw-text-head", action="store_true",
+                   help="SGTT: keep the pooled text MLP as trained (no linear read-out, models/text_readout.py)")
     p.add_argument("--overwrite", action="store_true", help="replace what --out already holds")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     return p
@@ -43,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     with cli_errors("amm-export", args.debug):
         out = export_bundle(args.checkpoint, args.out, args.config, use_ema=not args.no_ema,
-                            overwrite=args.overwrite)
+                            overwrite=args.overwrite, text_readout=not args.raw_text_head)
     print(f"bundle written to {out}")
     return 0
 

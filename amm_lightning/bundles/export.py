@@ -18,7 +18,8 @@ from amm_lightning.bundles.checkpoint import read_checkpoint
 from amm_lightning.bundles.errors import BundleError
 from amm_lightning.bundles.layout import CONFIG_NAME, LATENT_STATS_NAME, LATENT_STATS_WEIGHTS_NAME, WEIGHTS_NAME
 from amm_lightning.bundles.registry import network_name_for_target
-from amm_lightning.bundles.sgtt import complete_sgtt_bundle
+from amm_lightning.bundles.sgtt import complete_sgtt_bundle, read_out_pooled_text
+from amm_lightning.modules.caption_bank import CHECKPOINT_KEY as TEXT_READOUT_KEY
 
 RUN_CONFIG_NAME = "config_resolved.yaml"
 
@@ -103,9 +104,11 @@ def check_export_target(out_dir: str | Path, overwrite: bool, how: str = "pass -
 
 
 def export_bundle(ckpt_path: str | Path, out_dir: str | Path, config_path: str | Path | None = None,
-                  use_ema: bool = True, overwrite: bool = False) -> Path:
+                  use_ema: bool = True, overwrite: bool = False, text_readout: bool = True) -> Path:
     """Write the bundle, then load it back the way users will (checks kwargs, names, shapes).
-    An out_dir that already holds files is refused unless ``overwrite``."""
+    An out_dir that already holds files is refused unless ``overwrite``. An SGTT checkpoint with a
+    text read-out record gets its pooled text MLP read out linearly (models/text_readout.py) unless
+    ``text_readout`` is False (the network as trained)."""
     from safetensors.torch import save_file
 
     check_export_target(out_dir, overwrite)
@@ -113,13 +116,17 @@ def export_bundle(ckpt_path: str | Path, out_dir: str | Path, config_path: str |
     checkpoint = read_checkpoint(ckpt_path)  # refuses missing / empty / truncated / pickles
     name, kwargs = read_net_config(Path(config_path) if config_path else find_run_config(ckpt_path))
     state_dict, used_ema = _net_state_dict(checkpoint, use_ema, str(ckpt_path))
+    meta = {}
+    if name == "SGTT" and text_readout and checkpoint.get(TEXT_READOUT_KEY) is not None:
+        kwargs, state_dict, meta["text_readout"] = read_out_pooled_text(
+            kwargs, state_dict, checkpoint[TEXT_READOUT_KEY], str(ckpt_path))
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     _replace_atomically(lambda p: save_file(state_dict, str(p)), out / WEIGHTS_NAME)
     write_bundle_config(out, name, kwargs, ema=used_ema,
                         global_step=int(checkpoint.get("global_step", -1)),
-                        source_checkpoint=str(ckpt_path.resolve()))
+                        source_checkpoint=str(ckpt_path.resolve()), **meta)
     # LatentStatsCallback writes the stats into the checkpoint folder
     for folder in (ckpt_path.parent, ckpt_path.parent.parent):
         if (folder / LATENT_STATS_NAME).is_file():

@@ -81,6 +81,31 @@ def complete_sgtt_bundle(bundle_dir: str | Path, conditioning: dict | None, copy
     return out
 
 
+def read_out_pooled_text(kwargs: dict, state_dict: dict, record, where: str) -> tuple[dict, dict, dict]:
+    """Export's step for an SGTT checkpoint that holds a text read-out record (``model.text_readout_ridge``):
+    the network built from (kwargs, state_dict), its pooled MLP replaced by the ridge read-out over the
+    record's training captions (models/text_readout.py) -> (kwargs, state dict, the bundle's record of it)."""
+    from amm_lightning.bundles.registry import build_network
+    from amm_lightning.models.text_readout import linearise_pooled_text
+    from amm_lightning.modules.caption_bank import read_record
+
+    try:
+        ridge, captions, pooled = read_record(record, where)
+    except ValueError as e:
+        raise BundleError(str(e)) from None
+    if len(captions) < 2:
+        raise BundleError(f"{where}: the text read-out needs at least 2 training captions, the checkpoint "
+                          f"holds {len(captions)} (train longer, or export with --raw-text-head)")
+    net = build_network("SGTT", kwargs, where)
+    try:
+        net.load_state_dict(state_dict)
+        r2 = linearise_pooled_text(net, pooled, ridge)
+    except (RuntimeError, ValueError) as e:
+        raise BundleError(f"{where}: cannot read out the pooled text: {e}") from None
+    sd = {k: v.detach().contiguous() for k, v in net.state_dict().items()}
+    return {**kwargs, "pool_head": "linear"}, sd, {"ridge": ridge, "captions": len(captions), "r2": round(r2, 6)}
+
+
 def file_sha256(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 

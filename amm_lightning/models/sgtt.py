@@ -34,7 +34,9 @@ joint attention, so the pooled vector is the text's only path (a measured diagno
 ``text_pool`` says what is pooled: "layernorm" (default) averages the per-token LayerNormed states;
 "sentence" averages the raw states and L2-normalises the mean (x sqrt(D): unit RMS per channel), the
 sentence embedding a sentence-transformers encoder such as MiniLM was trained to place paraphrases
-near each other with.
+near each other with. ``pool_head`` is the map from the pooled vector to the width: "mlp" (default,
+Linear-SiLU-Linear as SD3) or "linear", which an exported bundle gets when training fitted the MLP's
+linear read-out over its training captions (models/text_readout.py: ``model.text_readout_ridge``).
 
 Token positions (``token_pos_bands`` > 0; 0 = the paper): each token's rest position (its FPS
 vertex, token_pos (B, n, 3)) as Fourier features joins V0^n wherever V0^n goes. Why: a rigid
@@ -77,6 +79,7 @@ SGTT_PRESETS: dict[str, dict] = {
 
 SHAPE_GUIDANCE = ("input", "every_block", "both")
 TEXT_POOLS = ("layernorm", "sentence")
+POOL_HEADS = ("mlp", "linear")
 
 
 def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
@@ -276,6 +279,7 @@ class SGTTConfig:
     text_pooled: bool = False
     text_tokens: bool = True
     text_pool: str = "layernorm"
+    pool_head: str = "mlp"
     token_pos_bands: int = 0
 
     def __post_init__(self):
@@ -287,6 +291,8 @@ class SGTTConfig:
             raise ValueError("SGTT: text_tokens=False needs text_pooled=True (else the text reaches nothing)")
         if self.text_pool not in TEXT_POOLS:
             raise ValueError(f"SGTT: text_pool must be one of {TEXT_POOLS}, got {self.text_pool!r}")
+        if self.pool_head not in POOL_HEADS:
+            raise ValueError(f"SGTT: pool_head must be one of {POOL_HEADS}, got {self.pool_head!r}")
         if isinstance(self.token_pos_bands, bool) or int(self.token_pos_bands) != self.token_pos_bands \
                 or self.token_pos_bands < 0:
             raise ValueError(f"SGTT: token_pos_bands must be a whole number >= 0, got {self.token_pos_bands!r}")
@@ -339,7 +345,8 @@ class SGTT(nn.Module):
         self.text_embed = nn.Linear(text_dim, width)
         self.text_pooled, self.text_tokens, self.text_pool = cfg.text_pooled, cfg.text_tokens, cfg.text_pool
         if cfg.text_pooled:
-            self.pool_embed = nn.Sequential(nn.Linear(text_dim, width), nn.SiLU(), nn.Linear(width, width))
+            self.pool_embed = (nn.Linear(text_dim, width) if cfg.pool_head == "linear" else
+                               nn.Sequential(nn.Linear(text_dim, width), nn.SiLU(), nn.Linear(width, width)))
         self.blocks = nn.ModuleList(SGTTBlock(width, cfg.heads, cfg.mlp_ratio, text_out=i < cfg.depth - 1)
                                     for i in range(cfg.depth))
         self.final = FinalLayer(width, cfg.latent_dim)

@@ -42,8 +42,12 @@ from amm_lightning.bundles import (ConditioningMismatchError, FrozenVAE, build_t
                                    check_conditioning, load_frozen_vae, select_modelled, text_encoder_id)
 from amm_lightning.flow import (cfg_dropout, flow_loss, interpolate, latent_mask, sample_timesteps,
                                 velocity_target)
+from amm_lightning.models.text_readout import check_ridge
 from amm_lightning.models.vae_batch import encode_mesh_batch
 from amm_lightning.modules.base import HPARAMS_IGNORE, BaseLitModule
+from amm_lightning.modules.caption_bank import CHECKPOINT_KEY as READOUT_CHECKPOINT_KEY
+from amm_lightning.modules.caption_bank import DEFAULT_MAX_SIZE as DEFAULT_BANK_SIZE
+from amm_lightning.modules.caption_bank import CaptionBank
 from amm_lightning.sampling import DEFAULT_GUIDANCE, DEFAULT_GUIDANCE_MAX_T, DEFAULT_RIGIDITY, sampling_defaults
 
 CONDITIONING_CHECKPOINT_KEY = "sgtt_conditioning"
@@ -100,6 +104,9 @@ class SGTTLitModule(BaseLitModule):
             (modules/previews.py), at this many pixels per panel; null or 0: no preview.
         stats_max_batches: bound on the training batches the latent statistics are computed
             over at fit start (all training latents when fewer; split over the stages).
+        text_readout_ridge: null (the paper) or the ridge with which export replaces the pooled text
+            MLP by its linear read-out over the training captions (models/text_readout.py), which
+            training collects (at most text_readout_bank distinct ones; modules/caption_bank.py).
     """
 
     def __init__(
@@ -124,6 +131,8 @@ class SGTTLitModule(BaseLitModule):
         sample_rigidity: float = DEFAULT_RIGIDITY,
         preview_size: int | None = 128,
         stats_max_batches: int | None = 256,
+        text_readout_ridge: float | None = None,
+        text_readout_bank: int = DEFAULT_BANK_SIZE,
         ema_decay: float | None = 0.999,
         ema_start_step: int = 0,
         ema_eval: bool = True,
@@ -165,6 +174,10 @@ class SGTTLitModule(BaseLitModule):
         self._own_stats: dict | None = None  # plain {name: {count, mean, std}} (fit_latent_stats)
         self._own_tensors: dict | None = None
         self._warned_stats = False
+        self.text_readout_ridge = check_ridge(text_readout_ridge)
+        if self.text_readout_ridge is not None and not getattr(getattr(net, "cfg", None), "text_pooled", False):
+            raise ValueError("model.text_readout_ridge needs the pooled text path: model.net.text_pooled=true")
+        self.caption_bank = CaptionBank(text_readout_bank) if self.text_readout_ridge is not None else None
 
     # ------------------------------------------------------------ frozen parts
     def _load_frozen(self) -> dict[str, Any]:
@@ -318,6 +331,9 @@ class SGTTLitModule(BaseLitModule):
         z_t = interpolate(z, eps, t)
         target = velocity_target(z, eps)
         text, text_mask = self.text_of(batch)
+        if self.training and self.caption_bank is not None and "captions" in batch:  # the read-out's captions
+            pooled = self.net.pool_text(text, self.net.text_norm(text), text_mask)  # (B, D)
+            self.caption_bank.add(list(batch["captions"]), pooled)
         if self.training and self.text_noise > 0:
             text = noisy_text(text, text_mask, self.text_noise, generator)
         null, null_mask = self.null_text(1)
@@ -428,6 +444,8 @@ class SGTTLitModule(BaseLitModule):
         checkpoint[CONDITIONING_CHECKPOINT_KEY] = dict(self.conditioning)
         if self._own_stats is not None:
             checkpoint[STATS_CHECKPOINT_KEY] = dict(self._own_stats)
+        if self.caption_bank is not None:
+            checkpoint[READOUT_CHECKPOINT_KEY] = self.caption_bank.state(self.text_readout_ridge)
 
     def on_fit_start(self) -> None:
         super().on_fit_start()
@@ -471,3 +489,5 @@ class SGTTLitModule(BaseLitModule):
         check_conditioning(checkpoint.get(CONDITIONING_CHECKPOINT_KEY), self.conditioning, "checkpoint")
         if checkpoint.get(STATS_CHECKPOINT_KEY):
             self.set_latent_stats(checkpoint[STATS_CHECKPOINT_KEY])
+        if self.caption_bank is not None and READOUT_CHECKPOINT_KEY in checkpoint:  # a resumed run keeps its captions
+            self.caption_bank.load_state(checkpoint[READOUT_CHECKPOINT_KEY])

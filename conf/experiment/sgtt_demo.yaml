@@ -49,6 +49,12 @@
 #                            0.0012 / 0.0003 (SIR 0.0019 / 0.0020 / 0.0020, ground truth 0.0022);
 #                            training phrasing 61 / 59 / 58 at rho_abn^2 0.020 / 0.0029 / 0.0008. The
 #                            spin's sheet is whole; a pulse (a swelling) comes out smaller
+#   model.text_readout_ridge 0.1: export replaces the pooled text MLP by its ridge-linear read-out over the
+#                            training captions (models/text_readout.py; the paper has no pooled path). The
+#                            MLP answers new sentences along directions the few training captions never
+#                            varied in; the read-out shrinks those. Four demo-recipe SGTTs (seeds 42, 1, 7,
+#                            3), benchmark without the projection, MLP -> read-out: paraphrases 31 / 23 /
+#                            26 / 23 -> 36 / 32 / 33 / 35 of 72 (docs/BENCHMARKS.md, fourteenth session)
 #   trainer.check_val_every_n_epoch 5: a validation (10 batches of flow losses + one sampled
 #                            animation) every 250 steps instead of 50: 20 of them took ~160 s
 #                            of the demo's 15 minutes (the last one still runs: FinalValidation)
@@ -68,6 +74,7 @@ model:
   sample_guidance: 4.0
   sample_guidance_max_t: 0.8
   sample_rigidity: 10.0
+  text_readout_ridge: 0.1
 trainer:
   max_steps: 1000
   check_val_every_n_epoch: 5

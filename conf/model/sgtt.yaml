@@ -18,6 +18,7 @@ net:
   text_pooled: false       # paper: off; true adds the pooled text to every modulation (SD3; models/sgtt.py)
   text_tokens: true        # paper: on (the joint attention sees the text states); false: the pooled text alone
   text_pool: layernorm     # what the pooled path averages: layernorm (per-token LayerNorm) | sentence (L2-normalised raw mean)
+  pool_head: mlp           # the pooled path's map to the width: mlp | linear (export writes linear after a text read-out, below)
   token_pos_bands: 0       # paper: 0 (V0^n alone); > 0 adds each token's rest position as Fourier features (models/sgtt.py)
 
 # exported VAE bundle (python -m amm_lightning.export ...); its hash is recorded and checked
@@ -26,6 +27,10 @@ text_encoder:
   name: minilm             # minilm | clip_local (+ path: folder) | precomputed
 cfg_dropout: 0.1
 text_noise: 0.0          # training: caption states + this x RMS x N(0,1) (conditioning augmentation; paper: none)
+# export replaces the pooled text MLP by its ridge-linear read-out over the training captions (collected in
+# training, at most text_readout_bank of them; models/text_readout.py). null: off, the network as trained
+text_readout_ridge: null
+text_readout_bank: 8192
 timestep_schedule: logit_tan
 latent_sample: posterior   # Z = mu + sigma * eps (what the latent statistics describe); "mean": Z = mu
 

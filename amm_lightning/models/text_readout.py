@@ -1,0 +1,80 @@
+"""The SGTT's pooled text path read out linearly: a ridge fit of the trained MLP over the training captions.
+
+Why (issue 18, docs/BENCHMARKS.md "fourteenth session"): the pooled path ``pool_embed`` maps the mean of a
+caption's text states (B, 384) to the SGTT's width. Trained with Adam on a few hundred captions, the MLP also
+answers along the directions in which those captions hardly differ, and a new sentence differs from them
+mostly there. Its answer along those directions is noise. A linear probe fitted on the same
+captions reads the paraphrases well, so the encoder's states are not the limit; the MLP's extrapolation is.
+
+What it does: after training, on the pooled states p_k of the K distinct training captions (collected while
+training, modules/caption_bank.py), fit the linear map closest to the MLP's own outputs e_k = MLP(p_k) by
+ridge regression::
+
+    W = argmin_W  sum_k |e_k - e_mean - (p_k - p_mean) W|^2 + ridge * K * |W|^2
+
+so along a principal direction of the captions with variance s^2 (per caption) the fitted slope is the MLP's
+slope x s^2 / (s^2 + ridge): the directions the captions span keep the response they trained, and the rest is
+shrunk toward the mean output. The exported bundle's ``pool_head`` is "linear" with these weights
+(bundles/export.py); the rest of the network is unchanged. Off by default (the paper has no pooled path).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn as nn
+
+MAX_RIDGE = 1e4
+
+
+def check_ridge(ridge, where: str = "model.text_readout_ridge") -> float | None:
+    """None (off) or a finite ridge > 0; anything else raises ValueError naming ``where``."""
+    if ridge is None:
+        return None
+    if isinstance(ridge, bool) or not isinstance(ridge, (int, float)) or not math.isfinite(float(ridge)) \
+            or not 0.0 < float(ridge) <= MAX_RIDGE:
+        raise ValueError(f"{where} must be null (off) or a number in (0, {MAX_RIDGE:g}], got {ridge!r}")
+    return float(ridge)
+
+
+@torch.no_grad()
+def ridge_readout(head: nn.Module, pooled: torch.Tensor, ridge: float) -> tuple[nn.Linear, float]:
+    """The linear map nearest to ``head`` on ``pooled`` (K, D) (module docstring) -> (Linear(D, W), R^2 of
+    the fit on those rows: 1 = the head was already linear there). Solved in float64."""
+    ridge = check_ridge(ridge, "ridge")
+    if ridge is None:
+        raise ValueError("ridge_readout needs a ridge > 0")
+    if pooled.dim() != 2 or pooled.shape[0] < 2:
+        raise ValueError(f"ridge_readout needs pooled states (K >= 2, D), got {tuple(pooled.shape)}")
+    ref = next(head.parameters())
+    p = pooled.to(device=ref.device, dtype=torch.float64)
+    e = head(pooled.to(device=ref.device, dtype=ref.dtype)).double()  # (K, W)
+    p_mean, e_mean = p.mean(0), e.mean(0)
+    pc, ec = p - p_mean, e - e_mean
+    K, D = p.shape
+    gram = pc.T @ pc + ridge * K * torch.eye(D, dtype=p.dtype, device=p.device)  # (D, D)
+    w = torch.linalg.solve(gram, pc.T @ ec)  # (D, W)
+    lin = nn.Linear(D, e.shape[1]).to(device=ref.device, dtype=ref.dtype)
+    lin.weight.copy_(w.T.to(ref.dtype))
+    lin.bias.copy_((e_mean - p_mean @ w).to(ref.dtype))
+    resid = (ec - pc @ w).pow(2).sum()
+    total = ec.pow(2).sum().clamp(min=1e-30)
+    return lin, float(1.0 - resid / total)
+
+
+def linearise_pooled_text(net: nn.Module, pooled: torch.Tensor, ridge: float) -> float:
+    """Replace an SGTT's MLP ``pool_embed`` by its ridge read-out over ``pooled`` (K, text_dim), in place;
+    ``net.cfg.pool_head`` becomes "linear", so ``net.config()`` rebuilds what the state dict holds.
+    Returns the fit's R^2."""
+    cfg = getattr(net, "cfg", None)
+    if cfg is None or not getattr(cfg, "text_pooled", False):
+        raise ValueError("the text read-out needs an SGTT with the pooled text path (model.net.text_pooled=true)")
+    if cfg.pool_head != "mlp":
+        raise ValueError(f"the SGTT's pooled head is already {cfg.pool_head!r}: nothing to read out")
+    if pooled.dim() != 2 or pooled.shape[1] != cfg.text_dim:
+        raise ValueError(f"pooled caption states must be (K, {cfg.text_dim}), got {tuple(pooled.shape)}")
+    lin, r2 = ridge_readout(net.pool_embed, pooled, ridge)
+    net.pool_embed = lin
+    cfg.pool_head = "linear"
+    return r2
