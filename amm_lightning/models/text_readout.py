@@ -1,10 +1,15 @@
 """The SGTT's pooled text path read out linearly: a ridge fit of the trained MLP over the training captions.
 
 Why (issue 18, docs/BENCHMARKS.md "fourteenth session"): the pooled path ``pool_embed`` maps the mean of a
-caption's text states (B, 384) to the SGTT's width. Trained with Adam on a few hundred captions, the MLP also
-answers along the directions in which those captions hardly differ, and a new sentence differs from them
-mostly there. Its answer along those directions is noise. A linear probe fitted on the same
-captions reads the paraphrases well, so the encoder's states are not the limit; the MLP's extrapolation is.
+caption's text states (B, 384) to the SGTT's width, and classifier-free guidance pushes from its answer for the
+null text to its answer for the prompt. Trained with Adam on a few hundred captions, the MLP answers along
+directions in which those captions hardly differ, and both a new sentence and the null text differ from them
+mostly there. The ridge fit keeps its answer where the captions vary and shrinks the rest: a paraphrase lands
+nearer the captions of its word, and the null text, mostly outside their span, lands nearer the captions'
+mean output (on the demo bundle 3.0 from it against the MLP's 4.4; captions lie 7.2 from it on average), so
+guidance pushes more from an average caption toward the prompt's word. Measured, most of the gain is that
+second part: with the null kept at the MLP's own answer the read-out loses (26 against 31 of 72 on the demo
+bundle); with the null at the captions' mean output and the MLP kept for the prompts it gains as much (37).
 
 What it does: after training, on the pooled states p_k of the K distinct training captions (collected while
 training, modules/caption_bank.py), fit the linear map closest to the MLP's own outputs e_k = MLP(p_k) by

@@ -51,10 +51,12 @@
 #                            spin's sheet is whole; a pulse (a swelling) comes out smaller
 #   model.text_readout_ridge 0.1: export replaces the pooled text MLP by its ridge-linear read-out over the
 #                            training captions (models/text_readout.py; the paper has no pooled path). The
-#                            MLP answers new sentences along directions the few training captions never
-#                            varied in; the read-out shrinks those. Four demo-recipe SGTTs (seeds 42, 1, 7,
-#                            3), benchmark without the projection, MLP -> read-out: paraphrases 31 / 23 /
-#                            26 / 23 -> 36 / 32 / 33 / 35 of 72 (docs/BENCHMARKS.md, fourteenth session)
+#                            MLP answers along directions the few training captions never varied in, where a
+#                            paraphrase and the null text differ from them; the read-out shrinks those, and
+#                            guidance then pushes from near the captions' mean. Four demo-recipe SGTTs (seeds
+#                            42, 1, 7, 3), benchmark without the projection, MLP -> read-out: paraphrases
+#                            31 / 23 / 26 / 23 -> 36 / 32 / 33 / 35 of 72, check set 68 -> 72 of 288, training
+#                            phrasing 231 -> 238 of 288 (docs/BENCHMARKS.md, fourteenth session)
 #   trainer.check_val_every_n_epoch 5: a validation (10 batches of flow losses + one sampled
 #                            animation) every 250 steps instead of 50: 20 of them took ~160 s
 #                            of the demo's 15 minutes (the last one still runs: FinalValidation)
