@@ -24,7 +24,7 @@
 #                            alien's "springs upward" lifts 28% / 37% (15% / 6%). Sway, bend, wave,
 #                            flap still fail (their horizontal direction is free in the data)
 #   trainer.max_steps ....... 1000
-#   model.sample_guidance 4.0, model.sample_guidance_max_t 0.8 (also the bundle's default sampling):
+#   model.sample_guidance 5.0, model.sample_guidance_max_t 0.8 (also the bundle's default sampling):
 #                            classifier-free guidance only for t <= 0.8 (none on the noisiest fifth
 #                            of the steps), at scale 4 instead of the paper's 3 at every step. The
 #                            demo bundle of 2026-12-18 on the benchmark, seeds 0 / 1: accuracy 21, 19
@@ -33,7 +33,13 @@
 #                            than 5 (2026-12-24, ninth session; two demo-recipe bundles): paraphrases
 #                            25 + 27 of 144 (5: 28 + 26), the second paraphrase set 20 + 14 (20 + 14),
 #                            rho_abn^2 0.0033 / 0.0067 (0.0057 / 0.010), training shapes 49 + 51 of
-#                            126 (51 + 52): a third less tearing at the same accuracy
+#                            126 (51 + 52): a third less tearing at the same accuracy. Scale 5 again
+#                            since the text read-out (2026-12-25, fourteenth session), whose paraphrases
+#                            act at 0.6 of a caption's strength, and the ARAP projection keeps them whole:
+#                            paraphrases 39 / 40 / 36 / 37 of 72 at seeds 42 / 1 / 7 / 3 (scale 4: 34 /
+#                            32 / 33 / 35; seed 42 with the projection, the others without), 5 / 5 / 3 / 5
+#                            words on >= 5 of 8 meshes (4 / 4 / 3 / 4); check set 17 / 20 (18 / 18) and
+#                            training phrasing 60 / 60 (58 / 58) at seeds 42 / 1
 #   model.net.token_pos_bands 4: each token's rest position (its FPS vertex) as Fourier features beside
 #                            V0^n (models/sgtt.py; the paper conditions on V0^n alone, whose linear
 #                            read-out explains ~78% of the position's variance). Same latents (fixed-
@@ -73,7 +79,7 @@ model:
     width: 128
     text_pooled: true
     token_pos_bands: 4
-  sample_guidance: 4.0
+  sample_guidance: 5.0
   sample_guidance_max_t: 0.8
   sample_rigidity: 10.0
   text_readout_ridge: 0.1
