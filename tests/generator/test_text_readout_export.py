@@ -98,3 +98,14 @@ def test_the_read_out_needs_the_pooled_path(tiny_vae_bundle):
         _module(tiny_vae_bundle, text_encoder="minilm", text_readout_ridge=0.1)
     with pytest.raises(ValueError, match="text_readout_ridge"):
         _module(tiny_vae_bundle, net_kw={"text_pooled": True}, text_encoder="minilm", text_readout_ridge=-1)
+
+
+def test_amm_export_raw_text_head_keeps_the_mlp(trained, tmp_path):
+    from amm_lightning.bundles import load_sgtt_bundle
+    from amm_lightning.export import main
+
+    _, ckpt = trained
+    assert main([str(ckpt), "--out", str(tmp_path / "raw"), "--raw-text-head"]) == 0
+    assert load_sgtt_bundle(tmp_path / "raw").config["net"]["kwargs"]["pool_head"] == "mlp"
+    assert main([str(ckpt), "--out", str(tmp_path / "read")]) == 0
+    assert load_sgtt_bundle(tmp_path / "read").config["net"]["kwargs"]["pool_head"] == "linear"
