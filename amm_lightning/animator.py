@@ -206,7 +206,8 @@ class Animator:
         rigidity = resolve_rigidity(self.sampling, rigidity)
         check_request(num_frames, num_steps, guidance, num_samples, seed, guidance_max_t=guidance_max_t)
         mesh = as_static_mesh(mesh)
-        check_cost(self.estimate(mesh, int(num_frames), len(prompts) * int(num_samples), rigidity), self.memory_limit_gib,
+        check_cost(self.estimate(mesh, int(num_frames), len(prompts) * int(num_samples), rigidity),
+                   self.memory_limit_gib,
                    f"animating {len(mesh.vertices)} vertices x {int(num_frames)} frames x "
                    f"{len(prompts) * int(num_samples)} result(s)")
         for i, n in self.truncated_prompts(prompts):

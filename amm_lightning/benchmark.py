@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from amm_lightning.sampling import resolve_guidance, resolve_rigidity
+from amm_lightning.sampling import SampleError, resolve_guidance, resolve_rigidity
 from data_prep.synthetic import CAPTIONS, MOTIONS, OBJECT_NAMES, animate as synth_motion, make_shape
 
 FPS, AMP, FREQ = 30.0, 0.8, 1.0  # the middle of data_prep.synthetic's amplitude / frequency draws
@@ -450,7 +450,7 @@ def main(argv: list[str] | None = None) -> int:
                                training_captions=args.training_captions, latents=args.latents,
                                guidance_max_t=args.guidance_max_t, training_shapes=args.training_shapes,
                                prompt_set=args.prompt_set, rigidity=args.rigidity)
-    except (BenchmarkError, BundleError, FileNotFoundError) as e:
+    except (BenchmarkError, BundleError, SampleError, FileNotFoundError) as e:
         print(f"benchmark: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
     from amm_lightning.benchmark_report import format_report

@@ -9,9 +9,9 @@ the captions of its own share; the checkpoint holds rank 0's.
 
 from __future__ import annotations
 
-import math
-
 import torch
+
+from amm_lightning.models.text_readout import check_ridge
 
 CHECKPOINT_KEY = "sgtt_text_readout"
 DEFAULT_MAX_SIZE = 8192
@@ -30,6 +30,12 @@ class CaptionBank:
 
     def __len__(self) -> int:
         return len(self._rows)
+
+    def missing(self, captions: list[str]) -> list[int]:
+        """Indices of the captions the bank would still take (none once it is full): the rows worth pooling."""
+        if len(self._rows) >= self.max_size:
+            return []
+        return [i for i, c in enumerate(captions) if str(c) not in self._rows]
 
     @torch.no_grad()
     def add(self, captions: list[str], pooled: torch.Tensor) -> None:
@@ -62,9 +68,8 @@ def read_record(record, where: str) -> tuple[float, list[str], torch.Tensor]:
     if not isinstance(record, dict):
         raise ValueError(f"{where}: {CHECKPOINT_KEY} must be a dict, got {type(record).__name__}")
     ridge, captions, pooled = record.get("ridge"), record.get("captions"), record.get("pooled")
-    if isinstance(ridge, bool) or not isinstance(ridge, (int, float)) or not math.isfinite(float(ridge)) \
-            or float(ridge) <= 0:
-        raise ValueError(f"{where}: {CHECKPOINT_KEY}.ridge must be a finite number > 0, got {ridge!r}")
+    if check_ridge(ridge, f"{where}: {CHECKPOINT_KEY}.ridge") is None:
+        raise ValueError(f"{where}: {CHECKPOINT_KEY}.ridge is missing (null)")
     if not isinstance(captions, list) or not all(isinstance(c, str) for c in captions):
         raise ValueError(f"{where}: {CHECKPOINT_KEY}.captions must be a list of strings")
     if not isinstance(pooled, torch.Tensor) or not pooled.is_floating_point() or pooled.dim() != 2 \

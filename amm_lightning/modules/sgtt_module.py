@@ -331,9 +331,12 @@ class SGTTLitModule(BaseLitModule):
         z_t = interpolate(z, eps, t)
         target = velocity_target(z, eps)
         text, text_mask = self.text_of(batch)
-        if self.training and self.caption_bank is not None and "captions" in batch:  # the read-out's captions
-            pooled = self.net.pool_text(text, self.net.text_norm(text), text_mask)  # (B, D)
-            self.caption_bank.add(list(batch["captions"]), pooled)
+        bank = self.caption_bank if self.training and "captions" in batch else None
+        new = bank.missing(batch["captions"]) if bank is not None else []
+        if new:  # the read-out's captions: pooled only for those the bank does not hold yet
+            with torch.no_grad():
+                pooled = self.net.pool_text(text[new], self.net.text_norm(text[new]), text_mask[new])  # (b, D)
+            bank.add([batch["captions"][i] for i in new], pooled)
         if self.training and self.text_noise > 0:
             text = noisy_text(text, text_mask, self.text_noise, generator)
         null, null_mask = self.null_text(1)

@@ -104,6 +104,8 @@ def test_cli_end_to_end_on_a_tiny_bundle(tiny_vae_bundle, tmp_path, capsys):
     assert any(b["generated"] != b["generated_raw"] for b in rigid["rows"])
     assert bm.main(["--bundle", str(bundle), "--rigidity", "-1"]) == 2
     assert "--rigidity must be a finite number >= 0" in capsys.readouterr().err
+    assert bm.main(["--bundle", str(bundle), "--rigidity", "1e9"]) == 2  # past the range: one line, no traceback
+    assert "rigidity 1e+09: must be between 0 and 10000" in capsys.readouterr().err
 
 
 def test_motion_family_recognises_a_word_at_another_tempo_and_phase():

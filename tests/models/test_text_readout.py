@@ -82,11 +82,16 @@ def test_refusals():
 def test_the_bank_keeps_distinct_captions_and_round_trips():
     bank = CaptionBank(max_size=3)
     rows = torch.arange(12, dtype=torch.float32).reshape(4, 3)
+    assert bank.missing(["a", "b", "a"]) == [0, 1, 2]
     bank.add(["a", "b", "a", "c"], rows)
     assert len(bank) == 3
     torch.testing.assert_close(bank.pooled(), rows[[0, 1, 3]])
     bank.add(["d"], rows[:1])  # full: nothing more
     assert len(bank) == 3
+    assert bank.missing(["d", "a"]) == []  # full: nothing worth pooling
+    half = CaptionBank(max_size=8)
+    half.add(["a"], rows[:1])
+    assert half.missing(["a", "b"]) == [1]
     nan = torch.full((1, 3), float("nan"))
     other = CaptionBank(max_size=8)
     other.add(["x"], nan)  # a non-finite state is not kept
@@ -100,6 +105,7 @@ def test_the_bank_keeps_distinct_captions_and_round_trips():
 @pytest.mark.parametrize("record, match", [
     ("nope", "must be a dict"),
     ({"ridge": 0, "captions": ["a"], "pooled": torch.zeros(1, 3)}, "ridge"),
+    ({"captions": ["a"], "pooled": torch.zeros(1, 3)}, "ridge is missing"),
     ({"ridge": 0.1, "captions": [1], "pooled": torch.zeros(1, 3)}, "list of strings"),
     ({"ridge": 0.1, "captions": ["a", "b"], "pooled": torch.zeros(1, 3)}, "K=2"),
     ({"ridge": 0.1, "captions": ["a"], "pooled": torch.full((1, 3), float("inf"))}, "NaN or infinite"),
