@@ -157,11 +157,12 @@ def animate(vae, sgtt, text_encoder, vertices, faces, prompts: str | Sequence[st
     text = states.tokens.float().to(device).repeat_interleave(S, dim=0)  # (P*S, L, Dt)
     text_mask = states.mask.bool().to(device).repeat_interleave(S, dim=0)
     null = text_encoder.null(1)
+    calibrate = bool(getattr(getattr(sgtt, "cfg", None), "pool_calibration", False))  # the bundle's text calibration
 
     def velocity(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         return guided_velocity(sgtt, x, t, text, text_mask, null.tokens.float().to(device), null.mask.to(device),
                                scale=guidance, max_t=guidance_max_t, shape_latent=shape_lat, token_mask=token_mask,
-                               chunk_mask=chunk_mask, token_pos=token_pos)
+                               chunk_mask=chunk_mask, token_pos=token_pos, calibrate_text=calibrate)
 
     def on_step(i: int, t: float, x: torch.Tensor) -> None:
         if check_finite and i == 0 and not torch.isfinite(x).all():  # once: a broken network fails in one step

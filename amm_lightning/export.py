@@ -36,6 +36,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-ema", action="store_true", help="export the raw weights, not the EMA")
     p.add_argument("--raw-text-head", action="store_true",
                    help="SGTT: keep the pooled text MLP as trained (no linear read-out, models/text_readout.py)")
+    p.add_argument("--no-text-calibration", action="store_true",
+                   help="SGTT: the linear read-out without its calibration (prompts' pooled text as read)")
     p.add_argument("--overwrite", action="store_true", help="replace what --out already holds")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     return p
@@ -45,7 +47,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     with cli_errors("amm-export", args.debug):
         out = export_bundle(args.checkpoint, args.out, args.config, use_ema=not args.no_ema,
-                            overwrite=args.overwrite, text_readout=not args.raw_text_head)
+                            overwrite=args.overwrite, text_readout=not args.raw_text_head,
+                            text_calibration=not args.no_text_calibration)
     print(f"bundle written to {out}")
     return 0
 

@@ -104,11 +104,13 @@ def check_export_target(out_dir: str | Path, overwrite: bool, how: str = "pass -
 
 
 def export_bundle(ckpt_path: str | Path, out_dir: str | Path, config_path: str | Path | None = None,
-                  use_ema: bool = True, overwrite: bool = False, text_readout: bool = True) -> Path:
+                  use_ema: bool = True, overwrite: bool = False, text_readout: bool = True,
+                  text_calibration: bool = True) -> Path:
     """Write the bundle, then load it back the way users will (checks kwargs, names, shapes).
     An out_dir that already holds files is refused unless ``overwrite``. An SGTT checkpoint with a
     text read-out record gets its pooled text MLP read out linearly (models/text_readout.py) unless
-    ``text_readout`` is False (the network as trained)."""
+    ``text_readout`` is False (the network as trained), and the read-out's calibration unless
+    ``text_calibration`` is False."""
     from safetensors.torch import save_file
 
     check_export_target(out_dir, overwrite)
@@ -119,7 +121,7 @@ def export_bundle(ckpt_path: str | Path, out_dir: str | Path, config_path: str |
     meta = {}
     if name == "SGTT" and text_readout and checkpoint.get(TEXT_READOUT_KEY) is not None:
         kwargs, state_dict, meta["text_readout"] = read_out_pooled_text(
-            kwargs, state_dict, checkpoint[TEXT_READOUT_KEY], str(ckpt_path))
+            kwargs, state_dict, checkpoint[TEXT_READOUT_KEY], str(ckpt_path), calibrate=text_calibration)
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -81,12 +81,14 @@ def complete_sgtt_bundle(bundle_dir: str | Path, conditioning: dict | None, copy
     return out
 
 
-def read_out_pooled_text(kwargs: dict, state_dict: dict, record, where: str) -> tuple[dict, dict, dict]:
+def read_out_pooled_text(kwargs: dict, state_dict: dict, record, where: str,
+                         calibrate: bool = True) -> tuple[dict, dict, dict]:
     """Export's step for an SGTT checkpoint that holds a text read-out record (``model.text_readout_ridge``):
     the network built from (kwargs, state_dict), its pooled MLP replaced by the ridge read-out over the
-    record's training captions (models/text_readout.py) -> (kwargs, state dict, the bundle's record of it)."""
+    record's training captions (models/text_readout.py) and, with ``calibrate``, the read-out's calibration
+    over them -> (kwargs, state dict, the bundle's record of it)."""
     from amm_lightning.bundles.registry import build_network
-    from amm_lightning.models.text_readout import linearise_pooled_text
+    from amm_lightning.models.text_readout import MAX_POOL_GAIN, linearise_pooled_text, set_pool_calibration
     from amm_lightning.modules.caption_bank import read_record
 
     try:
@@ -100,10 +102,14 @@ def read_out_pooled_text(kwargs: dict, state_dict: dict, record, where: str) -> 
     try:
         net.load_state_dict(state_dict)
         r2 = linearise_pooled_text(net, pooled, ridge)
+        radius = set_pool_calibration(net, pooled) if calibrate else None
     except (RuntimeError, ValueError) as e:
         raise BundleError(f"{where}: cannot read out the pooled text: {e}") from None
     sd = {k: v.detach().contiguous() for k, v in net.state_dict().items()}
-    return {**kwargs, "pool_head": "linear"}, sd, {"ridge": ridge, "captions": len(captions), "r2": round(r2, 6)}
+    meta = {"ridge": ridge, "captions": len(captions), "r2": round(r2, 6)}
+    if calibrate:
+        meta["calibration"] = {"radius": round(radius, 6), "max_gain": MAX_POOL_GAIN}
+    return {**kwargs, "pool_head": "linear", "pool_calibration": bool(calibrate)}, sd, meta
 
 
 def file_sha256(path: Path) -> str:

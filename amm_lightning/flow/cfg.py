@@ -73,13 +73,16 @@ def _double(x):
 
 def guided_velocity(model: Callable[..., torch.Tensor], z_t: torch.Tensor, t: torch.Tensor,
                     text: torch.Tensor, text_mask: torch.Tensor, null_text: torch.Tensor,
-                    null_mask: torch.Tensor, scale: float = 3.0, max_t: float = 1.0, **cond) -> torch.Tensor:
+                    null_mask: torch.Tensor, scale: float = 3.0, max_t: float = 1.0, calibrate_text: bool = False,
+                    **cond) -> torch.Tensor:
     """v = v_u + scale (v_c - v_u) from one call of ``model`` on the batch [conditional; null];
     where t > max_t, v = v_c (every t above it: one call on the conditional batch alone).
 
     model(z_t, t, text=..., text_mask=..., **cond) -> v, e.g. an SGTT (``cond`` = shape_latent,
     token_mask, chunk_mask: batch-first tensors, duplicated here). z_t (B, ...), t (B,) or scalar,
-    text (B, L, D), null_text (B or 1, L0, D). Returns (B, ...) in z_t's dtype."""
+    text (B, L, D), null_text (B or 1, L0, D). Returns (B, ...) in z_t's dtype. ``calibrate_text``: the model
+    also gets ``calibrate_text`` (B,) bool, True on the conditional rows and False on the null ones (an SGTT
+    with pool_calibration moves the prompts' pooled text, never the null's: models/text_readout.py)."""
     B = z_t.shape[0]
     text, text_mask, null_text, null_mask = _match(text, text_mask, null_text, null_mask, B)
     t = torch.as_tensor(t, device=z_t.device, dtype=torch.float32)
@@ -87,10 +90,13 @@ def guided_velocity(model: Callable[..., torch.Tensor], z_t: torch.Tensor, t: to
     # t <= 1 always: max_t >= 1 (the paper) needs no comparison and no host sync in the loop
     unguided = t > max_t if max_t < 1.0 else None  # (B,)
     n_unguided = int(unguided.sum()) if unguided is not None else 0
+    rows = torch.ones(B, dtype=torch.bool, device=z_t.device)
     if n_unguided == B:
-        return model(z_t, t, text=text, text_mask=text_mask, **cond).to(z_t.dtype)
+        return model(z_t, t, text=text, text_mask=text_mask, **cond,
+                     **({"calibrate_text": rows} if calibrate_text else {})).to(z_t.dtype)
     v = model(_double(z_t), _double(t), text=torch.cat([text, null_text], 0),
-              text_mask=torch.cat([text_mask, null_mask], 0), **{k: _double(x) for k, x in cond.items()})
+              text_mask=torch.cat([text_mask, null_mask], 0), **{k: _double(x) for k, x in cond.items()},
+              **({"calibrate_text": torch.cat([rows, ~rows])} if calibrate_text else {}))
     v_c, v_u = v[:B].float(), v[B:].float()  # (B, ...) each
     g = v_u + scale * (v_c - v_u)
     if n_unguided:

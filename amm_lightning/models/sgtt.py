@@ -37,6 +37,9 @@ sentence embedding a sentence-transformers encoder such as MiniLM was trained to
 near each other with. ``pool_head`` is the map from the pooled vector to the width: "mlp" (default,
 Linear-SiLU-Linear as SD3) or "linear", which an exported bundle gets when training fitted the MLP's
 linear read-out over its training captions (models/text_readout.py: ``model.text_readout_ridge``).
+``pool_calibration`` (set by export with the read-out) adds the buffers ``pool_center`` / ``pool_radius``:
+at sampling, rows flagged by ``calibrate_text`` (the prompts, never the null) have their pooled embedding
+moved out to the training captions' mean distance from their mean (text_readout.calibrate_pooled).
 
 Token positions (``token_pos_bands`` > 0; 0 = the paper): each token's rest position (its FPS
 vertex, token_pos (B, n, 3)) as Fourier features joins V0^n wherever V0^n goes. Why: a rigid
@@ -66,6 +69,7 @@ import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint
 
 from amm_lightning.models.text_encoder import sentence_embedding
+from amm_lightning.models.text_readout import calibrate_pooled
 
 from .attention import MLP
 from .embedding import FourierEmbed
@@ -280,6 +284,7 @@ class SGTTConfig:
     text_tokens: bool = True
     text_pool: str = "layernorm"
     pool_head: str = "mlp"
+    pool_calibration: bool = False
     token_pos_bands: int = 0
 
     def __post_init__(self):
@@ -293,6 +298,8 @@ class SGTTConfig:
             raise ValueError(f"SGTT: text_pool must be one of {TEXT_POOLS}, got {self.text_pool!r}")
         if self.pool_head not in POOL_HEADS:
             raise ValueError(f"SGTT: pool_head must be one of {POOL_HEADS}, got {self.pool_head!r}")
+        if self.pool_calibration and not self.text_pooled:
+            raise ValueError("SGTT: pool_calibration needs the pooled text path (text_pooled=True)")
         if isinstance(self.token_pos_bands, bool) or int(self.token_pos_bands) != self.token_pos_bands \
                 or self.token_pos_bands < 0:
             raise ValueError(f"SGTT: token_pos_bands must be a whole number >= 0, got {self.token_pos_bands!r}")
@@ -347,6 +354,9 @@ class SGTT(nn.Module):
         if cfg.text_pooled:
             self.pool_embed = (nn.Linear(text_dim, width) if cfg.pool_head == "linear" else
                                nn.Sequential(nn.Linear(text_dim, width), nn.SiLU(), nn.Linear(width, width)))
+        if cfg.pool_calibration:  # filled by export (bundles/sgtt.py); radius 0 leaves every prompt as it is
+            self.register_buffer("pool_center", torch.zeros(width))
+            self.register_buffer("pool_radius", torch.zeros(()))
         self.blocks = nn.ModuleList(SGTTBlock(width, cfg.heads, cfg.mlp_ratio, text_out=i < cfg.depth - 1)
                                     for i in range(cfg.depth))
         self.final = FinalLayer(width, cfg.latent_dim)
@@ -405,10 +415,15 @@ class SGTT(nn.Module):
 
     def forward(self, z_t: torch.Tensor, t: torch.Tensor, shape_latent: torch.Tensor, text: torch.Tensor,
                 token_mask: torch.Tensor | None = None, chunk_mask: torch.Tensor | None = None,
-                text_mask: torch.Tensor | None = None, token_pos: torch.Tensor | None = None) -> torch.Tensor:
+                text_mask: torch.Tensor | None = None, token_pos: torch.Tensor | None = None,
+                calibrate_text: torch.Tensor | None = None) -> torch.Tensor:
         """z_t (B, C, n, 32), t (B,), shape_latent (B, n, 32), text (B, L, D) -> v (B, C, n, 32).
-        token_pos (B, n, 3): the tokens' rest positions (needed with token_pos_bands > 0, else unused)."""
+        token_pos (B, n, 3): the tokens' rest positions (needed with token_pos_bands > 0, else unused).
+        calibrate_text (B,) bool: the rows whose pooled text is calibrated (needs pool_calibration)."""
         t = t.expand(z_t.shape[0]) if t.dim() == 0 else t
+        if calibrate_text is not None and (not self.cfg.pool_calibration or tuple(calibrate_text.shape) != t.shape):
+            raise ValueError(f"SGTT: calibrate_text needs pool_calibration=True and shape ({z_t.shape[0]},), got "
+                             f"pool_calibration={self.cfg.pool_calibration}, {tuple(calibrate_text.shape)}")
         self._check(z_t, t, shape_latent, text, token_mask, chunk_mask, text_mask, token_pos)
         B, C, n, _ = z_t.shape
         dev = z_t.device
@@ -436,7 +451,10 @@ class SGTT(nn.Module):
         temb = self.t_embed(t)  # (B, W)
         text_n = self.text_norm(text)  # (B, L, D)
         if self.text_pooled:  # masked mean over the real text tokens -> (B, D) -> (B, W)
-            temb = temb + self.pool_embed(self.pool_text(text, text_n, text_mask).to(temb.dtype))
+            pooled = self.pool_embed(self.pool_text(text, text_n, text_mask).to(temb.dtype))
+            if calibrate_text is not None:
+                pooled = calibrate_pooled(pooled, self.pool_center, self.pool_radius, calibrate_text)
+            temb = temb + pooled
         cond_x = temb[:, None, None, :]  # (B, 1, 1, W)
         if self.shape_in_blocks:
             cond_x = cond_x + self.shape_embed(shape_latent.to(temb.dtype))[:, None]  # (B, 1, n, W)

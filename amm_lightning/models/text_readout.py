@@ -21,6 +21,15 @@ so along a principal direction of the captions with variance s^2 (per caption) t
 slope x s^2 / (s^2 + ridge): the directions the captions span keep the response they trained, and the rest is
 shrunk toward the mean output. The exported bundle's ``pool_head`` is "linear" with these weights
 (bundles/export.py); the rest of the network is unchanged. Off by default (the paper has no pooled path).
+
+The calibration (``calibrate_pooled``, on in an exported read-out unless ``--no-text-calibration``): a new
+sentence's pooled embedding lies nearer the captions' mean output than any caption's does (the benchmark's
+paraphrases at 0.5-0.9 of the captions' mean distance from it on the demo bundle; its spin paraphrase at
+0.51), and the network answers a weak condition with a weak motion (that paraphrase turned the meshes 12-82
+degrees where the training phrasing turns them 140-555). So at sampling a prompt's embedding e is moved out
+along its own direction from the captions' mean output c to at least their mean distance r from it:
+e' = c + g (e - c), g = clamp(r / |e - c|, 1, MAX_POOL_GAIN). A condition already that far is unchanged, the
+null condition (which guidance pushes from) is never moved, and nothing changes in training.
 """
 
 from __future__ import annotations
@@ -31,6 +40,9 @@ import torch
 import torch.nn as nn
 
 MAX_RIDGE = 1e4
+# the calibration lengthens a prompt's pooled embedding at most this much (one near the captions' mean has
+# no direction worth trusting; the demo's paraphrases need at most 2)
+MAX_POOL_GAIN = 3.0
 
 
 def check_ridge(ridge, where: str = "model.text_readout_ridge") -> float | None:
@@ -83,3 +95,45 @@ def linearise_pooled_text(net: nn.Module, pooled: torch.Tensor, ridge: float) ->
     net.pool_embed = lin
     cfg.pool_head = "linear"
     return r2
+
+
+@torch.no_grad()
+def pooled_shell(embeddings: torch.Tensor) -> tuple[torch.Tensor, float]:
+    """The captions' pooled embeddings (K, W) -> (their mean c (W,), their mean distance r from it): what
+    ``calibrate_pooled`` moves a prompt out to. Computed in float64."""
+    if embeddings.dim() != 2 or embeddings.shape[0] < 2:
+        raise ValueError(f"pooled_shell needs embeddings (K >= 2, W), got {tuple(embeddings.shape)}")
+    e = embeddings.double()
+    center = e.mean(0)
+    radius = float((e - center).norm(dim=-1).mean())
+    if not torch.isfinite(center).all() or not math.isfinite(radius):
+        raise ValueError("pooled_shell: the captions' embeddings are not finite")
+    return center.to(embeddings.dtype), radius
+
+
+def calibrate_pooled(e: torch.Tensor, center: torch.Tensor, radius: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """e (B, W) pooled embeddings; rows (B,) bool: the prompts to move out (module docstring), the others (the
+    null condition) as they are. A row at the centre itself (no direction) stays put; never NaN."""
+    d = e - center.to(e.dtype)  # (B, W)
+    n = d.float().norm(dim=-1, keepdim=True)  # (B, 1)
+    gain = (radius.float() / n.clamp(min=1e-12)).clamp(1.0, MAX_POOL_GAIN)
+    gain = torch.where((n > 1e-12) & rows.view(-1, 1).bool(), gain, torch.ones_like(gain))
+    return center.to(e.dtype) + d * gain.to(e.dtype)
+
+
+@torch.no_grad()
+def set_pool_calibration(net: nn.Module, pooled: torch.Tensor) -> float:
+    """Give an SGTT the calibration of its pooled text (module docstring) over the training captions' pooled
+    states ``pooled`` (K, text_dim), in place: the buffers ``pool_center`` / ``pool_radius`` from its own
+    ``pool_embed`` on them, and ``net.cfg.pool_calibration`` True. Returns the radius."""
+    cfg = getattr(net, "cfg", None)
+    if cfg is None or not getattr(cfg, "text_pooled", False):
+        raise ValueError("the text calibration needs an SGTT with the pooled text path (model.net.text_pooled=true)")
+    if pooled.dim() != 2 or pooled.shape[1] != cfg.text_dim:
+        raise ValueError(f"pooled caption states must be (K, {cfg.text_dim}), got {tuple(pooled.shape)}")
+    ref = next(net.pool_embed.parameters())
+    center, radius = pooled_shell(net.pool_embed(pooled.to(device=ref.device, dtype=ref.dtype)).float())
+    net.register_buffer("pool_center", center.to(ref.dtype))
+    net.register_buffer("pool_radius", torch.tensor(radius, dtype=ref.dtype, device=ref.device))
+    cfg.pool_calibration = True
+    return radius

@@ -129,3 +129,23 @@ def test_guided_velocity_with_sgtt_matches_separate_calls():
         v_c = net(z, t, shape, text, token_mask=tm, text_mask=mask)
         v_u = net(z, t, shape, null.expand(2, -1, -1), token_mask=tm, text_mask=null_mask.expand(2, -1))
     torch.testing.assert_close(v, v_u + 3.0 * (v_c - v_u), atol=1e-5, rtol=1e-4)
+
+
+def test_calibrate_text_flags_the_conditional_rows_only():
+    """guided_velocity(calibrate_text=True) tells the model which rows are prompts (True) and which the null
+    (False), in the batched call and in the conditional-only one; without it the model gets no such keyword."""
+    seen = []
+
+    class Flagged(CountingNet):
+        def forward(self, z_t, t, calibrate_text=None, **kw):
+            seen.append(None if calibrate_text is None else calibrate_text.tolist())
+            return super().forward(z_t, t, **kw)
+
+    z, shape, text, mask, null, null_mask = _inputs(B=2)
+    net = Flagged()
+    guided_velocity(net, z, torch.full((2,), 0.5), text, mask, null, null_mask, scale=3.0, calibrate_text=True,
+                    shape_latent=shape)
+    guided_velocity(net, z, torch.full((2,), 0.9), text, mask, null, null_mask, scale=3.0, max_t=0.8,
+                    calibrate_text=True, shape_latent=shape)
+    guided_velocity(net, z, torch.full((2,), 0.5), text, mask, null, null_mask, scale=3.0, shape_latent=shape)
+    assert seen == [[True, True, False, False], [True, True], None]

@@ -79,6 +79,54 @@ def test_export_writes_the_ridge_read_out(trained, tmp_path):
     assert isinstance(raw.sgtt.pool_embed, torch.nn.Sequential)
 
 
+def test_export_writes_the_read_outs_calibration(trained, tmp_path):
+    """The bundle's pool_center / pool_radius are the read-out's mean output over the training captions and
+    their mean distance from it; --no-text-calibration leaves them out; sampling flags the prompts' rows."""
+    from amm_lightning.bundles import export_bundle, load_sgtt_bundle
+    from amm_lightning.models.text_readout import ridge_readout
+
+    module, ckpt = trained
+    out = load_sgtt_bundle(export_bundle(ckpt, tmp_path / "bundle"))
+    pooled = module.caption_bank.pooled()
+    want, _ = ridge_readout(module.net.pool_embed, pooled, 0.1)
+    with torch.no_grad():
+        e = want(pooled).double()
+    radius = float((e - e.mean(0)).norm(dim=-1).mean())
+    assert out.config["net"]["kwargs"]["pool_calibration"] is True
+    assert out.config["text_readout"]["calibration"]["radius"] == pytest.approx(radius, rel=1e-4)
+    torch.testing.assert_close(out.sgtt.pool_center.double(), e.mean(0), rtol=1e-4, atol=1e-5)
+    assert float(out.sgtt.pool_radius) == pytest.approx(radius, rel=1e-4)
+
+    from amm_lightning.export import main
+
+    assert main([str(ckpt), "--out", str(tmp_path / "plain"), "--no-text-calibration"]) == 0
+    plain = load_sgtt_bundle(tmp_path / "plain")
+    assert plain.config["net"]["kwargs"]["pool_calibration"] is False and not hasattr(plain.sgtt, "pool_center")
+    assert "calibration" not in plain.config["text_readout"]
+    torch.testing.assert_close(plain.sgtt.pool_embed.weight, out.sgtt.pool_embed.weight)
+
+
+def test_sampling_calibrates_the_prompts_of_a_calibrated_bundle(trained, tmp_path):
+    from amm_lightning.animate import animate
+    from amm_lightning.bundles import export_bundle, load_sgtt_bundle
+
+    _, ckpt = trained
+    b = load_sgtt_bundle(export_bundle(ckpt, tmp_path / "bundle"))
+    seen = []
+    forward = b.sgtt.forward
+
+    def spy(*a, calibrate_text=None, **kw):
+        seen.append(None if calibrate_text is None else calibrate_text.tolist())
+        return forward(*a, calibrate_text=calibrate_text, **kw)
+
+    b.sgtt.forward = spy
+    v = torch.rand(60, 3)
+    faces = torch.tensor([[i, (i + 1) % 60, (i + 2) % 60] for i in range(0, 58, 2)])
+    out = animate(b.vae.net, b.sgtt, b.text_encoder(), v, faces, ["a ball jumps up and down"], 16,
+                  latent_stats=b.latent_stats, steps=2, guidance=3.0, guidance_max_t=1.0)
+    assert torch.isfinite(out).all() and seen and all(s == [True, False] for s in seen)
+
+
 def test_a_broken_record_is_refused_naming_the_checkpoint(trained, tmp_path):
     from amm_lightning.bundles import BundleError, export_bundle
 

@@ -1,5 +1,6 @@
 """The pooled text read-out (models/text_readout.py): a ridge fit of the SGTT's pooled MLP over the
-training captions, checked against exact answers, and the caption bank that training fills."""
+training captions, checked against exact answers, the caption bank that training fills, and the read-out's
+calibration (prompts moved out to the captions' radius, the null never)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,8 @@ import torch
 import torch.nn as nn
 
 from amm_lightning.models.sgtt import SGTT
-from amm_lightning.models.text_readout import check_ridge, linearise_pooled_text, ridge_readout
+from amm_lightning.models.text_readout import (MAX_POOL_GAIN, calibrate_pooled, check_ridge, linearise_pooled_text,
+                                                pooled_shell, ridge_readout, set_pool_calibration)
 from amm_lightning.modules.caption_bank import CaptionBank, read_record
 
 
@@ -117,3 +119,72 @@ def test_a_bad_checkpoint_record_is_refused_by_name(record, match):
     assert "runs/x/last.ckpt" in str(e.value)
     with pytest.raises(ValueError):
         CaptionBank(max_size=1)
+
+
+# ----------------------------------------------------------------------------- the calibration
+
+def test_the_shell_is_the_captions_mean_and_mean_distance():
+    c = torch.tensor([1.0, -2.0, 0.5])
+    offsets = torch.tensor([[2.0, 0, 0], [-2.0, 0, 0], [0, 4.0, 0], [0, -4.0, 0]])
+    center, radius = pooled_shell(c + offsets)
+    torch.testing.assert_close(center, c)
+    assert radius == pytest.approx(3.0)
+    with pytest.raises(ValueError, match="K >= 2"):
+        pooled_shell(c[None])
+
+
+def test_weak_prompts_move_out_to_the_radius_and_the_null_never_moves():
+    c, r = torch.tensor([1.0, 1.0]), torch.tensor(2.0)
+    e = torch.tensor([[2.0, 1.0],    # 1 from c: moved out to 2, same direction
+                      [1.0, 4.0],    # 3 from c: already beyond, unchanged
+                      [1.1, 1.0],    # 0.1 from c: gain capped at MAX_POOL_GAIN
+                      [1.0, 1.0],    # at c: no direction, unchanged (and no NaN)
+                      [2.0, 1.0]])   # a weak null row: not flagged, unchanged
+    rows = torch.tensor([True, True, True, True, False])
+    out = calibrate_pooled(e, c, r, rows)
+    want = torch.tensor([[3.0, 1.0], [1.0, 4.0], [1.0 + 0.1 * MAX_POOL_GAIN, 1.0], [1.0, 1.0], [2.0, 1.0]])
+    torch.testing.assert_close(out, want)
+    assert calibrate_pooled(e.bfloat16(), c, r, rows).dtype == torch.bfloat16
+
+
+def _randomised(net: nn.Module) -> nn.Module:
+    # a fresh SGTT predicts 0 (zero-init); random weights make the text's effect visible
+    torch.manual_seed(3)
+    with torch.no_grad():
+        for p in net.parameters():
+            p.normal_(0.0, 0.05)
+    return net
+
+
+def test_an_sgtt_calibrates_only_the_flagged_rows():
+    torch.manual_seed(0)
+    net = _randomised(SGTT.from_preset("tiny", text_pooled=True, pool_head="linear"))
+    pooled = torch.randn(30, net.text_dim) * 2.0
+    radius = set_pool_calibration(net, pooled)
+    with torch.no_grad():
+        e = net.pool_embed(pooled)
+    assert radius == pytest.approx(float((e - e.mean(0)).norm(dim=-1).mean()), rel=1e-5)
+    again = SGTT(**net.config())  # the config says pool_calibration, the state dict holds the buffers
+    again.load_state_dict(net.state_dict())
+    torch.testing.assert_close(again.pool_center, e.mean(0), rtol=1e-5, atol=1e-5)
+
+    z, t, shape = torch.randn(2, 1, 8, 32), torch.rand(2), torch.randn(2, 8, 32)
+    text = torch.randn(1, 5, net.text_dim).expand(2, -1, -1)  # one prompt, twice
+    with torch.no_grad():
+        plain = net(z, t, shape, text)
+        cal = net(z, t, shape, text, calibrate_text=torch.tensor([True, False]))
+        pooled_text = net.pool_embed(net.pool_text(text, net.text_norm(text), torch.ones(2, 5, dtype=torch.bool)))
+    torch.testing.assert_close(cal[1], plain[1])  # the unflagged (null) row as without the calibration
+    weak = float((pooled_text[0] - net.pool_center).norm()) < radius
+    assert weak and not torch.allclose(cal[0], plain[0])
+
+
+def test_calibration_refusals():
+    with pytest.raises(ValueError, match="pool_calibration needs"):
+        SGTT.from_preset("tiny", pool_calibration=True)
+    net = SGTT.from_preset("tiny", text_pooled=True)
+    z = torch.randn(2, 1, 8, 32)
+    with pytest.raises(ValueError, match="calibrate_text needs pool_calibration"):
+        net(z, torch.rand(2), torch.randn(2, 8, 32), torch.randn(2, 5, 384), calibrate_text=torch.ones(2).bool())
+    with pytest.raises(ValueError, match="text_pooled"):
+        set_pool_calibration(SGTT.from_preset("tiny"), torch.randn(4, 384))
