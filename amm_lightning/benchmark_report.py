@@ -15,6 +15,16 @@ def _mean(rows: list[dict], key: str, sub: str | None = None) -> float:
     return float(np.mean(vals)) if vals else float("nan")
 
 
+def words_line(report: dict) -> str:
+    """How many words are right on more than half of their meshes (issue 18's target reads it), each word's count."""
+    conf = report["confusion_family"]
+    right = {w: int(conf[i][i]) for i, w in enumerate(report["words"])}
+    meshes = [sum(row) for row in conf]
+    held = sum(r > m / 2 for r, m in zip(right.values(), meshes))
+    return (f"words right on more than half of their {max(meshes)} meshes: {held} of {len(right)} ("
+            + ", ".join(f"{w} {c}" for w, c in right.items()) + ")")
+
+
 def format_report(report: dict) -> str:
     from amm_lightning.modules.generation_metrics import PAPER_REFERENCE
 
@@ -40,6 +50,7 @@ def format_report(report: dict) -> str:
              " " * 7 + "".join(f"{w[:5]:>6}" for w in words)]
     for i, w in enumerate(words):
         lines.append(f"{w:<7}" + "".join(f"{c:>6}" for c in report["confusion_family"][i]))
+    lines.append(words_line(report))
     lines.append(f"{'metric':<13}{'generated':>10}{'ground truth':>13}{'VAE rec.':>10}{'static':>7}{'paper':>9}")
     for key in METRIC_KEYS:
         # paper values only where ours is computed the same way (sir_faces is ours only)

@@ -127,3 +127,11 @@ def test_motion_family_recognises_a_word_at_another_tempo_and_phase():
         d = bm.family_distances(mesh, np.stack(rels), words, frames)  # (9, 9)
         assert (d.argmin(axis=1) == np.arange(len(words))).all() and np.diag(d).max() < 1e-9, (name, d)
         assert (d > 1e-6).sum() == len(words) * (len(words) - 1)  # no other word's family holds it
+
+
+def test_the_words_line_counts_words_right_on_more_than_half_their_meshes():
+    from amm_lightning.benchmark_report import words_line
+
+    conf = [[5, 3, 0], [4, 4, 0], [0, 1, 7]]  # 8 meshes per word: 5 > 4 counts, 4 of 8 does not
+    line = words_line({"words": ["jump", "spin", "wave"], "confusion_family": conf})
+    assert line == "words right on more than half of their 8 meshes: 2 of 3 (jump 5, spin 4, wave 7)"
