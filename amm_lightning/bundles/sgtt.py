@@ -25,7 +25,7 @@ from amm_lightning.bundles.errors import BundleError
 from amm_lightning.bundles.frozen_vae import FrozenVAE, load_frozen_vae
 from amm_lightning.bundles.hashing import bundle_hash
 from amm_lightning.bundles.jsonio import read_json
-from amm_lightning.bundles.layout import BUNDLE_FILES, CONFIG_NAME, LATENT_STATS_NAME
+from amm_lightning.bundles.layout import BUNDLE_FILES, CONFIG_NAME, LATENT_STATS_NAME, WEIGHTS_NAME
 from amm_lightning.bundles.pairing import check_latent_dims, check_vae_pair
 from amm_lightning.models.text_encoder import build_text_encoder_from_config
 from amm_lightning.modules.latent_stats import plain_to_tensors, select_modelled
@@ -110,6 +110,16 @@ def read_out_pooled_text(kwargs: dict, state_dict: dict, record, where: str,
     if calibrate:
         meta["calibration"] = {"radius": round(radius, 6), "max_gain": MAX_POOL_GAIN}
     return {**kwargs, "pool_head": "linear", "pool_calibration": bool(calibrate)}, sd, meta
+
+
+def check_pool_calibration(net: nn.Module, where) -> None:
+    """A calibrated read-out's buffers must be finite, the radius >= 0 (else every prompt's text turns NaN)."""
+    if not getattr(getattr(net, "cfg", None), "pool_calibration", False):
+        return
+    center, radius = net.pool_center, net.pool_radius
+    if not (torch.isfinite(center).all() and torch.isfinite(radius).all() and float(radius) >= 0):
+        raise BundleError(f"{where}: the text calibration is broken (pool_center / pool_radius must be finite, "
+                          f"the radius >= 0; radius {float(radius)}); re-export it with amm-export (--no-text-calibration: none)")
 
 
 def file_sha256(path: Path) -> str:
@@ -221,4 +231,5 @@ def load_sgtt_bundle(bundle_dir: str | Path, device: str | torch.device = "cpu",
     vae_dir = paired_vae_dir(path, b.config, vae_bundle)
     vae = load_frozen_vae(vae_dir, device)
     check_latent_dims(b.net, vae.net)
+    check_pool_calibration(b.net, path / WEIGHTS_NAME)
     return SGTTBundle(path, b.net.to(device).eval(), vae, b.config.get("text_encoder"), b.config, vae_dir)

@@ -157,3 +157,19 @@ def test_amm_export_raw_text_head_keeps_the_mlp(trained, tmp_path):
     assert load_sgtt_bundle(tmp_path / "raw").config["net"]["kwargs"]["pool_head"] == "mlp"
     assert main([str(ckpt), "--out", str(tmp_path / "read")]) == 0
     assert load_sgtt_bundle(tmp_path / "read").config["net"]["kwargs"]["pool_head"] == "linear"
+
+
+def test_a_broken_calibration_is_refused_naming_the_bundle(trained, tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    from amm_lightning.bundles import BundleError, export_bundle, load_sgtt_bundle
+
+    _, ckpt = trained
+    out = export_bundle(ckpt, tmp_path / "bundle")
+    weights = load_file(str(out / "model.safetensors"))
+    for bad in (float("nan"), -1.0):
+        weights["pool_radius"] = torch.tensor(bad, dtype=weights["pool_radius"].dtype)
+        save_file(weights, str(out / "model.safetensors"))
+        with pytest.raises(BundleError, match="text calibration is broken") as e:
+            load_sgtt_bundle(out)
+        assert "model.safetensors" in str(e.value)
