@@ -119,7 +119,8 @@ def check_pool_calibration(net: nn.Module, where) -> None:
     center, radius = net.pool_center, net.pool_radius
     if not (torch.isfinite(center).all() and torch.isfinite(radius).all() and float(radius) >= 0):
         raise BundleError(f"{where}: the text calibration is broken (pool_center / pool_radius must be finite, "
-                          f"the radius >= 0; radius {float(radius)}); re-export it with amm-export (--no-text-calibration: none)")
+                          f"the radius >= 0; radius {float(radius)}); re-export it with amm-export "
+                          "(--no-text-calibration: none)")
 
 
 def file_sha256(path: Path) -> str:

@@ -23,7 +23,7 @@ shrunk toward the mean output. The exported bundle's ``pool_head`` is "linear" w
 (bundles/export.py); the rest of the network is unchanged. Off by default (the paper has no pooled path).
 
 The calibration (``calibrate_pooled``, on in an exported read-out unless ``--no-text-calibration``): a new
-sentence's pooled embedding lies nearer the captions' mean output than any caption's does (the benchmark's
+sentence's pooled embedding lies nearer the captions' mean output than the captions do on average (the benchmark's
 paraphrases at 0.5-0.9 of the captions' mean distance from it on the demo bundle; its spin paraphrase at
 0.51), and the network answers a weak condition with a weak motion (that paraphrase turned the meshes 12-82
 degrees where the training phrasing turns them 140-555). So at sampling a prompt's embedding e is moved out
