@@ -111,7 +111,8 @@ def animate(vae, sgtt, text_encoder, vertices, faces, prompts: str | Sequence[st
             sampler: str = "euler", seed: int = 0, num_samples: int = 1, device: Any = "cpu",
             anchor_first_frame: bool = True, rigidity: float = 0.0,
             generator: torch.Generator | None = None, callback: Callable | None = None,
-            decode_callback: Callable | None = None, check_finite: bool = False) -> torch.Tensor:
+            decode_callback: Callable | None = None, check_finite: bool = False,
+            text_calibration: bool | None = None) -> torch.Tensor:
     """Animate one mesh with each prompt ``num_samples`` times.
 
     vertices (N, 3), faces (M, 3): arrays or tensors in the mesh's own coordinates (welded).
@@ -124,8 +125,14 @@ def animate(vae, sgtt, text_encoder, vertices, faces, prompts: str | Sequence[st
     for the training runs' periodic sampling, whose metrics then show NaN). ``guidance_max_t``:
     classifier-free guidance only where t <= it (flow/cfg.py; 1 = every step, the paper).
     ``rigidity`` > 0: each decoded animation moved to the nearest locally rigid deformation of the
-    rest mesh (amm_lightning/arap.py; 0 = the decoder's output, the paper)."""
+    rest mesh (amm_lightning/arap.py; 0 = the decoder's output, the paper). ``text_calibration``: the
+    prompts' pooled text moved out to the training captions' radius (models/text_readout.py); None: when the
+    SGTT has it (an exported read-out), False: never, True: required."""
     prompts, num_frames, S = _check_request(prompts, num_frames, num_samples)
+    has_calibration = bool(getattr(getattr(sgtt, "cfg", None), "pool_calibration", False))
+    if text_calibration and not has_calibration:
+        raise ValueError("text_calibration=True needs an SGTT with the read-out's calibration (pool_calibration; "
+                         "export with the text read-out)")
     P = len(prompts)
     device = torch.device(device)
     v, f = _check_mesh(vertices, faces)
@@ -157,7 +164,7 @@ def animate(vae, sgtt, text_encoder, vertices, faces, prompts: str | Sequence[st
     text = states.tokens.float().to(device).repeat_interleave(S, dim=0)  # (P*S, L, Dt)
     text_mask = states.mask.bool().to(device).repeat_interleave(S, dim=0)
     null = text_encoder.null(1)
-    calibrate = bool(getattr(getattr(sgtt, "cfg", None), "pool_calibration", False))  # the bundle's text calibration
+    calibrate = has_calibration if text_calibration is None else bool(text_calibration)
 
     def velocity(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         return guided_velocity(sgtt, x, t, text, text_mask, null.tokens.float().to(device), null.mask.to(device),

@@ -281,11 +281,13 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
                   guidance: float | None = None, seed: int = 0, out_dir: Path | None = None, meshes: list | None = None,
                   device: str = "cpu", sheets: bool = True, log=print, max_vertices: int | None = None,
                   training_captions: bool = False, latents: str | None = None, guidance_max_t: float | None = None,
-                  training_shapes: bool = False, prompt_set: str = "paraphrases", rigidity: float | None = None) -> dict:
+                  training_shapes: bool = False, prompt_set: str = "paraphrases", rigidity: float | None = None,
+                  text_calibration: bool | None = None) -> dict:
     """Every (mesh, word) generated once and measured -> the JSON-able report. ``latents``: also the text-use
     check (evaluation/text_use.py). ``guidance`` / ``guidance_max_t`` None: the bundle's. ``prompt_set``:
     a key of PROMPT_SETS. ``rigidity``: the ARAP projection of the decoded motions (amm_lightning/arap.py;
-    0: none; None: the bundle's); when on, the raw decoder output's metrics are reported beside."""
+    0: none; None: the bundle's); when on, the raw decoder output's metrics are reported beside.
+    ``text_calibration``: as animate's (None: the bundle's)."""
     import torch
 
     from amm_lightning.animate import animate
@@ -308,7 +310,7 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
         prompts = [prompt_for(w, mesh["obj"], training_captions, prompt_set) for w in words]
         raw = animate(bundle.vae.net, bundle.sgtt, encoder, rest.astype(np.float32), mesh["faces"], prompts,
                       frames, latent_stats=stats, steps=steps, guidance=guidance, guidance_max_t=guidance_max_t,
-                      seed=seed, device=device).numpy().astype(np.float64)
+                      seed=seed, device=device, text_calibration=text_calibration).numpy().astype(np.float64)
         projected, gen = _projected(raw, rest, mesh["faces"], rigidity)
         recs = [vae_reconstruction(bundle.vae.net, gts[w], mesh["faces"], device) for w in words]
         rels = [relative(x, rest) for x in list(gen) + recs]  # generated, then the VAE's reconstructions
@@ -345,6 +347,8 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
               "frames": frames, "steps": steps, "guidance": guidance, "guidance_max_t": guidance_max_t, "seed": seed,
               "training_captions": training_captions, "training_shapes": training_shapes, "prompt_set": prompt_set,
               "rigidity": rigidity, "rows": rows, "seconds": time.time() - t0,
+              "text_calibration": bool(getattr(bundle.sgtt.cfg, "pool_calibration", False)
+                                       if text_calibration is None else text_calibration),
               **_accuracies(confusion, confusion_rot, confusion_vae, confusion_fam, confusion_fam_vae)}
     if latents:
         from amm_lightning.evaluation.text_use import text_use_or_skip
@@ -427,6 +431,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rigidity", type=float, default=None,
                    help="ARAP projection of each decoded motion (amm_lightning/arap.py; 0: none, the decoder's "
                         "output; default: the bundle's, as amm-sample); when on, the raw output's metrics are printed too")
+    p.add_argument("--no-text-calibration", action="store_true",
+                   help="sample without the bundle's text calibration (models/text_readout.py), to compare")
     args = p.parse_args(argv)
     from amm_lightning.bundles import BundleError
 
@@ -449,7 +455,8 @@ def main(argv: list[str] | None = None) -> int:
                                log=lambda s: print(s, file=sys.stderr), max_vertices=args.max_vertices,
                                training_captions=args.training_captions, latents=args.latents,
                                guidance_max_t=args.guidance_max_t, training_shapes=args.training_shapes,
-                               prompt_set=args.prompt_set, rigidity=args.rigidity)
+                               prompt_set=args.prompt_set, rigidity=args.rigidity,
+                               text_calibration=False if args.no_text_calibration else None)
     except (BenchmarkError, BundleError, SampleError, FileNotFoundError) as e:
         print(f"benchmark: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2

@@ -38,7 +38,8 @@ def format_report(report: dict) -> str:
     lines = [f"text alignment on {len({r['mesh'] for r in rows})} {where} x {W} words, {which}, "
              f"{report['frames']} frames, {report['steps']} steps, CFG {report['guidance']}"
              f" (t <= {report.get('guidance_max_t', 1.0):g})"
-             + (f", ARAP rigidity {report['rigidity']:g}" if report.get("rigidity") else ""),
+             + (f", ARAP rigidity {report['rigidity']:g}" if report.get("rigidity") else "")
+             + (", text calibrated" if report.get("text_calibration") else ""),
              f"accuracy {report['accuracy_family']:.3f} ({int(round(report['accuracy_family'] * n))}/{n}; chance "
              f"{report['chance']:.3f}): nearest word's motion family ({len(FAMILY_AMPS)} amplitudes x "
              f"{len(FAMILY_FREQS)} frequencies x {len(FAMILY_PHASES)} starting phases); VAE reconstruction of the "

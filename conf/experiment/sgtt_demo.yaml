@@ -65,9 +65,9 @@
 #                            phrasing 231 -> 238 of 288 (docs/BENCHMARKS.md, fourteenth session)
 #                            Export also calibrates the read-out (amm-export --no-text-calibration: not):
 #                            a prompt's pooled embedding is moved out to the training captions' mean
-#                            distance from their mean output (models/text_readout.py). Four seeds,
-#                            guidance 5, rigidity 10: paraphrases 152 -> 167 of 288 (seed 42: 39 -> 44,
-#                            5 -> 7 words), check set 69 -> 63 (fifteenth session)
+#                            distance from their mean output (models/text_readout.py). Five seeds,
+#                            guidance 5, rigidity 10: paraphrases 187 -> 207 of 360 (seed 42: 39 -> 44,
+#                            5 -> 7 words), check set 88 -> 79 (fifteenth session)
 #   trainer.check_val_every_n_epoch 5: a validation (10 batches of flow losses + one sampled
 #                            animation) every 250 steps instead of 50: 20 of them took ~160 s
 #                            of the demo's 15 minutes (the last one still runs: FinalValidation)

@@ -125,6 +125,33 @@ def test_sampling_calibrates_the_prompts_of_a_calibrated_bundle(trained, tmp_pat
     out = animate(b.vae.net, b.sgtt, b.text_encoder(), v, faces, ["a ball jumps up and down"], 16,
                   latent_stats=b.latent_stats, steps=2, guidance=3.0, guidance_max_t=1.0)
     assert torch.isfinite(out).all() and seen and all(s == [True, False] for s in seen)
+    seen.clear()  # text_calibration=False: the same bundle sampled without it
+    animate(b.vae.net, b.sgtt, b.text_encoder(), v, faces, ["a ball jumps up and down"], 16,
+            latent_stats=b.latent_stats, steps=1, guidance=3.0, guidance_max_t=1.0, text_calibration=False)
+    assert seen == [None]
+    plain = load_sgtt_bundle(export_bundle(ckpt, tmp_path / "plain", text_calibration=False))
+    with pytest.raises(ValueError, match="text_calibration=True needs"):
+        animate(plain.vae.net, plain.sgtt, plain.text_encoder(), v, faces, ["a ball"], 16,
+                latent_stats=plain.latent_stats, steps=1, text_calibration=True)
+
+
+def test_the_benchmark_says_whether_it_calibrated(trained, tmp_path, capsys):
+    import json
+    import warnings
+
+    from amm_lightning import benchmark as bm
+    from amm_lightning.bundles import export_bundle
+
+    _, ckpt = trained
+    bundle = export_bundle(ckpt, tmp_path / "bundle")
+    for flags, want in (([], True), (["--no-text-calibration"], False)):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            rc = bm.main(["--bundle", str(bundle), "--no-static", "--meshes", "sphere10", "--frames", "16",
+                          "--steps", "1", "--no-sheets", "--out", str(tmp_path / "b"), *flags])
+        out = capsys.readouterr().out
+        assert rc == 0 and ("text calibrated" in out) == want
+        assert json.loads((tmp_path / "b" / "benchmark.json").read_text())["text_calibration"] is want
 
 
 def test_a_broken_record_is_refused_naming_the_checkpoint(trained, tmp_path):
