@@ -104,6 +104,16 @@ def _check_request(prompts, num_frames, num_samples) -> tuple[list[str], int, in
     return prompts, int(num_frames), int(num_samples)
 
 
+def resolve_text_calibration(sgtt, requested: bool | None) -> bool:
+    """Whether sampling calibrates the prompts' pooled text: None -> whether the SGTT has the calibration
+    (pool_calibration, an exported read-out); False -> no; True -> yes, ValueError if it has none."""
+    has = bool(getattr(getattr(sgtt, "cfg", None), "pool_calibration", False))
+    if requested and not has:
+        raise ValueError("text_calibration=True needs an SGTT with the read-out's calibration (pool_calibration; "
+                         "export with the text read-out)")
+    return has if requested is None else bool(requested)
+
+
 @torch.no_grad()
 def animate(vae, sgtt, text_encoder, vertices, faces, prompts: str | Sequence[str], num_frames: int, *,
             latent_stats: dict, steps: int = 64, guidance: float = DEFAULT_GUIDANCE,
@@ -129,10 +139,7 @@ def animate(vae, sgtt, text_encoder, vertices, faces, prompts: str | Sequence[st
     prompts' pooled text moved out to the training captions' radius (models/text_readout.py); None: when the
     SGTT has it (an exported read-out), False: never, True: required."""
     prompts, num_frames, S = _check_request(prompts, num_frames, num_samples)
-    has_calibration = bool(getattr(getattr(sgtt, "cfg", None), "pool_calibration", False))
-    if text_calibration and not has_calibration:
-        raise ValueError("text_calibration=True needs an SGTT with the read-out's calibration (pool_calibration; "
-                         "export with the text read-out)")
+    calibrate = resolve_text_calibration(sgtt, text_calibration)
     P = len(prompts)
     device = torch.device(device)
     v, f = _check_mesh(vertices, faces)
@@ -164,7 +171,6 @@ def animate(vae, sgtt, text_encoder, vertices, faces, prompts: str | Sequence[st
     text = states.tokens.float().to(device).repeat_interleave(S, dim=0)  # (P*S, L, Dt)
     text_mask = states.mask.bool().to(device).repeat_interleave(S, dim=0)
     null = text_encoder.null(1)
-    calibrate = has_calibration if text_calibration is None else bool(text_calibration)
 
     def velocity(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         return guided_velocity(sgtt, x, t, text, text_mask, null.tokens.float().to(device), null.mask.to(device),

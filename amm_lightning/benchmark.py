@@ -290,10 +290,11 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
     ``text_calibration``: as animate's (None: the bundle's)."""
     import torch
 
-    from amm_lightning.animate import animate
+    from amm_lightning.animate import animate, resolve_text_calibration
     from amm_lightning.bundles import load_sgtt_bundle
 
     bundle = load_sgtt_bundle(bundle_dir, device)
+    text_calibration = resolve_text_calibration(bundle.sgtt, text_calibration)
     encoder = bundle.text_encoder(device)
     stats = bundle.latent_stats
     guidance, guidance_max_t = map(float, resolve_guidance(bundle.sampling, guidance, guidance_max_t))
@@ -347,20 +348,23 @@ def run_benchmark(bundle_dir: str | Path, static_dir: Path | None = None, frames
               "frames": frames, "steps": steps, "guidance": guidance, "guidance_max_t": guidance_max_t, "seed": seed,
               "training_captions": training_captions, "training_shapes": training_shapes, "prompt_set": prompt_set,
               "rigidity": rigidity, "rows": rows, "seconds": time.time() - t0,
-              "text_calibration": bool(getattr(bundle.sgtt.cfg, "pool_calibration", False)
-                                       if text_calibration is None else text_calibration),
+              "text_calibration": text_calibration,
               **_accuracies(confusion, confusion_rot, confusion_vae, confusion_fam, confusion_fam_vae)}
     if latents:
         from amm_lightning.evaluation.text_use import text_use_or_skip
 
         report["text_use"] = text_use_or_skip(bundle, latents, device=device)
     if out_dir is not None:
-        Path(out_dir).mkdir(parents=True, exist_ok=True)
-        (Path(out_dir) / "benchmark.json").write_text(json.dumps(report, indent=1))
-        from amm_lightning.benchmark_report import format_report
-
-        (Path(out_dir) / "benchmark.txt").write_text(format_report(report) + "\n")
+        _write_report(report, Path(out_dir))
     return report
+
+
+def _write_report(report: dict, out_dir: Path) -> None:
+    from amm_lightning.benchmark_report import format_report
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "benchmark.json").write_text(json.dumps(report, indent=1))
+    (out_dir / "benchmark.txt").write_text(format_report(report) + "\n")
 
 
 def _projected(raw: np.ndarray, rest: np.ndarray, faces: np.ndarray, rigidity: float) -> tuple[bool, np.ndarray]:
