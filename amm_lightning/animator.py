@@ -188,14 +188,16 @@ class Animator:
                  guidance_max_t: float | None = None,
                  num_samples: int = 1, sampler: str = "euler", callback: Callable | None = None,
                  progress: bool = False, decode_callback: Callable | None = None,
-                 rigidity: float | None = None) -> Animation:
+                 rigidity: float | None = None, text_calibration: bool | None = None) -> Animation:
         """Animate ``mesh`` (a file path, trimesh.Trimesh, or (vertices, faces)) with each
         prompt ``num_samples`` times. ``callback(step, num_steps, t, latents)`` after each ODE
         step; ``progress=True`` shows a progress bar. Deterministic for a seed / generator.
         ``guidance`` (CFG scale) and ``guidance_max_t`` (guidance only for t <= it; t = 1: noise;
         1.0 = every step, the paper): None takes the bundle's defaults (``self.sampling``).
         ``rigidity``: the ARAP projection of each decoded animation (amm_lightning/arap.py; 0: the
-        decoder's output, the paper); None: the bundle's (``self.sampling["rigidity"]``)."""
+        decoder's output, the paper); None: the bundle's (``self.sampling["rigidity"]``).
+        ``text_calibration``: the prompts' pooled text moved out to the training captions' radius
+        (models/text_readout.py); None: when the bundle has it, False: never."""
         from amm_lightning.animate import NonFiniteError, animate
 
         prompts = [prompts] if isinstance(prompts, str) else list(prompts)
@@ -224,7 +226,7 @@ class Animator:
                           seed=int(seed), generator=generator,
                           num_samples=int(num_samples), device=self.device, rigidity=rigidity,
                           callback=bar if bar is not None else callback, decode_callback=on_decode,
-                          check_finite=True)
+                          check_finite=True, text_calibration=text_calibration)
         except NonFiniteError as e:
             raise SampleError(f"{self.name}: {_one_line(e)}") from None
         except ValueError as e:  # animate's own checks (e.g. a holistic VAE's frame limit)

@@ -226,3 +226,13 @@ def test_bundle_records_its_default_guidance(tiny_sampling_bundle, ball, tmp_pat
         (sg / "config.json").write_text(json.dumps({**cfg, "sampling": bad}))
         with pytest.raises(BundleError, match=re.escape(f"{sg / 'config.json'}: ") + ".*" + re.escape(msg)):
             Animator.from_bundle(sg)
+
+
+def test_text_calibration_is_asked_for_by_name(animator, ball):
+    """A bundle without the read-out's calibration: False is the default's result, True is refused in one line."""
+    kw = dict(num_frames=16, num_steps=2, seed=3)
+    np.testing.assert_array_equal(animator(ball, "a ball", **kw).vertices,
+                                  animator(ball, "a ball", text_calibration=False, **kw).vertices)
+    with pytest.raises(sample.SampleError, match="text_calibration=True needs") as e:
+        animator(ball, "a ball", text_calibration=True, **kw)
+    assert "ball" in str(e.value)
