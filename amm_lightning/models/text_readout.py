@@ -117,8 +117,8 @@ def calibrate_pooled(e: torch.Tensor, center: torch.Tensor, radius: torch.Tensor
     d = e - center.to(e.dtype)  # (B, W)
     n = d.float().norm(dim=-1, keepdim=True)  # (B, 1)
     gain = (radius.float() / n.clamp(min=1e-12)).clamp(1.0, MAX_POOL_GAIN)
-    gain = torch.where((n > 1e-12) & rows.view(-1, 1).bool(), gain, torch.ones_like(gain))
-    return center.to(e.dtype) + d * gain.to(e.dtype)
+    move = (n > 1e-12) & (gain > 1.0) & rows.view(-1, 1).bool()  # (B, 1); the others exactly as they came
+    return torch.where(move, center.to(e.dtype) + d * gain.to(e.dtype), e)
 
 
 @torch.no_grad()

@@ -177,6 +177,13 @@ def test_an_sgtt_calibrates_only_the_flagged_rows():
     torch.testing.assert_close(cal[1], plain[1])  # the unflagged (null) row as without the calibration
     weak = float((pooled_text[0] - net.pool_center).norm()) < radius
     assert weak and not torch.allclose(cal[0], plain[0])
+    # bf16 autocast and a padded text batch (row 1 has two real tokens): finite, the null row still as is
+    mask = torch.tensor([[True] * 5, [True, True, False, False, False]])
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        half = net(z, t, shape, text, text_mask=mask, calibrate_text=torch.tensor([True, False]))
+        half_plain = net(z, t, shape, text, text_mask=mask)
+    assert torch.isfinite(half).all()
+    torch.testing.assert_close(half[1], half_plain[1])
 
 
 def test_calibration_refusals():
