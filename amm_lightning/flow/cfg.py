@@ -90,13 +90,12 @@ def guided_velocity(model: Callable[..., torch.Tensor], z_t: torch.Tensor, t: to
     # t <= 1 always: max_t >= 1 (the paper) needs no comparison and no host sync in the loop
     unguided = t > max_t if max_t < 1.0 else None  # (B,)
     n_unguided = int(unguided.sum()) if unguided is not None else 0
-    rows = torch.ones(B, dtype=torch.bool, device=z_t.device)
     if n_unguided == B:
-        return model(z_t, t, text=text, text_mask=text_mask, **cond,
-                     **({"calibrate_text": rows} if calibrate_text else {})).to(z_t.dtype)
+        flags = {"calibrate_text": torch.ones(B, dtype=torch.bool, device=z_t.device)} if calibrate_text else {}
+        return model(z_t, t, text=text, text_mask=text_mask, **cond, **flags).to(z_t.dtype)
+    flags = {"calibrate_text": torch.arange(2 * B, device=z_t.device) < B} if calibrate_text else {}  # [cond; null]
     v = model(_double(z_t), _double(t), text=torch.cat([text, null_text], 0),
-              text_mask=torch.cat([text_mask, null_mask], 0), **{k: _double(x) for k, x in cond.items()},
-              **({"calibrate_text": torch.cat([rows, ~rows])} if calibrate_text else {}))
+              text_mask=torch.cat([text_mask, null_mask], 0), **{k: _double(x) for k, x in cond.items()}, **flags)
     v_c, v_u = v[:B].float(), v[B:].float()  # (B, ...) each
     g = v_u + scale * (v_c - v_u)
     if n_unguided:

@@ -80,17 +80,23 @@ def ridge_readout(head: nn.Module, pooled: torch.Tensor, ridge: float) -> tuple[
     return lin, float(1.0 - resid / total)
 
 
+def _check_pooled_states(net: nn.Module, pooled: torch.Tensor, what: str):
+    """An SGTT with the pooled text path and caption states (K, text_dim) for it -> its cfg; else ValueError."""
+    cfg = getattr(net, "cfg", None)
+    if cfg is None or not getattr(cfg, "text_pooled", False):
+        raise ValueError(f"{what} needs an SGTT with the pooled text path (model.net.text_pooled=true)")
+    if pooled.dim() != 2 or pooled.shape[1] != cfg.text_dim:
+        raise ValueError(f"pooled caption states must be (K, {cfg.text_dim}), got {tuple(pooled.shape)}")
+    return cfg
+
+
 def linearise_pooled_text(net: nn.Module, pooled: torch.Tensor, ridge: float) -> float:
     """Replace an SGTT's MLP ``pool_embed`` by its ridge read-out over ``pooled`` (K, text_dim), in place;
     ``net.cfg.pool_head`` becomes "linear", so ``net.config()`` rebuilds what the state dict holds.
     Returns the fit's R^2."""
-    cfg = getattr(net, "cfg", None)
-    if cfg is None or not getattr(cfg, "text_pooled", False):
-        raise ValueError("the text read-out needs an SGTT with the pooled text path (model.net.text_pooled=true)")
+    cfg = _check_pooled_states(net, pooled, "the text read-out")
     if cfg.pool_head != "mlp":
         raise ValueError(f"the SGTT's pooled head is already {cfg.pool_head!r}: nothing to read out")
-    if pooled.dim() != 2 or pooled.shape[1] != cfg.text_dim:
-        raise ValueError(f"pooled caption states must be (K, {cfg.text_dim}), got {tuple(pooled.shape)}")
     lin, r2 = ridge_readout(net.pool_embed, pooled, ridge)
     net.pool_embed = lin
     cfg.pool_head = "linear"
@@ -126,11 +132,7 @@ def set_pool_calibration(net: nn.Module, pooled: torch.Tensor) -> float:
     """Give an SGTT the calibration of its pooled text (module docstring) over the training captions' pooled
     states ``pooled`` (K, text_dim), in place: the buffers ``pool_center`` / ``pool_radius`` from its own
     ``pool_embed`` on them, and ``net.cfg.pool_calibration`` True. Returns the radius."""
-    cfg = getattr(net, "cfg", None)
-    if cfg is None or not getattr(cfg, "text_pooled", False):
-        raise ValueError("the text calibration needs an SGTT with the pooled text path (model.net.text_pooled=true)")
-    if pooled.dim() != 2 or pooled.shape[1] != cfg.text_dim:
-        raise ValueError(f"pooled caption states must be (K, {cfg.text_dim}), got {tuple(pooled.shape)}")
+    cfg = _check_pooled_states(net, pooled, "the text calibration")
     ref = next(net.pool_embed.parameters())
     center, radius = pooled_shell(net.pool_embed(pooled.to(device=ref.device, dtype=ref.dtype)).float())
     net.register_buffer("pool_center", center.to(ref.dtype))
