@@ -5,6 +5,7 @@
     python bench/official_compare.py --official-repo /path/to/AnimateAnyMesh
     python bench/official_compare.py --official-repo ... --cases grid4096x2   # one case
     python bench/official_compare.py --official-repo ... --ours plta_mlp=false  # ours in the paper's form
+    python bench/official_compare.py --official-repo ... --rounds 3   # alternate the two 3 times: median ratio
 
 Both models train on the same mesh and motion, fp32 (``--dtype bf16``: both under CPU
 bf16 autocast), AdamW (lr 2e-4), 16 frames, one
@@ -12,7 +13,9 @@ process per (model, case) so that peak RSS (VmHWM) is the model's own. Timed: fo
 loss + backward + optimizer step, after one warm-up step; what depends on the mesh only is
 built once before timing for both (ours: the topology plan that the loader workers build;
 official: the dense 1-ring adjacency its training loop builds per batch). Losses are the
-conference code's: mean L2 distance per vertex + 1e-6 x the KL mean.
+conference code's: mean L2 distance per vertex + 1e-6 x the KL mean. This VM's speed drifts by up to
+1.5x within an hour, so ``--rounds R`` runs ours, official, ours, official ... R times each and reports
+the ratio of the two medians next to each round's own ratio (each round: the two processes back to back).
 
 The official model runs from the given checkout (networks/dymeshvae.py, its
 defaults: 8 encoder + 8 decoder blocks, width 256, 512 trajectory tokens). It needs
@@ -29,6 +32,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import time
@@ -146,6 +150,20 @@ def worker(model: str, case: str, steps: int, threads: int, official_repo: str |
                 gemm_gflops=gemm_gflops(), note=desc, loss=loss.item())
 
 
+def _run_worker(model: str, case: str, a) -> dict | None:
+    """One (model, case) in its own process -> its RESULT record, or None (the failure printed)."""
+    cmd = [sys.executable, __file__, "--worker", model, case, "--steps", str(a.steps),
+           "--threads", str(a.threads), "--dtype", a.dtype, "--official-repo", str(Path(a.official_repo).resolve()),
+           *(["--ours", *a.ours] if a.ours else [])]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
+    if proc.returncode or not lines:
+        print(f"official_compare: {model} / {case} failed (exit {proc.returncode}):\n{proc.stderr[-2000:]}",
+              file=sys.stderr)
+        return None
+    return json.loads(lines[-1][7:])
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--official-repo", default=os.environ.get("AMM_OFFICIAL_REPO"),
@@ -157,6 +175,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="bf16: both models under torch.autocast(cpu, bfloat16) (weights and AdamW stay fp32)")
     p.add_argument("--ours", nargs="*", default=[], metavar="FIELD=VALUE",
                    help="DyMeshVAEConfig fields for our model on top of the paper preset (e.g. plta_mlp=false)")
+    p.add_argument("--rounds", type=int, default=1, help="alternate ours / official this many times per case")
     p.add_argument("--worker", nargs=2, metavar=("MODEL", "CASE"), help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     if a.worker:
@@ -172,29 +191,27 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         p.error(f"unknown cases {unknown}; choose from {list(CASES)}")
     print(f"load average {open('/proc/loadavg').read().split()[0]}, {a.threads} threads, {a.dtype}, AdamW", flush=True)
+    if a.rounds < 1:
+        p.error("--rounds must be >= 1")
     rows = []
     for case in a.cases:
-        for model in ("ours", "official"):
-            cmd = [sys.executable, __file__, "--worker", model, case, "--steps", str(a.steps),
-                   "--threads", str(a.threads), "--dtype", a.dtype, "--official-repo", str(Path(a.official_repo).resolve()),
-                   *(["--ours", *a.ours] if a.ours else [])]
-            proc = subprocess.run(cmd, capture_output=True, text=True)
-            lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
-            if proc.returncode or not lines:
-                print(f"official_compare: {model} / {case} failed (exit {proc.returncode}):\n{proc.stderr[-2000:]}",
-                      file=sys.stderr)
-                return 1
-            rows.append(json.loads(lines[-1][7:]))
-            r = rows[-1]
-            print(f"  {case:11s} {model:8s} {r['step_s']:.2f} s/step (min {r['step_min_s']:.2f}), "
-                  f"peak RSS {r['peak_rss_mb']:.0f} MB, {r['params_m']:.2f}M params, {r['note']}, "
-                  f"GEMM {r['gemm_gflops']:.0f} GFLOPS", flush=True)
-    print("\n| case | N | B | ours s/step | official s/step | ratio | ours peak RSS | official peak RSS |")
-    print("|---|---|---|---|---|---|---|---|")
+        for rnd in range(a.rounds):
+            for model in ("ours", "official"):
+                r = _run_worker(model, case, a)
+                if r is None:
+                    return 1
+                rows.append({**r, "round": rnd})
+                print(f"  {case:11s} {model:8s} {r['step_s']:.2f} s/step (min {r['step_min_s']:.2f}), "
+                      f"peak RSS {r['peak_rss_mb']:.0f} MB, {r['params_m']:.2f}M params, {r['note']}, "
+                      f"GEMM {r['gemm_gflops']:.0f} GFLOPS", flush=True)
+    print("\n| case | N | B | ours s/step | official s/step | ratio | per round | ours peak RSS | official peak RSS |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for case in a.cases:
-        o, r = (next(x for x in rows if x["case"] == case and x["model"] == m) for m in ("ours", "official"))
-        print(f"| {case} | {o['N']:,} | {o['B']} | {o['step_s']:.2f} | {r['step_s']:.2f} | "
-              f"{o['step_s'] / r['step_s']:.2f} | {o['peak_rss_mb'] / 1024:.2f} GB | {r['peak_rss_mb'] / 1024:.2f} GB |")
+        mine, theirs = ([x for x in rows if x["case"] == case and x["model"] == m] for m in ("ours", "official"))
+        o, r = statistics.median(x["step_s"] for x in mine), statistics.median(x["step_s"] for x in theirs)
+        pairs = " ".join(f"{x['step_s'] / y['step_s']:.2f}" for x, y in zip(mine, theirs))
+        print(f"| {case} | {mine[0]['N']:,} | {mine[0]['B']} | {o:.2f} | {r:.2f} | {o / r:.2f} | {pairs} | "
+              f"{max(x['peak_rss_mb'] for x in mine) / 1024:.2f} GB | {max(x['peak_rss_mb'] for x in theirs) / 1024:.2f} GB |")
     return 0
 
 

@@ -1,4 +1,4 @@
-"""Shared attention pieces: MLP, multi-value SDPA with query blocking."""
+"""Shared attention pieces: MLP, multi-value SDPA with query blocking, a plain bf16 map for small ones."""
 
 from __future__ import annotations
 
@@ -123,3 +123,40 @@ def sdpa_blocked(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.
             m = m[..., s:s + block, :]
         outs.append(F.scaled_dot_product_attention(q[:, :, s:s + block], k, v, attn_mask=m, scale=scale))
     return torch.cat(outs, dim=2)
+
+
+# A bf16 score map with at most this many entries (B x H x Lq x Lk) runs as plain GEMMs + softmax on a CPU
+# with native bf16 products: the fused CPU kernel is slower there. Measured (docs/SPEED.md, sixteenth session):
+# fwd + bwd, 8 heads of 32, B = 2: 512 x 512 keys 37.9 -> 24.9 ms, 1,024 x 1,024 113 -> 93 ms; at 2,048 x
+# 2,048 (67M entries) the fused kernel wins (458 against 791 ms), and in fp32 it wins at 512 x 512 too.
+PLAIN_MAP_MAX_ELEMS = 1 << 24
+
+
+def prefers_plain_map(q: torch.Tensor, num_keys: int) -> bool:
+    """True where ``plain_attention`` beats the fused kernel for q (B, H, Lq, d) over ``num_keys`` keys: bf16
+    on a CPU that multiplies bf16 natively, and a map of at most PLAIN_MAP_MAX_ELEMS entries."""
+    if q.device.type != "cpu" or q.dtype != torch.bfloat16:
+        return False
+    B, H, Lq, _ = q.shape
+    return B * H * Lq * num_keys <= PLAIN_MAP_MAX_ELEMS and _cpu_has_bf16()
+
+
+def _cpu_has_bf16() -> bool:
+    check = getattr(torch.cpu, "_is_avx512_bf16_supported", None)
+    return bool(check()) if check is not None else False
+
+
+def plain_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, key_mask: torch.Tensor | None,
+                    scale: float) -> torch.Tensor:
+    """softmax(q k^T * scale) v as two GEMMs and a softmax (autograd saves the bf16 map).
+
+    q (B, H, Lq, d), k (B, H, Lk, d), v (B, H, Lk, dv) with any dv (no zero-padding of q and k, as the fused
+    kernel needs), key_mask (B, Lk) True = attend or None. A query whose keys are all masked gets 0, as from
+    the fused kernel (never NaN)."""
+    s = torch.matmul(q, k.transpose(-1, -2)).mul_(scale)  # (B, H, Lq, Lk)
+    if key_mask is None:
+        return torch.matmul(torch.softmax(s, dim=-1), v)
+    keep = key_mask[:, None, None, :]  # (B, 1, 1, Lk)
+    s = s.masked_fill(~keep, torch.finfo(s.dtype).min)
+    p = torch.softmax(s, dim=-1) * keep.to(s.dtype)  # an all-masked row: uniform x 0 = 0
+    return torch.matmul(p, v)

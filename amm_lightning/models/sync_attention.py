@@ -14,7 +14,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .attention import MLP, merge_heads, norm_linear, sdpa_blocked, split_heads
+from .attention import MLP, merge_heads, norm_linear, plain_attention, prefers_plain_map, sdpa_blocked, split_heads
 
 
 def _sync_sdpa(q, k, v_vert, v_traj, heads: int, key_mask: torch.Tensor | None, max_elems: int):
@@ -29,13 +29,16 @@ def _sync_sdpa(q, k, v_vert, v_traj, heads: int, key_mask: torch.Tensor | None, 
     v = torch.cat(vs, dim=-1)  # (B, Lk, (1|0 + K) * C)
     S = v.shape[-1] // C
     vh = v.view(B, Lk, S, heads, d).permute(0, 3, 1, 2, 4).reshape(B, heads, Lk, S * d)
-    mask = None if key_mask is None else key_mask[:, None, None, :]  # (B, 1, 1, Lk) True = attend
-    if S > 1:
-        # the fused (flash) CPU kernel needs one head dim for q, k and v; zero-padding q and
-        # k to S*d leaves q.k unchanged (scale kept at 1/sqrt(d)) and is 2-3x faster and
-        # far smaller in memory than the unfused path a wider v falls back to
-        qh, kh = F.pad(qh, (0, (S - 1) * d)), F.pad(kh, (0, (S - 1) * d))
-    o = sdpa_blocked(qh, kh, vh, mask, max_elems, scale=1.0 / math.sqrt(d))  # (B, H, Lq, S*d)
+    if prefers_plain_map(qh, Lk):  # a small bf16 map on a CPU: GEMMs + softmax beat the fused kernel
+        o = plain_attention(qh, kh, vh, key_mask, 1.0 / math.sqrt(d))  # (B, H, Lq, S*d)
+    else:
+        mask = None if key_mask is None else key_mask[:, None, None, :]  # (B, 1, 1, Lk) True = attend
+        if S > 1:
+            # the fused (flash) CPU kernel needs one head dim for q, k and v; zero-padding q and
+            # k to S*d leaves q.k unchanged (scale kept at 1/sqrt(d)) and is 2-3x faster and
+            # far smaller in memory than the unfused path a wider v falls back to
+            qh, kh = F.pad(qh, (0, (S - 1) * d)), F.pad(kh, (0, (S - 1) * d))
+        o = sdpa_blocked(qh, kh, vh, mask, max_elems, scale=1.0 / math.sqrt(d))  # (B, H, Lq, S*d)
     Lq = o.shape[2]
     o = o.view(B, heads, Lq, S, d).permute(0, 3, 2, 1, 4).reshape(B, S, Lq, C)  # (B, S, Lq, C)
     if v_vert is not None:
