@@ -125,17 +125,22 @@ def sdpa_blocked(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.
     return torch.cat(outs, dim=2)
 
 
-# A bf16 score map with at most this many entries (B x H x Lq x Lk) runs as plain GEMMs + softmax on a CPU
-# with native bf16 products: the fused CPU kernel is slower there. Measured (docs/SPEED.md, sixteenth session):
-# fwd + bwd, 8 heads of 32, B = 2: 512 x 512 keys 37.9 -> 24.9 ms, 1,024 x 1,024 113 -> 93 ms; at 2,048 x
-# 2,048 (67M entries) the fused kernel wins (458 against 791 ms), and in fp32 it wins at 512 x 512 too.
-PLAIN_MAP_MAX_ELEMS = 1 << 24
+# Training in bf16 on a CPU with native bf16 products, a score map (B x H x Lq x Lk) of at most
+# PLAIN_MAP_MAX_ELEMS entries runs as GEMMs + softmax, PLAIN_BLOCK_ELEMS entries of queries at a time: the
+# fused CPU kernel's backward is the slow part there, and the plain path needs no zero-padded q and k for a
+# wider v. Forward + backward, 8 heads of 32, bf16 (docs/SPEED.md, sixteenth session), fused -> plain:
+# encoder 512 tokens x 4,096 vertices B = 2 with 2 value streams 218 -> 137 ms (5 streams: 460 -> 189 ms),
+# decoder 512 x 512 28 -> 13 ms, 4,096 x 512 with one stream 114 -> 111 ms, 2,048 x 2,048 359 -> 317 ms.
+# Not used without gradients (the fused forward is as fast or faster at large maps), nor in fp32 (the fused
+# kernel is faster), nor above the cap (the plain backward keeps the whole bf16 map: 2 bytes an entry).
+PLAIN_MAP_MAX_ELEMS = 1 << 26
+PLAIN_BLOCK_ELEMS = 1 << 23
 
 
 def prefers_plain_map(q: torch.Tensor, num_keys: int) -> bool:
-    """True where ``plain_attention`` beats the fused kernel for q (B, H, Lq, d) over ``num_keys`` keys: bf16
-    on a CPU that multiplies bf16 natively, and a map of at most PLAIN_MAP_MAX_ELEMS entries."""
-    if q.device.type != "cpu" or q.dtype != torch.bfloat16:
+    """True where ``plain_attention`` beats the fused kernel for q (B, H, Lq, d) over ``num_keys`` keys (see
+    PLAIN_MAP_MAX_ELEMS): training (gradients on) in bf16 on a CPU that multiplies bf16 natively."""
+    if q.device.type != "cpu" or q.dtype != torch.bfloat16 or not torch.is_grad_enabled():
         return False
     B, H, Lq, _ = q.shape
     return B * H * Lq * num_keys <= PLAIN_MAP_MAX_ELEMS and _cpu_has_bf16()
@@ -148,15 +153,27 @@ def _cpu_has_bf16() -> bool:
 
 def plain_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, key_mask: torch.Tensor | None,
                     scale: float) -> torch.Tensor:
-    """softmax(q k^T * scale) v as two GEMMs and a softmax (autograd saves the bf16 map).
+    """softmax(q k^T * scale) v as two GEMMs and a softmax per block of queries (autograd keeps the map).
 
     q (B, H, Lq, d), k (B, H, Lk, d), v (B, H, Lk, dv) with any dv (no zero-padding of q and k, as the fused
     kernel needs), key_mask (B, Lk) True = attend or None. A query whose keys are all masked gets 0, as from
     the fused kernel (never NaN)."""
-    s = torch.matmul(q, k.transpose(-1, -2)).mul_(scale)  # (B, H, Lq, Lk)
-    if key_mask is None:
-        return torch.matmul(torch.softmax(s, dim=-1), v)
-    keep = key_mask[:, None, None, :]  # (B, 1, 1, Lk)
-    s = s.masked_fill(~keep, torch.finfo(s.dtype).min)
-    p = torch.softmax(s, dim=-1) * keep.to(s.dtype)  # an all-masked row: uniform x 0 = 0
-    return torch.matmul(p, v)
+    B, H, Lq, _ = q.shape
+    Lk = k.shape[2]
+    q = q * scale  # scaled here, not in the map: no pass over it forward or backward
+    kt = k.transpose(-1, -2)  # (B, H, d, Lk)
+    bias = None
+    if key_mask is not None:  # added in place (no backward pass either); finite: no inf - inf
+        bias = torch.zeros(B, 1, 1, Lk, dtype=q.dtype, device=q.device)
+        bias.masked_fill_(~key_mask[:, None, None, :], torch.finfo(q.dtype).min)
+    rows = max(1, PLAIN_BLOCK_ELEMS // max(1, B * H * Lk))
+    outs = []
+    for r in range(0, Lq, rows):
+        s = torch.matmul(q[:, :, r:r + rows], kt)  # (B, H, rows, Lk)
+        if bias is not None:
+            s.add_(bias)
+        outs.append(torch.matmul(torch.softmax(s, dim=-1), v))  # (B, H, rows, dv)
+    out = outs[0] if len(outs) == 1 else torch.cat(outs, dim=2)
+    if key_mask is not None and not bool(key_mask.any(-1).all()):  # a sample with no key at all: 0, not a mean
+        out = out * key_mask.any(-1).to(out.dtype)[:, None, None, None]
+    return out
