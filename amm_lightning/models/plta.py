@@ -118,6 +118,26 @@ class _GroupedSparseAttention(torch.autograd.Function):
         return dq, dk, dv, None if gtab is None else gtab.to(table.dtype), None, None
 
 
+class _PermuteRows(torch.autograd.Function):
+    """x[perm] for a permutation: the backward is the gather by the inverse permutation, not the
+    accumulating scatter that indexing's backward is (which must allow repeated indices)."""
+
+    @staticmethod
+    def forward(ctx, x, perm, inv_perm):
+        ctx.save_for_backward(inv_perm)
+        return x[perm]
+
+    @staticmethod
+    def backward(ctx, grad):
+        (inv_perm,) = ctx.saved_tensors
+        return grad[inv_perm], None, None
+
+
+def permute_rows(x: torch.Tensor, perm: torch.Tensor, inv_perm: torch.Tensor) -> torch.Tensor:
+    """x (M, ...) -> x[perm]; ``inv_perm`` is perm's inverse (inv_perm[perm] = arange(M))."""
+    return _PermuteRows.apply(x, perm, inv_perm)
+
+
 def _gather(t: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """t (H, M, d), idx (G, L) positions -> (G*H, L, d), group-major (the bmm batch)."""
     G, L = idx.shape
@@ -283,11 +303,11 @@ class PLTAAttention(nn.Module):
             bias = plan.dense_bias(table, table_key(table)).unsqueeze(1)  # (B, 1, N, N)
             return merge_heads(dense_sdpa(q, k, v, bias))
         # one gather into plan order for q, k and v together, heads first: (3, H, M, d)
-        x = qkv.reshape(B * N, 3, H, C // H)[plan.perm].permute(1, 2, 0, 3)
+        x = permute_rows(qkv.reshape(B * N, 3, H, C // H), plan.perm, plan.inv_perm).permute(1, 2, 0, 3)
         with torch.autocast(qkv.device.type, enabled=False):
             o = sparse_attention(x[0].contiguous(), x[1].contiguous(), x[2].contiguous(),
                                  table.to(torch.promote_types(x.dtype, torch.float32)), plan)  # (H, M, d)
-        return o.permute(1, 0, 2).reshape(B * N, C)[plan.inv_perm].view(B, N, C)
+        return permute_rows(o.permute(1, 0, 2).reshape(B * N, C), plan.inv_perm, plan.perm).view(B, N, C)
 
     def forward(self, x: torch.Tensor, plan: TopologyPlan) -> torch.Tensor:
         return x + self.proj(self.attend(norm_linear(self.norm, self.qkv, x), plan))

@@ -319,3 +319,21 @@ def test_flex_forward_backward_match_dense_cuda(real_meshes):
         grads.append([out.detach(), xi.grad] + [q.grad.clone() for q in blk.parameters()])
     for a, b in zip(*grads):
         assert (a - b).abs().max() <= 1e-4 * max(1.0, a.abs().max().item())
+
+
+def test_permute_rows_backward_is_the_inverse_gather():
+    """permute_rows gives x[perm] and the same gradient as indexing's accumulating backward."""
+    from amm_lightning.models.plta import permute_rows
+
+    g = torch.Generator().manual_seed(0)
+    perm = torch.randperm(37, generator=g)
+    inv = torch.empty_like(perm)
+    inv[perm] = torch.arange(37)
+    x = torch.randn(37, 3, 5, generator=g, requires_grad=True)
+    w = torch.randn(37, 3, 5, generator=g)
+    y = permute_rows(x, perm, inv)
+    assert torch.equal(y, x[perm])
+    (y * w).sum().backward()
+    x2 = x.detach().clone().requires_grad_()
+    (x2[perm] * w).sum().backward()
+    assert torch.equal(x.grad, x2.grad)
