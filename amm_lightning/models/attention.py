@@ -125,22 +125,22 @@ def sdpa_blocked(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.
     return torch.cat(outs, dim=2)
 
 
-# Training in bf16 on a CPU with native bf16 products, a score map (B x H x Lq x Lk) of at most
-# PLAIN_MAP_MAX_ELEMS entries runs as GEMMs + softmax, PLAIN_BLOCK_ELEMS entries of queries at a time: the
-# fused CPU kernel's backward is the slow part there, and the plain path needs no zero-padded q and k for a
-# wider v. Forward + backward, 8 heads of 32, bf16 (docs/SPEED.md, sixteenth session), fused -> plain:
-# encoder 512 tokens x 4,096 vertices B = 2 with 2 value streams 218 -> 137 ms (5 streams: 460 -> 189 ms),
-# decoder 512 x 512 28 -> 13 ms, 4,096 x 512 with one stream 114 -> 111 ms, 2,048 x 2,048 359 -> 317 ms.
-# Not used without gradients (the fused forward is as fast or faster at large maps), nor in fp32 (the fused
-# kernel is faster), nor above the cap (the plain backward keeps the whole bf16 map: 2 bytes an entry).
+# In bf16 on a CPU with native bf16 products, a score map (B x H x Lq x Lk) of at most PLAIN_MAP_MAX_ELEMS
+# entries runs as GEMMs + softmax, PLAIN_BLOCK_ELEMS entries of queries at a time. It needs no zero-padded
+# q and k for a wider v (the fused CPU kernel does), and its only pass over the map is the softmax. One call,
+# 8 heads of 32, bf16, fused -> plain (bench/attention_bench.py; docs/SPEED.md, sixteenth session): forward +
+# backward, encoder 512 tokens x 4,096 vertices x 2 211 -> 86 ms, decoder 512 x 512 28 -> 8 ms, 4,096 x 512
+# with one value stream 102 -> 56 ms; forward only 89 -> 57, 10 -> 4.4, 38 -> 26 ms. Not in fp32 (there the
+# fused kernel wins at the 16-frame encoder's map: 244 against 375 ms), nor above the cap (a plain backward
+# keeps the whole bf16 map, 2 bytes an entry; larger maps were not measured).
 PLAIN_MAP_MAX_ELEMS = 1 << 26
 PLAIN_BLOCK_ELEMS = 1 << 23
 
 
 def prefers_plain_map(q: torch.Tensor, num_keys: int) -> bool:
     """True where ``plain_attention`` beats the fused kernel for q (B, H, Lq, d) over ``num_keys`` keys (see
-    PLAIN_MAP_MAX_ELEMS): training (gradients on) in bf16 on a CPU that multiplies bf16 natively."""
-    if q.device.type != "cpu" or q.dtype != torch.bfloat16 or not torch.is_grad_enabled():
+    PLAIN_MAP_MAX_ELEMS): bf16 on a CPU that multiplies bf16 natively, a map of at most 2^26 entries."""
+    if q.device.type != "cpu" or q.dtype != torch.bfloat16:
         return False
     B, H, Lq, _ = q.shape
     return B * H * Lq * num_keys <= PLAIN_MAP_MAX_ELEMS and _cpu_has_bf16()

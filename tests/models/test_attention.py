@@ -65,14 +65,14 @@ def test_plain_attention_without_mask_and_with_a_query_that_has_no_key():
     assert all(torch.isfinite(x.grad).all() for x in (q, k, v))
 
 
-def test_prefers_plain_map_only_for_bf16_training_on_a_bf16_cpu(monkeypatch):
+def test_prefers_plain_map_only_for_small_bf16_maps_on_a_bf16_cpu(monkeypatch):
     q32 = torch.zeros(2, 8, 512, 32)
     q16 = q32.to(torch.bfloat16)
     monkeypatch.setattr(attention, "_cpu_has_bf16", lambda: True)
     assert prefers_plain_map(q16, 512)
     assert not prefers_plain_map(q32, 512)  # fp32: the fused kernel is faster
     with torch.no_grad():
-        assert not prefers_plain_map(q16, 512)  # inference: the fused forward is as fast or faster
+        assert prefers_plain_map(q16, 512)  # the forward alone is faster too
     assert not prefers_plain_map(q16, attention.PLAIN_MAP_MAX_ELEMS // (2 * 8 * 512) + 1)  # too large a map
     monkeypatch.setattr(attention, "_cpu_has_bf16", lambda: False)
     assert not prefers_plain_map(q16, 512)  # bf16 products emulated: not measured, keep the fused kernel
