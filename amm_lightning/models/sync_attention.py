@@ -1,7 +1,9 @@
 """Sync Attention (paper Eq. enc_ca_vt and the decoder): one attention MAP computed from
 vertex features only, applied unchanged to the vertex stream and to every chunk's
 trajectory stream. The streams' values are concatenated along the channel axis of a
-single SDPA call, so the map is computed once and trajectory features never touch it.
+single attention call (SDPA's fused kernel; on a CPU with native bf16, a small bf16 map as
+plain GEMMs: models/attention.py), so the map is computed once and trajectory features
+never touch it.
 
 Shapes: vertex stream (B, L, C); trajectory stream (B, K, L, C) with K chunks.
 """
