@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -146,7 +148,8 @@ def prefers_plain_map(q: torch.Tensor, num_keys: int) -> bool:
     return B * H * Lq * num_keys <= PLAIN_MAP_MAX_ELEMS and _cpu_has_bf16()
 
 
-def _cpu_has_bf16() -> bool:
+@functools.cache
+def _cpu_has_bf16() -> bool:  # asked once: prefers_plain_map runs on every attention call
     check = getattr(torch.cpu, "_is_avx512_bf16_supported", None)
     return bool(check()) if check is not None else False
 
@@ -174,6 +177,8 @@ def plain_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, key_mask:
             s.add_(bias)
         outs.append(torch.matmul(torch.softmax(s, dim=-1), v))  # (B, H, rows, dv)
     out = outs[0] if len(outs) == 1 else torch.cat(outs, dim=2)
-    if key_mask is not None and not bool(key_mask.any(-1).all()):  # a sample with no key at all: 0, not a mean
-        out = out * key_mask.any(-1).to(out.dtype)[:, None, None, None]
+    if key_mask is not None:
+        has_key = key_mask.any(-1)  # (B,)
+        if not bool(has_key.all()):  # a sample with no key at all: 0, not the mean of its values
+            out = out * has_key.to(out.dtype)[:, None, None, None]
     return out
